@@ -1,0 +1,47 @@
+"""Episodes -> flat transitions, across episode boundaries."""
+
+import numpy as np
+import pytest
+from conftest import make_episode
+
+from uges_cli.data.transitions import flatten
+
+
+def test_multi_episode_flattening_row_by_row(rng):
+    eps = [
+        make_episode(rng, 3, terminated=True, source="soa"),
+        make_episode(rng, 1, terminated=False, source="human"),
+        make_episode(rng, 2, terminated=True, source="soa"),
+    ]
+    # an episode the collector cut: neither terminated nor truncated at its end
+    eps[2].terminations[:] = False
+    t = flatten(eps)
+    assert len(t) == 6
+    rows = [(e, i) for e, ep in enumerate(eps) for i in range(ep.length)]
+    for k, (e, i) in enumerate(rows):
+        ep = eps[e]
+        np.testing.assert_array_equal(t.obs[k], ep.observations[i])
+        np.testing.assert_array_equal(t.next_obs[k], ep.observations[i + 1])
+        assert t.actions[k] == ep.actions[i]
+        assert t.rewards[k] == np.float32(ep.rewards[i])
+        assert t.terminated[k] == float(ep.terminations[i])
+        assert t.episode[k] == e
+        last = i == ep.length - 1
+        assert t.truncated[k] == float(last and not ep.terminations[i])
+        assert t.source_names[t.source[k]] == ep.source
+    # the last obs of one episode is never the obs of the next episode's first transition
+    assert t.obs_index[3] == 4 and t.obs_index[4] == 6
+    assert t.source_mask("human").tolist() == [False, False, False, True, False, False]
+    assert t.source_mask("nobody").sum() == 0
+
+
+def test_flatten_images_keeps_one_copy(rng):
+    eps = [make_episode(rng, 4, obs_shape=(1, 8, 8), obs_dtype=np.uint8) for _ in range(3)]
+    t = flatten(eps)
+    assert t.observations.shape == (15, 1, 8, 8) and t.observations.dtype == np.uint8
+    assert t.obs.shape == (12, 1, 8, 8)
+
+
+def test_flatten_nothing_is_an_error():
+    with pytest.raises(ValueError):
+        flatten([])

@@ -1,0 +1,1 @@
+"""Datasets: episodes in memory, their Minari storage, and flat transitions for learners."""

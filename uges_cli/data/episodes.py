@@ -1,0 +1,62 @@
+"""The in-memory episode that every part of uges passes around.
+
+Minari's convention is kept: an episode of T steps holds T+1 observations (the
+last one is the observation after the final step) and T actions, rewards,
+terminations and truncations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Source labels that uges writes. Imports may bring other labels.
+KNOWN_SOURCES = ("random", "scripted", "soa", "human", "expert")
+
+
+@dataclass
+class Episode:
+    """One trajectory.
+
+    Attributes:
+        observations: ``[T+1, *obs_shape]``.
+        actions: ``[T, *action_shape]``.
+        rewards: ``[T]`` float.
+        terminations: ``[T]`` bool; True at a step that ended the MDP (no bootstrap).
+        truncations: ``[T]`` bool; True at a step cut by a time limit (bootstrap).
+        source: which policy made it (``scripted``, ``random``, ``soa``, ``human``...).
+        success: whether the episode reached the task's goal.
+        seed: the ``reset`` seed, when known.
+        extra: per-episode metadata kept as is (str/int/float/bool values).
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminations: np.ndarray
+    truncations: np.ndarray
+    source: str
+    success: bool
+    seed: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.actions)
+        if len(self.observations) != n + 1:
+            raise ValueError(
+                f"an episode of {n} steps needs {n + 1} observations, got {len(self.observations)}"
+            )
+        for name in ("rewards", "terminations", "truncations"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"an episode of {n} steps needs {n} {name}, got {len(getattr(self, name))}")
+
+    @property
+    def length(self) -> int:
+        """Number of steps (transitions)."""
+        return len(self.actions)
+
+    @property
+    def episode_return(self) -> float:
+        """Undiscounted sum of rewards."""
+        return float(np.sum(self.rewards, dtype=np.float64))
