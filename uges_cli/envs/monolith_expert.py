@@ -4,12 +4,19 @@ Stands in for the human demonstrations of the paper: turn toward the monolith,
 then drive at it. It reads the robot's true pose from the env, so it works in
 every observation mode.
 
-A turn changes the heading by 1.5 rad (1.25 rad/s for 1.2 s), so a bearing
-error of up to half of that cannot be reduced by turning: that is the deadband
-within which the expert drives forward. Each candidate action is first checked
-with the ideal unicycle model so the expert never drives or turns out of the
-arena (the turn arcs move the robot ~8 cm); near a wall facing out it picks the
-other turn direction or backs off.
+How it decides: a two-action lookahead with the ideal unicycle model
+(:func:`~uges_cli.envs.monolith.unicycle_step`, which the physics follows to
+well under a millimetre), scoring each leaf with an estimate of the steps still
+needed (turns to bring the monolith into the deadband, then forward steps).
+The deadband is half a turn: a turn changes the heading by 1.5 rad, so a
+bearing error below 0.75 rad cannot be reduced by turning. Sequences that would
+leave the arena are discarded, which is what makes it back off or turn the
+other way when it starts near a wall facing out. The turn arcs themselves
+advance the robot ~8 cm (more than a 6 cm forward step), and the lookahead uses
+that; a plain "turn until within the deadband, then drive" rule takes ~13%
+more steps, while the pure lookahead is within ~1% of a breadth-first-search
+optimum on seeded spawns (this one, preferring to drive straight on near-ties,
+within ~3%).
 """
 
 from __future__ import annotations
@@ -32,14 +39,24 @@ from uges_cli.envs.monolith import (
     wrap_angle,
 )
 
-__all__ = ["DEADBAND", "SAFETY_MARGIN", "expert_action", "ScriptedMonolithExpert"]
+__all__ = ["DEADBAND", "FORWARD_SLACK", "LOOKAHEAD", "SAFETY_MARGIN", "expert_action", "ScriptedMonolithExpert"]
 
 _TURN_ANGLE = abs(ACTION_COMMANDS[LEFT][1] * ACTION_COMMANDS[LEFT][2])  # 1.5 rad
+_FORWARD_STEP = abs(ACTION_COMMANDS[FORWARD][0] * ACTION_COMMANDS[FORWARD][2])  # 0.06 m
 # Half a turn: inside it, turning would leave the heading error no smaller.
 DEADBAND = 0.5 * _TURN_ANGLE
-# The physics follows the ideal arc to well under a millimetre; 2 cm of slack
-# keeps the safety check robust anyway.
+# Slack kept from the bounds when checking that a planned move stays inside
+# (the physics matches the ideal arcs far more closely than this).
 SAFETY_MARGIN = 0.02
+# Actions looked ahead. Two is within ~1% of optimal here; deeper adds nothing.
+LOOKAHEAD = 2
+# Tie-break order: prefer driving straight, then turning, then backing up.
+_PREFERENCE = (FORWARD, LEFT, RIGHT, BACKWARD)
+# Because a turn arc covers more ground than a forward step, the pure optimum
+# zig-zags with turns even when nearly on course. Driving straight whenever it
+# costs at most a quarter step more (by the estimate) looks more like a human
+# driver and lengthens episodes by only ~2% (12.9 vs 12.6 steps on average).
+FORWARD_SLACK = 0.25
 
 
 def _bearing(x: float, y: float, yaw: float) -> float:
@@ -47,40 +64,50 @@ def _bearing(x: float, y: float, yaw: float) -> float:
     return wrap_angle(math.atan2(MONOLITH_XY[1] - y, MONOLITH_XY[0] - x) - yaw)
 
 
-def _safe(x: float, y: float, yaw: float, action: int) -> bool:
-    """Whether ``action`` ends at the monolith or still inside the arena."""
-    nx, ny, _ = unicycle_step(x, y, yaw, action)
-    if math.hypot(nx - MONOLITH_XY[0], ny - MONOLITH_XY[1]) <= SUCCESS_RADIUS:
-        return True
-    return in_arena(nx, ny, margin=SAFETY_MARGIN)
+def _distance(x: float, y: float) -> float:
+    return math.hypot(x - MONOLITH_XY[0], y - MONOLITH_XY[1])
 
 
-def expert_action(x: float, y: float, yaw: float) -> int:
-    """The expert's action for the pose ``(x, y, yaw)``; a pure function.
+def _steps_to_go(x: float, y: float, yaw: float) -> float:
+    """Rough number of actions still needed from a pose (the leaf score)."""
+    error = abs(_bearing(x, y, yaw))
+    turns = 0 if error <= DEADBAND else math.ceil((error - DEADBAND) / _TURN_ANGLE)
+    return turns + max(0.0, _distance(x, y) - SUCCESS_RADIUS) / _FORWARD_STEP
 
-    Drive forward when the monolith is within ``DEADBAND`` of straight ahead,
-    otherwise turn toward it; fall back to the other turn, then to backing up,
-    when the preferred action would leave the arena (or come within
-    ``SAFETY_MARGIN`` of a bound).
-    """
-    bearing = _bearing(x, y, yaw)
-    toward = LEFT if bearing > 0 else RIGHT
-    away = RIGHT if toward == LEFT else LEFT
-    if abs(bearing) <= DEADBAND:
-        preferences = (FORWARD, toward, away, BACKWARD)
-    else:
-        preferences = (toward, away, BACKWARD, FORWARD)
-    for action in preferences:
-        if _safe(x, y, yaw, action):
-            return action
-    # Only hit within SAFETY_MARGIN of a bound (or outside the arena): take the
-    # action that ends deepest inside.
-    return max(preferences, key=lambda a: _clearance(*unicycle_step(x, y, yaw, a)[:2]))
+
+def _cost(x: float, y: float, yaw: float, action: int, depth: int) -> float:
+    """Estimated actions to success if ``action`` is taken now (inf if it exits)."""
+    nx, ny, nyaw = unicycle_step(x, y, yaw, action)
+    if _distance(nx, ny) <= SUCCESS_RADIUS:
+        return 1.0
+    if not in_arena(nx, ny, margin=SAFETY_MARGIN):
+        return math.inf
+    if depth <= 1:
+        return 1.0 + _steps_to_go(nx, ny, nyaw)
+    return 1.0 + min(_cost(nx, ny, nyaw, a, depth - 1) for a in _PREFERENCE)
 
 
 def _clearance(x: float, y: float) -> float:
     """Distance from (x, y) to the nearest arena bound (negative outside)."""
     return min(x - X_BOUNDS[0], X_BOUNDS[1] - x, y - Y_BOUNDS[0], Y_BOUNDS[1] - y)
+
+
+def expert_action(x: float, y: float, yaw: float) -> int:
+    """The expert's action for the pose ``(x, y, yaw)``; a pure function.
+
+    Picks the first action of the best ``LOOKAHEAD``-action sequence under the
+    ideal motion model (FORWARD when within ``FORWARD_SLACK`` of the best),
+    never one that leaves the arena.
+    """
+    costs = [_cost(x, y, yaw, a, LOOKAHEAD) for a in _PREFERENCE]
+    best = min(costs)
+    if math.isinf(best):
+        # Only within SAFETY_MARGIN of a bound (or outside the arena): take the
+        # action that ends deepest inside.
+        return max(_PREFERENCE, key=lambda a: _clearance(*unicycle_step(x, y, yaw, a)[:2]))
+    if costs[0] <= best + FORWARD_SLACK:  # costs[0] is FORWARD's
+        return FORWARD
+    return _PREFERENCE[costs.index(best)]  # first minimum = tie-break order
 
 
 class ScriptedMonolithExpert:

@@ -1,0 +1,105 @@
+"""Online evaluation: run a policy for E episodes and summarise returns and success.
+
+The E episodes run side by side in E env copies so that the policy is called
+once per step for all of them (one batched forward pass instead of E). Episode
+seeds are fixed (``EVAL_SEED``) and do not depend on the training seed, so every
+run evaluated with the same settings faces the same start states: comparisons
+between samplers and seeds are paired.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from uges_cli.envs.make import make_env
+from uges_cli.envs.reference import reference_scores
+from uges_cli.rollout import SuccessRule, episode_seed
+
+#: Base seed of evaluation episodes (episode i resets with episode_seed(EVAL_SEED, i)).
+EVAL_SEED = 1_000_003
+
+
+@dataclass
+class EvalResult:
+    """Summary of E evaluation episodes."""
+
+    episodes: int
+    return_mean: float
+    return_std: float
+    success_rate: float
+    length_mean: float
+    normalized_score: float | None
+    returns: list[float]
+    lengths: list[int]
+    successes: list[bool]
+
+    def to_dict(self, with_episodes: bool = False) -> dict[str, Any]:
+        d = asdict(self)
+        if not with_episodes:
+            for k in ("returns", "lengths", "successes"):
+                d.pop(k)
+        return d
+
+
+def evaluate(
+    act: Callable[[np.ndarray], np.ndarray],
+    env_id: str,
+    env_options: dict[str, Any],
+    episodes: int,
+    seed: int = EVAL_SEED,
+    success_rule: SuccessRule | None = None,
+    envs: list | None = None,
+) -> EvalResult:
+    """Run ``act`` (a batch of observations -> a batch of actions) for ``episodes`` episodes.
+
+    Args:
+        act: the policy, called on ``[k, *obs_shape]`` arrays of the k live episodes.
+        env_id, env_options: the env to evaluate in.
+        episodes: how many episodes.
+        seed: base seed of the episodes' resets.
+        success_rule: how success is decided (default: the env's ``is_success``).
+        envs: env copies to reuse (at least ``episodes`` of them); made and closed here if None.
+    """
+    rule = success_rule or SuccessRule()
+    own = envs is None
+    envs = envs if envs is not None else [make_env(env_id, **env_options) for _ in range(episodes)]
+    try:
+        obs = [None] * episodes
+        live = list(range(episodes))
+        returns = np.zeros(episodes)
+        lengths = np.zeros(episodes, dtype=np.int64)
+        success = np.zeros(episodes, dtype=bool)
+        for i in range(episodes):
+            obs[i], _ = envs[i].reset(seed=episode_seed(seed, i))
+        while live:
+            actions = act(np.stack([obs[i] for i in live]))
+            still = []
+            for i, a in zip(live, actions):
+                obs[i], r, term, trunc, info = envs[i].step(a)
+                returns[i] += r
+                lengths[i] += 1
+                if term or trunc:
+                    success[i] = rule(returns[i], info, True)
+                else:
+                    still.append(i)
+            live = still
+    finally:
+        if own:
+            for e in envs:
+                e.close()
+    refs = reference_scores(env_id)
+    mean = float(returns.mean())
+    return EvalResult(
+        episodes=episodes,
+        return_mean=mean,
+        return_std=float(returns.std()),
+        success_rate=float(success.mean()),
+        length_mean=float(lengths.mean()),
+        normalized_score=refs.normalize(mean) if refs else None,
+        returns=returns.tolist(),
+        lengths=lengths.tolist(),
+        successes=success.tolist(),
+    )
