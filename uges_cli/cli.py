@@ -154,6 +154,45 @@ def collect(
 # --------------------------------------------------------------------------- info
 
 
+def _short_hash(h: Optional[str]) -> str:
+    """``sha256:`` and the first 12 hex digits (``--json`` has the full hash)."""
+    if not h:
+        return "no content hash"
+    algo, _, hexd = str(h).partition(":")
+    return f"{algo}:{hexd[:12]}…" if hexd else str(h)[:19]
+
+
+def _composition_rows(c: dict) -> list[tuple[str, str]]:
+    """A mix's ``composition`` block as table rows: the ratio, then one row per side."""
+    if not c:
+        return []
+    rows = []
+    c = dict(c)
+    if "ratio_requested" in c or "ratio_achieved" in c:
+        asked, got = c.pop("ratio_requested", "?"), c.pop("ratio_achieved", None)
+        counts = c.pop("ratio_achieved_counts", None)
+        achieved = f"{got:.3g}" if isinstance(got, (int, float)) else str(got)
+        rows.append(("mix ratio (SOA:expert)", f"{asked} asked; {counts or achieved} achieved (= {achieved}:1)"))
+    for role, src in (c.pop("sources", None) or {}).items():
+        if not isinstance(src, dict):
+            rows.append((f"mix {role}", str(src)))
+            continue
+        unsuccessful = src.get("unsuccessful", 0)
+        rows.append((
+            f"mix {role}",
+            f"{src.get('dataset_id', '?')}: {src.get('trajectories', '?')} trajectories "
+            f"({src.get('successful', '?')} successful"
+            + (f", {unsuccessful} unsuccessful" if unsuccessful else "")
+            + f"), {src.get('steps', '?')} steps, drawn from {src.get('available_successful', '?')} successful "
+            f"of {src.get('available_episodes', '?')} episodes; {_short_hash(src.get('content_hash'))}",
+        ))
+    if "seed" in c or "include_unsuccessful" in c:
+        keep = "unsuccessful kept" if c.pop("include_unsuccessful", False) else "successful only"
+        rows.append(("mix selection", f"seed {c.pop('seed', '?')}, {keep}"))
+    rows.extend((f"mix {k}", str(v)) for k, v in c.items())
+    return rows
+
+
 def _dataset_table(d) -> Table:
     t = Table(title=f"{d.dataset_id}", show_header=False, title_justify="left")
     t.add_column("field", style="bold")
@@ -181,8 +220,7 @@ def _dataset_table(d) -> Table:
     ]
     if d.ref_scores:
         rows.append(("reference scores", f"min {d.ref_scores[0]:.3f}, max {d.ref_scores[1]:.3f}"))
-    for k, v in d.composition.items():
-        rows.append((f"mix: {k}", str(v)))
+    rows.extend(_composition_rows(d.composition))
     for k, v in rows:
         t.add_row(k, v)
     return t
@@ -219,6 +257,98 @@ def info(
             out.print("no datasets yet")
     else:
         out.print(_dataset_table(summary))
+
+
+# --------------------------------------------------------------------------- mix
+
+
+def _parse_counts(values: Optional[list[str]], flag: str) -> list[int]:
+    """``["10,20", "30"]`` -> ``[10, 20, 30]``: an option given repeatedly or comma-separated."""
+    from uges_cli.errors import UsageError
+
+    out = []
+    for v in values or []:
+        for part in v.split(","):
+            part = part.strip()
+            if not part.lstrip("+-").isdigit():
+                raise UsageError(f"{flag} takes whole numbers, got {part!r}")
+            out.append(int(part))
+    return out
+
+
+@app.command()
+@handle_errors
+def mix(
+    soa: str = typer.Option(..., "--soa", help="The sub-optimal agent's dataset: a name in --run-dir, an id, or a path."),
+    expert: str = typer.Option(..., "--expert", help="The expert (human) dataset: a name in --run-dir, an id, or a path."),
+    ratio: Optional[str] = typer.Option(None, "--ratio", help="SOA:expert in successful trajectories, e.g. 5:1 or 3:2 \\[default: 5:1]."),
+    expert_trajectories: Optional[list[str]] = typer.Option(
+        None, "--expert-trajectories", metavar="K,K...",
+        help="Successful expert trajectories (the SOA count follows from the ratio). Several values "
+             "(repeat the option or 10,20,30) make a sweep: one dataset each, named NAME-eK. \\[default: the largest mix]",
+    ),
+    soa_trajectories: Optional[int] = typer.Option(
+        None, "--soa-trajectories",
+        help="Successful SOA trajectories (the expert count follows from the ratio). With "
+             "--expert-trajectories and no --ratio, both sizes are fixed.",
+    ),
+    include_unsuccessful: bool = typer.Option(
+        False, "--include-unsuccessful",
+        help="Also keep the unsuccessful episodes met while drawing the successful ones.",
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random choice of episodes."),
+    name: str = typer.Option("mix", "--name", help="Dataset name in the run (a sweep appends -eK)."),
+    force: bool = typer.Option(False, "--force", help="Replace datasets of the same names."),
+    run_dir: Path = typer.Option(Path("runs/default"), "--run-dir", help=RUN_DIR_HELP),
+) -> None:
+    """Mix SOA and expert datasets at a ratio counted in successful trajectories.
+
+    Every episode keeps its source label and gets a role (soa or expert), so the
+    trainer can split the mix back into D_SOA and D_H. Prints each dataset's path on stdout.
+    """
+    from uges_cli.commands.mix import MixConfig, mix as run_mix
+    from uges_cli.runs import RunDir
+
+    cfg = MixConfig(
+        soa=soa, expert=expert, ratio=ratio,
+        expert_trajectories=_parse_counts(expert_trajectories, "--expert-trajectories"),
+        soa_trajectories=soa_trajectories, include_unsuccessful=include_unsuccessful,
+        seed=seed, name=name, force=force,
+    )
+    cfg.validate()
+    progress = Progress(
+        TextColumn("mix {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
+        TimeElapsedColumn(), console=err,
+    )
+    tasks: dict[Path, Any] = {}
+
+    def on_progress(dest: Path, done: int, total: int) -> None:
+        if not tasks:  # started at the first write, so that a refusal prints nothing but its error
+            progress.start()
+        if dest not in tasks:
+            tasks[dest] = progress.add_task(dest.name, total=total)
+        progress.update(tasks[dest], completed=done)
+
+    try:
+        results = run_mix(cfg, RunDir(run_dir), on_progress=on_progress)
+    finally:
+        progress.stop()
+    for r in results:
+        c = r.composition
+        table = Table(
+            title=f"mixed {r.path.name}: ratio {c['ratio_requested']} asked, "
+                  f"{c['ratio_achieved_counts']} achieved ({c['ratio_achieved']:.3g}:1)",
+        )
+        for col in ("role", "dataset", "trajectories", "successful", "unsuccessful", "steps"):
+            table.add_column(col, justify="left" if col in ("role", "dataset") else "right")
+        for role, src in c["sources"].items():
+            table.add_row(role, src["dataset_id"], str(src["trajectories"]), str(src["successful"]),
+                          str(src["unsuccessful"]), str(src["steps"]))
+        s = r.stats
+        table.add_row("total", "", str(s.episodes), str(s.successful), str(s.episodes - s.successful), str(s.steps))
+        err.print(table)
+    for r in results:
+        typer.echo(str(r.path))
 
 
 def main() -> None:

@@ -39,8 +39,10 @@ from uges_cli.fsutil import atomic_dir
 METADATA_FORMAT = 1
 _NAME_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
 _VERSION_RE = re.compile(r"-v(\d+)$")
-#: Episodes handed to Minari per write call: bounds memory while keeping HDF5 calls few.
-WRITE_CHUNK = 32
+#: Episodes handed to Minari per write call, and the bytes they may hold: bounds memory
+#: while keeping HDF5 file opens and metadata rewrites few.
+WRITE_CHUNK = 256
+WRITE_CHUNK_BYTES = 32 * 2**20
 
 
 def _minari():
@@ -217,6 +219,7 @@ def write_dataset(
                 jpeg_encoding=False,
             )
         chunk: list[Episode] = []
+        chunk_bytes = 0
 
         def flush() -> None:
             if not chunk:
@@ -251,8 +254,10 @@ def write_dataset(
             stats.add(ep.source, ep.success, ep.length, ep.episode_return)
             digest.add(ep)
             chunk.append(ep)
-            if len(chunk) >= WRITE_CHUNK:
+            chunk_bytes += ep.observations.nbytes
+            if len(chunk) >= WRITE_CHUNK or chunk_bytes >= WRITE_CHUNK_BYTES:
                 flush()
+                chunk_bytes = 0
         flush()
         if stats.episodes == 0:
             raise UgesError("no episodes to write")

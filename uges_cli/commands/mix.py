@@ -1,0 +1,341 @@
+"""``uges mix``: build SOA + expert datasets sized in successful trajectories.
+
+A mix at ratio ``a:b`` holds ``u*a`` successful trajectories from the
+sub-optimal agent's dataset and ``u*b`` from the expert's (the paper's 5:1).
+The choice of episodes is seeded (see :mod:`uges_cli.data.mixing`); every
+episode keeps its ``source`` label and gains three attributes:
+
+* ``role``: ``soa`` or ``expert``, the side of the mix it came from (the
+  trainer splits D_SOA and D_H by it);
+* ``origin``: the id of the dataset it was read from;
+* ``origin_episode``: its index there.
+
+SOA episodes are written first, then expert ones, each in increasing original
+index. The mix's metadata.json holds ``uges.composition`` (ratio asked for and
+achieved, seed, and per side the source's id, path, content hash and counts);
+the manifest entry also lists the chosen episode indices.
+
+Several ``expert_trajectories`` make a sweep: one dataset per value, named
+``<name>-e<K>``, e.g. ``mix-e10``, ``mix-e20``. Everything is checked (sources,
+sizes, existing outputs) before the first dataset is written.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from uges_cli.data.episodes import Episode
+from uges_cli.data.minari_io import DatasetReader, DatasetStats, dataset_id_for, open_dataset, write_dataset
+from uges_cli.data.mixing import (
+    DEFAULT_RATIO,
+    MixSize,
+    Selection,
+    check_available,
+    mix_size,
+    parse_ratio,
+    select_episodes,
+    sweep_name,
+)
+from uges_cli.errors import UgesError, UsageError
+from uges_cli.runs import RunDir, default_author, resolve_dataset
+
+
+@dataclass
+class MixConfig:
+    """Options of ``uges mix``.
+
+    Attributes:
+        soa: the sub-optimal agent's dataset: a name in the run, an id, or a path.
+        expert: the expert's (human) dataset, addressed the same way.
+        ratio: SOA:expert in successful trajectories, e.g. ``"5:1"``; default
+            5:1. Leave it out when giving both sizes (their ratio is then used).
+        expert_trajectories: fix the number of successful expert trajectories;
+            several values make a sweep, one dataset each. Empty: the largest mix.
+        soa_trajectories: fix the number of successful SOA trajectories.
+        include_unsuccessful: also keep the unsuccessful episodes met while
+            choosing the successful ones (see :mod:`uges_cli.data.mixing`).
+        seed: seed of the choice; the same seed and sources give the same mix.
+        name: dataset name in the run; a sweep appends ``-e<K>``.
+        force: replace existing datasets of the same names.
+    """
+
+    soa: str
+    expert: str
+    ratio: str | None = None
+    expert_trajectories: list[int] = field(default_factory=list)
+    soa_trajectories: int | None = None
+    include_unsuccessful: bool = False
+    seed: int = 0
+    name: str = "mix"
+    force: bool = False
+
+    def validate(self) -> None:
+        """Raise UsageError on inconsistent options."""
+        if not self.soa or not self.expert:
+            raise UsageError("give both --soa and --expert datasets")
+        if self.ratio is not None:
+            parse_ratio(self.ratio)
+            if self.soa_trajectories is not None and self.expert_trajectories:
+                raise UsageError(
+                    "give --ratio with at most one of --soa-trajectories and --expert-trajectories "
+                    "(with both sizes, their ratio is the mix's)"
+                )
+        if self.soa_trajectories is not None and self.soa_trajectories <= 0:
+            raise UsageError(f"--soa-trajectories must be a positive number, got {self.soa_trajectories}")
+        for k in self.expert_trajectories:
+            if k <= 0:
+                raise UsageError(f"--expert-trajectories must be positive numbers, got {k}")
+        if len(set(self.expert_trajectories)) != len(self.expert_trajectories):
+            raise UsageError(f"--expert-trajectories has repeated values: {self.expert_trajectories}")
+        if self.seed < 0:
+            raise UsageError(f"--seed must be 0 or more, got {self.seed}")
+        try:
+            dataset_id_for(self.name)
+        except UgesError as exc:
+            raise UsageError(str(exc)) from None
+
+    def output_names(self) -> list[str]:
+        """The dataset names this config writes, in order."""
+        if len(self.expert_trajectories) > 1:
+            return [sweep_name(self.name, k) for k in self.expert_trajectories]
+        return [self.name]
+
+
+@dataclass
+class MixResult:
+    """One dataset that ``mix`` wrote.
+
+    Attributes:
+        path: the dataset folder.
+        content_hash: its content hash.
+        stats: counts over its episodes (per source label too).
+        composition: the ``uges.composition`` block of its metadata.
+        seconds: time spent writing it.
+    """
+
+    path: Path
+    content_hash: str
+    stats: DatasetStats
+    composition: dict[str, Any]
+    seconds: float
+
+
+@dataclass
+class _Source:
+    """One side of the mix, opened and indexed."""
+
+    role: str
+    path: Path
+    reader: DatasetReader
+    success: np.ndarray  # [n_episodes] bool
+    steps: np.ndarray  # [n_episodes] int64
+
+    @property
+    def label(self) -> str:
+        return f"{'SOA' if self.role == 'soa' else 'expert'} dataset {self.reader.dataset_id} ({self.path})"
+
+    @property
+    def successful(self) -> int:
+        return int(self.success.sum())
+
+
+@dataclass
+class _Plan:
+    """One output, fully decided before anything is written."""
+
+    dest: Path
+    size: MixSize
+    ratio_requested: str
+    selections: dict[str, Selection]
+
+
+def _open_source(role: str, ref: str, run: RunDir) -> _Source:
+    path = resolve_dataset(ref, run)
+    reader = open_dataset(path)
+    metas = reader.episode_metadata()
+    success = np.array([bool(m.get("success", False)) for m in metas], dtype=bool)
+    steps = np.array([int(m.get("total_steps", 0)) for m in metas], dtype=np.int64)
+    src = _Source(role, path, reader, success, steps)
+    if len(metas) == 0:
+        raise UgesError(f"{src.label} is empty (0 episodes)")
+    if src.successful == 0:
+        raise UgesError(f"{src.label} has no successful trajectories ({len(metas)} episodes)")
+    return src
+
+
+def _check_compatible(soa: _Source, expert: _Source) -> None:
+    if soa.path.resolve() == expert.path.resolve():
+        raise UsageError(f"--soa and --expert are the same dataset ({soa.path})")
+    a, b = soa.reader, expert.reader
+    if a.env_id != b.env_id:
+        raise UgesError(f"sources are for different envs: {soa.label} is {a.env_id}, {expert.label} is {b.env_id}")
+    for what in ("observation_space", "action_space"):
+        sa, sb = getattr(a, what), getattr(b, what)
+        if sa != sb:
+            raise UgesError(
+                f"sources have different {what.replace('_', ' ')}s: {soa.label} has {sa}, {expert.label} has {sb}"
+            )
+
+
+def _plan(cfg: MixConfig, run: RunDir, soa: _Source, expert: _Source) -> list[_Plan]:
+    names = dict(soa_name=soa.label, expert_name=expert.label)
+    sizes: list[tuple[MixSize, str]] = []
+    if cfg.ratio is None and cfg.soa_trajectories is not None and cfg.expert_trajectories:
+        # Both sizes: the ratio of each output is theirs (e.g. fixed SOA data, 1x..5x expert data).
+        for k in cfg.expert_trajectories:
+            size = MixSize(cfg.soa_trajectories, k)
+            check_available(size, soa.successful, expert.successful, **names)
+            sizes.append((size, size.ratio_text))
+    else:
+        ratio = parse_ratio(cfg.ratio or DEFAULT_RATIO)
+        for k in cfg.expert_trajectories or [None]:
+            size = mix_size(ratio, soa.successful, expert.successful,
+                            soa_trajectories=cfg.soa_trajectories, expert_trajectories=k, **names)
+            sizes.append((size, ratio.text))
+
+    plans = []
+    for name, (size, requested) in zip(cfg.output_names(), sizes):
+        dest = run.dataset_path(name)
+        for src in (soa, expert):
+            if dest.resolve() == src.path.resolve():
+                raise UsageError(f"the output {dest} is the {src.label}: choose another --name")
+        if dest.exists() and not cfg.force:
+            raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
+        selections = {
+            src.role: select_episodes(src.success, n, seed=cfg.seed, role=src.role,
+                                      include_unsuccessful=cfg.include_unsuccessful)
+            for src, n in ((soa, size.soa), (expert, size.expert))
+        }
+        plans.append(_Plan(dest, size, requested, selections))
+    return plans
+
+
+def _composition(plan: _Plan, cfg: MixConfig, sources: list[_Source]) -> dict[str, Any]:
+    per_source = {}
+    for src in sources:
+        sel = plan.selections[src.role]
+        per_source[src.role] = {
+            "role": src.role,
+            "dataset_id": src.reader.dataset_id,
+            "path": str(src.path.resolve()),
+            "content_hash": src.reader.content_hash or None,
+            "trajectories": len(sel),
+            "successful": sel.successful,
+            "unsuccessful": sel.unsuccessful,
+            "steps": int(src.steps[sel.indices].sum()),
+            "available_episodes": len(src.success),
+            "available_successful": src.successful,
+        }
+    return {
+        "ratio_requested": plan.ratio_requested,
+        "ratio_achieved": plan.size.ratio_value,
+        "ratio_achieved_counts": plan.size.ratio_text,
+        "seed": cfg.seed,
+        "include_unsuccessful": cfg.include_unsuccessful,
+        "sources": per_source,
+    }
+
+
+def _mixed_episodes(
+    sources: list[_Source], plan: _Plan, on_episode: Callable[[], None] | None
+) -> Iterator[Episode]:
+    """SOA then expert episodes, each in increasing original index, relabelled; one chunk in memory."""
+    for src in sources:
+        indices = plan.selections[src.role].indices
+        for i, ep in zip(indices, src.reader.iter_episodes(indices)):
+            ep.extra = {**ep.extra, "role": src.role, "origin": src.reader.dataset_id, "origin_episode": int(i)}
+            yield ep
+            if on_episode is not None:
+                on_episode()
+
+
+def mix(
+    cfg: MixConfig,
+    run: RunDir,
+    on_progress: Callable[[Path, int, int], None] | None = None,
+) -> list[MixResult]:
+    """Write the mix (or the sweep of mixes) that ``cfg`` describes into ``run``.
+
+    Args:
+        cfg: the options.
+        run: the run directory; sources are looked up there, outputs go to its datasets.
+        on_progress: called as ``(dataset folder, episodes written, episodes in it)``,
+            once before the first episode of each output and after each episode.
+
+    Returns:
+        One result per dataset written, in the order of ``cfg.output_names()``.
+
+    Raises:
+        UsageError: bad options (ratio, sizes, names).
+        UgesError: a source is missing, empty, for another env or spaces, has
+            too few successful trajectories; an output exists without ``force``.
+            All of these are raised before anything is written.
+    """
+    cfg.validate()
+    soa = _open_source("soa", cfg.soa, run)
+    expert = _open_source("expert", cfg.expert, run)
+    _check_compatible(soa, expert)
+    sources = [soa, expert]
+    plans = _plan(cfg, run, soa, expert)
+
+    meta = expert.reader.metadata
+    if "ref_min_score" not in meta or "ref_max_score" not in meta:
+        meta = soa.reader.metadata  # same env: the SOA source's reference scores serve as well
+    results = []
+    for plan in plans:
+        composition = _composition(plan, cfg, sources)
+        total = sum(len(s) for s in plan.selections.values())
+        done = [0]
+
+        def tick(dest: Path = plan.dest, total: int = total) -> None:
+            done[0] += 1
+            if on_progress is not None:
+                on_progress(dest, done[0], total)
+
+        if on_progress is not None:
+            on_progress(plan.dest, 0, total)
+        t0 = time.perf_counter()
+        c = composition["sources"]
+        digest, stats = write_dataset(
+            plan.dest,
+            _mixed_episodes(sources, plan, tick),
+            observation_space=soa.reader.observation_space,
+            action_space=soa.reader.action_space,
+            env_spec=soa.reader.env_spec,
+            algorithm_name="mix",
+            description=(
+                f"uges mix of {c['soa']['successful']} successful SOA trajectories from {soa.reader.dataset_id} "
+                f"and {c['expert']['successful']} from the expert dataset {expert.reader.dataset_id} "
+                f"(ratio {plan.size.ratio_text}, seed {cfg.seed}). Each episode's 'role' attribute "
+                f"(soa or expert) says which side it belongs to."
+            ),
+            author=default_author(),
+            ref_min_score=meta.get("ref_min_score"),
+            ref_max_score=meta.get("ref_max_score"),
+            uges_metadata={"source_policy": "mix", "seed": cfg.seed, "composition": composition},
+            force=cfg.force,
+        )
+        seconds = time.perf_counter() - t0
+        expected = sum(s["steps"] for s in c.values())
+        if stats.steps != expected:  # the per-episode metadata disagreed with the episodes read
+            raise UgesError(f"{plan.dest}: wrote {stats.steps} steps, the sources' metadata says {expected}")
+        run.record(
+            "mix",
+            config=asdict(cfg),
+            inputs={
+                src.role: {"dataset": str(src.path), "dataset_id": src.reader.dataset_id,
+                           "content_hash": src.reader.content_hash or None}
+                for src in sources
+            },
+            outputs={"dataset": str(plan.dest.relative_to(run.path)), "content_hash": digest},
+            composition=composition,
+            selected={role: sel.indices.tolist() for role, sel in plan.selections.items()},
+            stats=stats.to_dict(),
+        )
+        results.append(MixResult(plan.dest, digest, stats, composition, seconds))
+    return results
