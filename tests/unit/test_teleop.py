@@ -1,0 +1,184 @@
+"""The teleop recorder, headless: SDL's dummy video driver and injected key events.
+
+The "operator" is the scripted expert: each time the recorder waits for input,
+the event source reads the robot's pose and presses the key of the expert's action,
+or a discard / re-record / quit key where a test asks for one.
+"""
+
+import gymnasium as gym
+import numpy as np
+import pygame
+import pytest
+
+from uges_cli import teleop
+from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, RIGHT
+from uges_cli.envs.monolith_expert import expert_action
+from uges_cli.errors import UgesError
+from uges_cli.rollout import episode_seed
+
+ACTION_KEYS = {LEFT: pygame.K_LEFT, RIGHT: pygame.K_RIGHT, FORWARD: pygame.K_UP, BACKWARD: pygame.K_DOWN}
+
+
+@pytest.fixture(autouse=True)
+def headless(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+
+
+class ExpertOperator:
+    """An event source: the expert's key each step; ``plan[(attempt, step)]`` overrides it with a key."""
+
+    def __init__(self, plan=None, drive=None):
+        self.plan = dict(plan or {})
+        self.drive = drive  # a fixed action instead of the expert's
+        self.calls = 0
+
+    def __call__(self, status):
+        self.calls += 1
+        assert self.calls < 5000, "the recorder never finished"
+        key = self.plan.pop((status.attempt, status.step), None)
+        if key is not None:
+            return [teleop.key_event(key)]
+        action = self.drive if self.drive is not None else expert_action(*status.env.unwrapped.robot_pose())
+        return [teleop.key_event(ACTION_KEYS[action])]
+
+
+def record(operator, obs="state", **kw):
+    env = gym.make("uges/Monolith-v0", obs=obs, image_size=16)
+    summary = teleop.TeleopSummary()
+    try:
+        eps = list(teleop.record_demonstrations(
+            env, operator="alice", seed=kw.pop("seed", 7), event_source=operator, summary=summary,
+            window_scale=0.25, **kw,
+        ))
+    finally:
+        env.close()
+    return eps, summary
+
+
+def replay(ep, obs="state"):
+    """Re-run an episode's actions from its seed: the recording must be what the env does."""
+    env = gym.make("uges/Monolith-v0", obs=obs, image_size=16)
+    try:
+        o, _ = env.reset(seed=ep.seed)
+        np.testing.assert_array_equal(o, ep.observations[0])
+        for t, a in enumerate(ep.actions):
+            o, r, term, trunc, _ = env.step(int(a))
+            np.testing.assert_array_equal(o, ep.observations[t + 1])
+            assert (r, term, trunc) == (ep.rewards[t], ep.terminations[t], ep.truncations[t])
+    finally:
+        env.close()
+
+
+def test_expert_keys_give_successful_human_episodes():
+    eps, summary = record(ExpertOperator(), episodes=3)
+    assert len(eps) == 3
+    assert [e.seed for e in eps] == [episode_seed(7, i) for i in range(3)]
+    for e in eps:
+        assert e.source == "human" and e.success and e.extra == {"operator": "alice"}
+        assert e.terminations[-1] and not e.truncations.any() and 1 <= e.length < 100
+        replay(e)
+    assert (summary.kept, summary.successful, summary.attempts, summary.quit_early) == (3, 3, 3, False)
+    assert summary.steps == sum(e.length for e in eps)
+
+
+def test_discard_mid_episode_drops_it_and_moves_to_a_new_start():
+    eps, summary = record(ExpertOperator(plan={(0, 3): pygame.K_BACKSPACE, (2, 1): pygame.K_DELETE}), episodes=2)
+    # attempts 0 and 2 were discarded; the kept ones are attempts 1 and 3, each from its own start
+    assert [e.seed for e in eps] == [episode_seed(7, 1), episode_seed(7, 3)]
+    assert all(e.success for e in eps)
+    assert (summary.discarded, summary.attempts, summary.kept) == (2, 4, 2)
+    for e in eps:
+        replay(e)
+
+
+def test_rerecord_restarts_the_same_start():
+    eps, summary = record(ExpertOperator(plan={(0, 2): pygame.K_r}), episodes=2)
+    # attempt 0 was restarted as attempt 1 from the same seed, and recorded from its first step
+    assert [e.seed for e in eps] == [episode_seed(7, 0), episode_seed(7, 1)]
+    assert summary.re_recorded == 1 and summary.attempts == 3
+    replay(eps[0])
+
+
+def test_quit_keeps_completed_episodes_and_drops_the_partial_one():
+    # two episodes completed, then two steps into the third, Esc
+    op = ExpertOperator(plan={(2, 2): pygame.K_ESCAPE})
+    eps, summary = record(op, successful=5)
+    assert len(eps) == 2 and summary.quit_early and summary.kept == 2
+    assert summary.steps == sum(e.length for e in eps)
+
+
+def test_quit_before_anything_is_an_error():
+    with pytest.raises(UgesError, match="nothing was written"):
+        record(ExpertOperator(plan={(0, 0): pygame.K_q}), episodes=1)
+
+    def close_window(status):
+        return [pygame.event.Event(pygame.QUIT)]
+
+    with pytest.raises(UgesError, match="before any episode"):
+        record(close_window, episodes=1)
+
+
+def test_successful_target_counts_successes_only():
+    # attempt 0: drive backward until the arena is left (kept, unsuccessful); then the expert
+    class BackThenExpert(ExpertOperator):
+        def __call__(self, status):
+            self.drive = BACKWARD if status.attempt == 0 else None
+            return super().__call__(status)
+
+    eps, summary = record(BackThenExpert(), successful=1)
+    assert [e.success for e in eps] == [False, True]
+    assert eps[0].terminations[-1] and eps[0].rewards.sum() == 0
+    assert summary.kept == 2 and summary.successful == 1
+
+
+def test_other_events_do_not_step():
+    pressed = {"n": 0}
+
+    def noisy(status):
+        pressed["n"] += 1
+        if pressed["n"] == 1:  # nothing here is an action
+            return [pygame.event.Event(pygame.KEYUP, key=pygame.K_UP, mod=0), teleop.key_event(pygame.K_x),
+                    pygame.event.Event(pygame.MOUSEMOTION, pos=(1, 1), rel=(1, 1), buttons=(0, 0, 0))]
+        return ExpertOperator()(status)
+
+    eps, _ = record(noisy, episodes=1)
+    assert eps[0].success
+    replay(eps[0])
+
+
+def test_image_observations_are_recorded_and_shown():
+    eps, _ = record(ExpertOperator(), obs="rgbd", episodes=1)
+    ep = eps[0]
+    assert ep.observations.shape[1:] == (4, 16, 16) and ep.observations.dtype == np.uint8
+    replay(ep, obs="rgbd")
+
+
+def test_bad_arguments():
+    env = gym.make("uges/Monolith-v0")
+    try:
+        with pytest.raises(UgesError, match="exactly one"):
+            next(teleop.record_demonstrations(env, operator="a", event_source=ExpertOperator()))
+        with pytest.raises(UgesError, match="window-scale"):
+            next(teleop.record_demonstrations(env, operator="a", episodes=1, window_scale=0,
+                                              event_source=ExpertOperator()))
+    finally:
+        env.close()
+    cheetah = gym.make("HalfCheetah-v5")
+    try:
+        with pytest.raises(UgesError, match="four Monolith actions"):
+            next(teleop.record_demonstrations(cheetah, operator="a", episodes=1, event_source=ExpertOperator()))
+    finally:
+        cheetah.close()
+
+
+def test_check_display(monkeypatch):
+    for var in ("SDL_VIDEODRIVER", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(teleop.sys, "platform", "linux")
+    with pytest.raises(UgesError, match="--policy scripted"):
+        teleop.check_display()
+    monkeypatch.setenv("DISPLAY", ":0")
+    teleop.check_display()
+    monkeypatch.delenv("DISPLAY")
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    teleop.check_display()
