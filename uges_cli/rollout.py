@@ -78,7 +78,9 @@ def run_episode(
         actions[t] = action
         rewards[t] = reward
         terms[t] = terminated
-        truncs[t] = truncated
+        # A step that ends the MDP is terminal even when the time limit falls on it too:
+        # recording both would make tools such as d3rlpy reject the dataset.
+        truncs[t] = truncated and not terminated
         t += 1
         obs_buffer[t] = obs
     ep_return = float(rewards[:t].sum())

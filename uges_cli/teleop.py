@@ -412,7 +412,7 @@ def _record_attempt(
             t = status.step
             obs, reward, terminated, truncated, info = env.step(action)
             obs = np.asarray(obs)
-            actions[t], rewards[t], terms[t], truncs[t] = action, reward, terminated, truncated
+            actions[t], rewards[t], terms[t], truncs[t] = action, reward, terminated, truncated and not terminated
             obs_buf[t + 1] = obs
             status.step = t + 1
             if terminated or truncated or status.step >= limit:
