@@ -148,3 +148,17 @@ def test_existing_run_and_config_mismatch(mixed_run):
     r = run(*args[:2], "30", *args[3:], "--resume", "--run-dir", mixed_run)  # more steps: allowed
     assert r.exit_code == 0, r.output
     assert torch.load(mixed_run / "train" / "dup" / "last.pt", weights_only=True)["step"] == 30
+
+
+def test_cli_defaults_match_the_config_defaults():
+    """The typer options repeat TrainConfig's defaults (to keep `uges --help` free of torch); keep them equal."""
+    import typer.main
+
+    cmd = typer.main.get_command(app).commands["train"]
+    cli_defaults = {p.name: p.default for p in cmd.params}
+    cfg = TrainConfig()
+    for field in ("sampler", "threshold", "threshold_scale", "expert_ratio", "steps", "seed", "batch_size",
+                  "n_critics", "n_quantiles", "lr", "gamma", "alpha", "target_update_interval", "eval_every",
+                  "eval_episodes", "checkpoint_every", "log_every", "device"):
+        assert cli_defaults[field] == getattr(cfg, field), field
+    assert cli_defaults["hidden"] == ",".join(map(str, cfg.hidden))

@@ -1,0 +1,176 @@
+"""Recipe validation: every section against its command's config, overrides, the train matrix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from uges_cli.errors import UsageError
+from uges_cli.recipes import apply_overrides, demo_recipe, load_recipe, loads_recipe, parse_value
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+
+BASE = """
+[recipe]
+name = "t"
+reproduces = "nothing"
+
+[env]
+id = "uges/Monolith-v0"
+options = { obs = "state" }
+
+[collect.soa]
+policy = "random"
+episodes = 10
+
+[collect.expert]
+policy = "scripted"
+successful = 3
+seed = 2
+
+[mix]
+soa = "soa"
+expert = "expert"
+ratio = "2:1"
+expert_trajectories = [1, 2, 3]
+
+[train]
+samplers = ["naive", "uges"]
+seeds = [0, 1]
+steps = 100
+n_critics = 2
+lr = 1
+hidden = [16, 16]
+
+[eval]
+episodes = 2
+
+[report]
+target = 0.7
+"""
+
+
+def load(text=BASE, overrides=None):
+    return loads_recipe(text, "t.toml", "t", overrides)
+
+
+def test_a_valid_recipe_expands_the_matrix():
+    r = load()
+    assert r.name == "t"
+    assert r.collect["soa"].env == "uges/Monolith-v0" and r.collect["soa"].env_options == {"obs": "state"}
+    assert r.collect["expert"].name == "expert"
+    assert [m.name for m in r.mix_configs()] == ["mix-e1", "mix-e2", "mix-e3"]
+    assert [m.expert_trajectories for m in r.mix_configs()] == [[1], [2], [3]]
+    cfgs = r.train_configs()
+    assert len(cfgs) == 3 * 2 * 2
+    assert {(c.dataset, c.sampler, c.seed) for c in cfgs} == {
+        (f"mix-e{k}", s, seed) for k in (1, 2, 3) for s in ("naive", "uges") for seed in (0, 1)}
+    assert all(c.steps == 100 and c.n_critics == 2 and c.hidden == [16, 16] for c in cfgs)
+    assert isinstance(cfgs[0].lr, float)  # an integer where a number is asked is fine
+    assert r.eval.episodes == 2 and r.report.target == 0.7
+    resolved = r.resolved()
+    assert resolved["train"]["samplers"] == ["naive", "uges"] and resolved["train"]["steps"] == 100
+
+
+def test_a_mix_without_a_sweep_is_one_dataset():
+    r = load(overrides=["mix.expert_trajectories=[2]"])
+    assert [m.name for m in r.mix_configs()] == ["mix"]
+    assert r.dataset_names() == ["mix"]
+
+
+@pytest.mark.parametrize("override, message", [
+    ("train.stpes=10", "unknown key train.stpes"),
+    ("collect.soa.episods=3", "unknown key collect.soa.episods"),
+    ("mix.ratios=1:1", "unknown key mix.ratios"),
+    ("eval.videos=true", "unknown key eval.videos"),
+    ("report.targt=0.5", "unknown key report.targt"),
+    ("recipe.nmae=x", "unknown key recipe.nmae"),
+    ("env.option={}", "unknown key env.option"),
+    ("bogus.x=1", r"unknown section \[bogus\]"),
+    ("train.dataset=mix", r"unknown key train.dataset \(set by uges run\)"),
+    ("collect.soa.name=x", r"unknown key collect.soa.name \(set by uges run\)"),
+])
+def test_unknown_keys_are_one_line_errors_naming_the_key(override, message):
+    with pytest.raises(UsageError, match=message) as e:
+        load(overrides=[override])
+    assert "\n" not in str(e.value) and str(e.value).startswith("t.toml")
+
+
+@pytest.mark.parametrize("override, message", [
+    ('train.steps="many"', r"train.steps must be an integer, got 'many' \(string\)"),
+    ("train.steps=1.5", r"train.steps must be an integer, got 1.5 \(number\)"),
+    ("train.steps=true", r"train.steps must be an integer, got True \(boolean\)"),
+    ("train.lr=fast", r"train.lr must be a number, got 'fast'"),
+    ('train.hidden=["a"]', r"train.hidden must be a list of integers"),
+    ("train.seeds=3", r"train.seeds must be a list of integers"),
+    ("collect.soa.policy=3", r"collect.soa.policy must be a string"),
+    ("mix.include_unsuccessful=1", r"mix.include_unsuccessful must be true or false"),
+    ("eval.episodes=two", r"eval.episodes must be an integer"),
+    ("env.options=3", r"env.options must be a table"),
+    ("collect.soa=3", r"collect.soa must be a table"),
+])
+def test_wrong_types_are_one_line_errors_naming_the_key(override, message):
+    with pytest.raises(UsageError, match=message) as e:
+        load(overrides=[override])
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("train.samplers=[]", "train.samplers is missing or empty"),
+    ('train.samplers=["naive", "best"]', r"\[train\]: unknown sampler 'best'"),
+    ("train.seeds=[0, 0]", "repeated values"),
+    ("train.steps=0", r"\[train\]: --steps must be a positive number"),
+    ("collect.soa.successful=3", r"\[collect.soa\]: give exactly one of --episodes and --successful"),
+    ("mix.soa=nope", "mix.soa = 'nope' is not a \\[collect\\] dataset"),
+    ("mix.ratio=abc", r"\[mix\]"),
+    ('train.datasets=["other"]', "train.datasets: 'other' is not made by the recipe"),
+    ("report.metric=speed", r"\[report\]: unknown metric 'speed'"),
+    ("eval.episodes=0", "eval.episodes must be a positive number"),
+])
+def test_inconsistent_values_are_refused(override, message):
+    with pytest.raises(UsageError, match=message):
+        load(overrides=[override])
+
+
+def test_overrides_parse_toml_values_and_fall_back_to_strings():
+    assert parse_value("3") == 3 and parse_value("0.5") == 0.5 and parse_value("true") is True
+    assert parse_value("[0, 1, 2]") == [0, 1, 2] and parse_value('"x"') == "x"
+    assert parse_value("5:1") == "5:1" and parse_value("auto") == "auto"
+    data = apply_overrides({"train": {"steps": 1}}, ["train.steps=5", "train.new.deep=x"], "s")
+    assert data == {"train": {"steps": 5, "new": {"deep": "x"}}}
+    with pytest.raises(UsageError, match="key.path=value"):
+        apply_overrides({}, ["train.steps"], "s")
+    with pytest.raises(UsageError, match="train.steps is 5 .*not a table"):
+        apply_overrides({"train": {"steps": 5}}, ["train.steps.x=1"], "s")
+
+
+def test_overrides_change_the_recipe():
+    r = load(overrides=["train.steps=2000", "train.seeds=[0,1,2,3,4]", "mix.ratio=5:1", "train.threshold=16",
+                        "collect.soa.episodes=30"])
+    cfgs = r.train_configs()
+    assert cfgs[0].steps == 2000 and len(cfgs) == 3 * 2 * 5
+    assert r.mix.ratio == "5:1"
+    assert cfgs[0].threshold == "16"  # a number is accepted for the threshold
+    assert r.collect["soa"].episodes == 30
+
+
+def test_bad_toml_and_missing_files(tmp_path):
+    with pytest.raises(UsageError, match="not valid TOML"):
+        loads_recipe("[train\nsteps = 1", "bad.toml")
+    with pytest.raises(UsageError, match="no recipe at"):
+        load_recipe(tmp_path / "missing.toml")
+
+
+@pytest.mark.parametrize("name", ["smoke", "monolith-state", "monolith-depth"])
+def test_shipped_recipes_validate(name):
+    r = load_recipe(RECIPES / f"{name}.toml")
+    assert r.name == name and r.info.reproduces
+    assert {"naive", "uges"} <= set(r.matrix.samplers)
+    assert r.train_configs()
+
+
+def test_embedded_demo_recipe_validates():
+    r = demo_recipe()
+    assert r.name == "demo" and r.info.reproduces
+    assert {"naive", "uges"} <= set(r.matrix.samplers)

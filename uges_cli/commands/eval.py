@@ -1,0 +1,330 @@
+"""``uges eval``: online episodes of a trained agent, saved in the run directory.
+
+The target is a run directory (every training run in it with a ``last.pt``), one
+training run (``RUN/train/<name>``: its ``last.pt``) or a checkpoint file
+(``last.pt`` or ``checkpoints/NNNNNNN.pt``). The learner is rebuilt from the
+checkpoint's resolved training config (env id and options included) the way
+``uges train`` builds it, and its greedy policy runs E episodes from the fixed
+evaluation seeds of :mod:`uges_cli.evaluation`, so evaluations of different runs
+are paired.
+
+Results go to ``RUN/eval/<train-name>.json`` (``<train-name>-<step>.json`` for a
+periodic checkpoint), written atomically: return mean and spread, success rate,
+episode length, the normalized score (0 = random, 100 = the reference optimum)
+and the per-episode values. ``--video PATH`` writes one episode (the first
+evaluation seed) seen from the env's top-down ``rgb_array`` camera as a GIF, or
+as an MP4 when imageio is installed.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Callable
+
+import numpy as np
+
+from uges_cli.errors import UgesError, UsageError
+from uges_cli.evaluation import EVAL_SEED, EvalResult, evaluate
+from uges_cli.fsutil import atomic_write_json, refuse_existing
+from uges_cli.runs import EVAL, TRAIN, RunDir
+
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+@dataclass
+class EvalConfig:
+    """Options of ``uges eval``.
+
+    Attributes:
+        target: a run directory, a training run folder, or a checkpoint file.
+        episodes: online episodes per checkpoint.
+        video: write one episode as a GIF or MP4 here (one checkpoint only).
+        env: the env the checkpoint must be for (an error otherwise); default its own.
+        out: where the JSON goes, instead of ``RUN/eval/<name>[-<step>].json``.
+        force: replace an existing result.
+        device: ``cpu`` or ``cuda``.
+    """
+
+    target: str
+    episodes: int = 50
+    video: str | None = None
+    env: str | None = None
+    out: str | None = None
+    force: bool = False
+    device: str = "cpu"
+
+    def validate(self) -> None:
+        """Raise UsageError on bad values."""
+        if self.episodes <= 0:
+            raise UsageError(f"--episodes must be a positive number, got {self.episodes}")
+        if self.video is not None and Path(self.video).suffix.lower() not in VIDEO_SUFFIXES:
+            raise UsageError(f"--video must end in .gif or .mp4, got {self.video}")
+
+
+@dataclass
+class Checkpoint:
+    """A checkpoint to evaluate, and where its result goes."""
+
+    path: Path
+    train_dir: Path
+    run_dir: Path | None
+    periodic: bool  # checkpoints/NNNNNNN.pt rather than last.pt
+
+
+@dataclass
+class EvalOutput:
+    """One evaluated checkpoint."""
+
+    checkpoint: Path
+    train_name: str
+    step: int
+    result: EvalResult
+    path: Path
+    video: Path | None
+    record: dict[str, Any]
+
+
+def find_checkpoints(target: Path) -> list[Checkpoint]:
+    """The checkpoints a target names (see the module docstring).
+
+    Raises:
+        UgesError: nothing to evaluate there.
+    """
+    target = Path(target)
+    if target.is_file():
+        if target.suffix != ".pt":
+            raise UgesError(f"{target} is not a checkpoint (.pt)")
+        periodic = target.parent.name == "checkpoints"
+        train_dir = target.parent.parent if periodic else target.parent
+        return [Checkpoint(target, train_dir, _run_of(train_dir), periodic)]
+    if not target.exists():
+        raise UgesError(f"no run, training run or checkpoint at {target}")
+    if (target / "last.pt").is_file():
+        return [Checkpoint(target / "last.pt", target, _run_of(target), False)]
+    if (target / "config.json").is_file():
+        raise UgesError(f"nothing to evaluate in {target}: the training run has no last.pt yet")
+    runs = sorted(d for d in (target / TRAIN).iterdir() if d.is_dir()) if (target / TRAIN).is_dir() else []
+    found = [Checkpoint(d / "last.pt", d, target, False) for d in runs if (d / "last.pt").is_file()]
+    if not found:
+        what = f"{len(runs)} training run(s) without a last.pt" if runs else "no training runs"
+        raise UgesError(f"nothing to evaluate in {target}: {what}")
+    return found
+
+
+def _run_of(train_dir: Path) -> Path | None:
+    return train_dir.parent.parent if train_dir.parent.name == TRAIN else None
+
+
+def result_path(ck: Checkpoint) -> Path:
+    """``RUN/eval/<train-name>[-<step>].json`` (``TRAIN_DIR/eval/`` outside a run layout).
+
+    The step of a periodic checkpoint is its file name (``checkpoints/0000500.pt`` -> ``-500``).
+    """
+    step = ""
+    if ck.periodic:
+        step = f"-{int(ck.path.stem)}" if ck.path.stem.isdigit() else f"-{ck.path.stem}"
+    name = ck.train_dir.name + step
+    base = ck.run_dir / EVAL if ck.run_dir is not None else ck.train_dir / EVAL
+    return base / f"{name}.json"
+
+
+def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
+    """Rebuild the learner of a checkpoint.
+
+    Returns:
+        ``(act, train_config_dict, step, env_id, env_options)``, where ``act``
+        maps a batch of observations to a batch of actions.
+
+    Raises:
+        UgesError: unreadable checkpoint, another env than ``expect_env``, or a
+            network that does not fit the env's observations.
+    """
+    import torch
+
+    from uges_cli.commands.train import TrainConfig, _make_learner
+    from uges_cli.envs.make import make_env
+
+    try:
+        state = torch.load(path, weights_only=True, map_location=device)
+        saved = json.loads(state["config"])
+        step = int(state["step"])
+    except Exception as exc:  # truncated file, not a uges checkpoint...
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UgesError(f"{path} is not a readable uges checkpoint ({first})") from None
+    env_id, env_options = saved.get("env_id"), dict(saved.get("env_options") or {})
+    if not env_id:
+        raise UgesError(f"{path}: its config records no env_id")
+    if expect_env is not None and expect_env != env_id:
+        raise UgesError(f"{path} is a checkpoint for {env_id}, not {expect_env}")
+    known = {f.name for f in fields(TrainConfig)}
+    cfg = TrainConfig(**{k: v for k, v in saved.items() if k in known})
+    cfg.device = device
+    env = make_env(env_id, **env_options)
+    try:
+        obs_shape = tuple(env.observation_space.shape)
+        n_actions = getattr(env.action_space, "n", None)
+    finally:
+        env.close()
+    if n_actions is None:
+        raise UgesError(f"{path}: {env_id} has continuous actions; this checkpoint is a discrete learner")
+    # _make_learner reads only the observation shape off the replay data.
+    shape_only = SimpleNamespace(observations=torch.empty((0, *obs_shape)))
+    learner = _make_learner(cfg, shape_only, int(n_actions))
+    try:
+        learner.load_state_dict(state["learner"])
+    except (RuntimeError, KeyError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise UgesError(f"{path} does not fit {env_id} with observations {obs_shape} ({first})") from None
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return learner.act(torch.as_tensor(obs, device=device)).cpu().numpy()
+
+    return act, saved, step, env_id, env_options
+
+
+def mp4_available() -> bool:
+    """Whether imageio and an MP4 backend for it (imageio-ffmpeg or PyAV) are installed."""
+    import importlib.util
+
+    return importlib.util.find_spec("imageio") is not None and (
+        importlib.util.find_spec("imageio_ffmpeg") is not None or importlib.util.find_spec("av") is not None)
+
+
+def check_mp4() -> None:
+    """Raise UsageError when MP4 cannot be written here."""
+    if not mp4_available():
+        raise UsageError("MP4 needs imageio with an ffmpeg backend (pip install 'imageio[ffmpeg]'); "
+                         "give a .gif path instead")
+
+
+def record_video(act: Callable[[np.ndarray], np.ndarray], env_id: str, env_options: dict[str, Any],
+                 path: Path, seed: int) -> tuple[int, float]:
+    """Write one episode from the top-down camera to ``path`` (GIF or MP4); returns (frames, return)."""
+    from uges_cli.envs.make import make_env
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".mp4":
+        check_mp4()
+        import imageio.v2 as imageio
+    env = make_env(env_id, **env_options, render_mode="rgb_array")
+    try:
+        obs, _ = env.reset(seed=seed)
+        frames = [env.render()]
+        total, done = 0.0, False
+        while not done:
+            a = act(obs[None])[0]
+            obs, r, term, trunc, _ = env.step(a)
+            total += float(r)
+            done = term or trunc
+            frames.append(env.render())
+        fps = float((env.metadata or {}).get("render_fps") or 10)
+    finally:
+        env.close()
+    if frames[0] is None:
+        raise UgesError(f"{env_id} did not render frames in rgb_array mode")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{suffix}")
+    try:
+        if suffix == ".gif":
+            from PIL import Image
+
+            images = [Image.fromarray(np.asarray(f)) for f in frames]
+            # hold the last frame so the ending is visible when the GIF loops
+            durations = [int(1000 / fps)] * (len(images) - 1) + [1500]
+            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0)
+        else:
+            imageio.mimwrite(tmp, [np.asarray(f) for f in frames], fps=fps)
+        tmp.replace(path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return len(frames), total
+
+
+def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None,
+                        video: Path | None = None, on_start: Callable[[Checkpoint], None] | None = None) -> EvalOutput:
+    """Evaluate one checkpoint and write its JSON (and video); ``on_start`` once it has loaded."""
+    dest = Path(out) if out is not None else result_path(ck)
+    refuse_existing(dest, cfg.force, "evaluation")
+    if video is not None:
+        refuse_existing(video, cfg.force, "video")
+    act, saved, step, env_id, env_options = load_policy(ck.path, cfg.device, cfg.env)
+    if on_start is not None:
+        on_start(ck)
+    res = evaluate(act, env_id, env_options, cfg.episodes)
+    rec: dict[str, Any] = {
+        "train_run": ck.train_dir.name,
+        "checkpoint": str(ck.path),
+        "step": step,
+        "env_id": env_id,
+        "env_options": env_options,
+        "sampler": saved.get("sampler"),
+        "seed": saved.get("seed"),
+        "dataset": saved.get("dataset"),
+        "eval_seed": EVAL_SEED,
+        "time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        **res.to_dict(with_episodes=True),
+    }
+    vid = None
+    if video is not None:
+        frames, ret = record_video(act, env_id, env_options, video, seed=_first_seed())
+        rec["video"] = {"path": str(video), "frames": frames, "return": ret}
+        vid = Path(video)
+    atomic_write_json(dest, rec)
+    if ck.run_dir is not None:
+        RunDir(ck.run_dir).record(
+            "eval", config=asdict(cfg),
+            inputs={"checkpoint": str(ck.path), "step": step},
+            outputs={"eval": str(dest)} | ({"video": str(vid)} if vid else {}),
+            result=res.to_dict(),
+        )
+    return EvalOutput(ck.path, ck.train_dir.name, step, res, dest, vid, rec)
+
+
+def _first_seed() -> int:
+    from uges_cli.rollout import episode_seed
+
+    return episode_seed(EVAL_SEED, 0)
+
+
+def eval_run(cfg: EvalConfig, on_checkpoint: Callable[[Checkpoint], None] | None = None) -> list[EvalOutput]:
+    """Evaluate what ``cfg.target`` names; one output per checkpoint.
+
+    ``on_checkpoint`` is called as each checkpoint starts (after it loaded).
+
+    Raises:
+        UsageError: bad options (``--video`` or ``--out`` with several checkpoints).
+        UgesError: nothing to evaluate, an unreadable checkpoint, another env,
+            or an existing result without ``force``.
+    """
+    cfg.validate()
+    cks = find_checkpoints(Path(cfg.target))
+    if len(cks) > 1 and (cfg.video or cfg.out):
+        raise UsageError(f"--video and --out need one training run or checkpoint; {cfg.target} holds {len(cks)}")
+    for ck in cks:  # refuse before evaluating anything
+        refuse_existing(Path(cfg.out) if cfg.out else result_path(ck), cfg.force, "evaluation")
+    if cfg.video:
+        refuse_existing(Path(cfg.video), cfg.force, "video")
+        if Path(cfg.video).suffix.lower() == ".mp4":
+            check_mp4()
+    outs = []
+    for ck in cks:
+        outs.append(evaluate_checkpoint(ck, cfg, Path(cfg.out) if cfg.out else None,
+                                        Path(cfg.video) if cfg.video else None, on_start=on_checkpoint))
+    return outs
+
+
+def is_current(path: Path, step: int, episodes: int) -> bool:
+    """Whether an evaluation JSON exists for this checkpoint step and episode count (``uges run`` skips it)."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return d.get("step") == step and d.get("episodes") == episodes and not math.isnan(d.get("return_mean", math.nan))

@@ -1,0 +1,406 @@
+"""Recipes: one TOML file per experiment, validated against the commands' own configs.
+
+A recipe fully specifies a pipeline (collect -> mix -> train for each sampler and
+seed -> eval -> report). Every section is checked against the dataclass of the
+command it configures, so a key is accepted exactly when the command has that
+option: an unknown key or a value of the wrong type is a one-line error naming
+the key (``recipes/x.toml: unknown key train.stpes``). Schema::
+
+    [recipe]                 name (default: the file's stem), description, reproduces
+    [env]                    id (default uges/Monolith-v0); options = {obs = "state", ...}
+    [collect.<name>]         one table per dataset, named by its key: the options of
+                             CollectConfig (policy, episodes | successful, max_episodes,
+                             seed, success_return, author); env comes from [env]
+    [mix]                    MixConfig (soa, expert: names of [collect] datasets; ratio,
+                             expert_trajectories = [K, ...] for a sweep, soa_trajectories,
+                             include_unsuccessful, seed, name)
+    [train]                  TrainConfig (steps, n_critics, n_quantiles, threshold, ...)
+                             plus the matrix: samplers = [...], seeds = [...] and
+                             optionally datasets = [...] (default: every [mix] output)
+    [eval]                   episodes (final evaluation of each training run), video (GIFs)
+    [report]                 ReportOptions (metric, target, match, tolerance, ...)
+
+``--set key.path=value`` overrides a value before validation (``--set
+train.steps=2000``, ``--set train.seeds=[0,1,2]``, ``--set mix.ratio=3:1``); the
+value is read as a TOML value, and as a plain string when it is not one.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+import types
+from dataclasses import asdict, dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any, Union, get_args, get_origin, get_type_hints
+
+from uges_cli.commands.collect import CollectConfig
+from uges_cli.commands.mix import MixConfig
+from uges_cli.commands.train import TrainConfig
+from uges_cli.data.mixing import sweep_name
+from uges_cli.envs import MONOLITH_ID
+from uges_cli.errors import UgesError, UsageError
+from uges_cli.reporting import ReportOptions
+
+#: The recipe ``uges demo`` runs, shipped inside the package.
+DEMO_RECIPE = "demo.toml"
+SECTIONS = ("recipe", "env", "collect", "mix", "train", "eval", "report")
+
+
+@dataclass
+class RecipeInfo:
+    """``[recipe]``: what the experiment is.
+
+    Attributes:
+        name: the recipe's name (default run directory ``runs/<name>``).
+        description: one paragraph.
+        reproduces: which part of the paper it reproduces.
+    """
+
+    name: str = ""
+    description: str = ""
+    reproduces: str = ""
+
+
+@dataclass
+class EnvSection:
+    """``[env]``: the env every dataset is collected in.
+
+    Attributes:
+        id: Gymnasium env id.
+        options: keyword arguments of the env (Monolith: ``obs``, ``image_size``).
+    """
+
+    id: str = MONOLITH_ID
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class EvalSection:
+    """``[eval]``: the final evaluation of each training run.
+
+    Attributes:
+        episodes: online episodes per training run (``RUN/eval/<name>.json``).
+        video: also write one episode of each as ``RUN/eval/<name>.gif``.
+    """
+
+    episodes: int = 20
+    video: bool = False
+
+
+@dataclass
+class TrainMatrix:
+    """The train matrix inside ``[train]``: one training run per dataset x sampler x seed.
+
+    Attributes:
+        samplers: ``naive``, ``uges``, ``soa-only``, ``expert-only``, ``ratio``.
+        seeds: training seeds.
+        datasets: datasets to train on; default every ``[mix]`` output.
+    """
+
+    samplers: list[str] = field(default_factory=list)
+    seeds: list[int] = field(default_factory=list)
+    datasets: list[str] = field(default_factory=list)
+
+
+#: Keys a recipe may not set: the table key names the dataset, and ``uges run`` decides the rest.
+COLLECT_MANAGED = ("env", "env_options", "name", "force")
+MIX_MANAGED = ("force",)
+TRAIN_MANAGED = ("dataset", "sampler", "seed", "name", "resume", "force")
+#: Recipe-friendly types: a UGES threshold may be written as a number (``threshold = 16``).
+TYPE_OVERRIDES = {"threshold": Union[str, float]}
+
+
+# --------------------------------------------------------------------------- type checks
+
+
+def _type_name(hint: Any) -> str:
+    origin = get_origin(hint)
+    if origin in (Union, types.UnionType):
+        parts = [_type_name(a) for a in get_args(hint) if a is not type(None)]
+        return " or ".join(parts)
+    if origin is list:
+        return f"a list of {_type_name(get_args(hint)[0]).removeprefix('a ').removeprefix('an ')}s"
+    if origin is dict:
+        return "a table"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
+
+
+def _type_ok(value: Any, hint: Any) -> bool:
+    if hint is Any:
+        return True
+    origin = get_origin(hint)
+    if origin in (Union, types.UnionType):
+        return any(_type_ok(value, a) for a in get_args(hint) if a is not type(None))
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is list:
+        (item,) = get_args(hint) or (Any,)
+        return isinstance(value, list) and all(_type_ok(v, item) for v in value)
+    if origin is dict:
+        return isinstance(value, dict)
+    return isinstance(value, hint) if isinstance(hint, type) else True
+
+
+def _describe(value: Any) -> str:
+    kind = {bool: "boolean", int: "integer", float: "number", str: "string", list: "list", dict: "table"}.get(
+        type(value), type(value).__name__)
+    text = repr(value)
+    return f"{text if len(text) <= 40 else text[:37] + '...'} ({kind})"
+
+
+def check_table(table: Any, schema: type, where: str, source: str, exclude: tuple[str, ...] = (),
+                extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Check a recipe table's keys and value types against a config dataclass.
+
+    Args:
+        table: the parsed TOML table.
+        schema: the dataclass whose fields are the allowed keys.
+        where: the table's dotted name, for messages (``train``, ``collect.soa``).
+        source: the recipe's name, for messages.
+        exclude: fields a recipe may not set.
+        extra: further allowed keys and their types.
+
+    Returns:
+        The table with numbers converted where the field is a float or a threshold.
+
+    Raises:
+        UsageError: an unknown key or a wrong type, naming the key.
+    """
+    if not isinstance(table, dict):
+        raise UsageError(f"{source}: {where} must be a table, got {_describe(table)}")
+    hints = {k: v for k, v in get_type_hints(schema).items() if k in {f.name for f in fields(schema)}}
+    allowed = {k: TYPE_OVERRIDES.get(k, v) for k, v in hints.items() if k not in exclude}
+    allowed.update(extra or {})
+    out = {}
+    for key, value in table.items():
+        if key not in allowed:
+            hint = " (set by uges run)" if key in exclude else ""
+            raise UsageError(f"{source}: unknown key {where}.{key}{hint} (known: {', '.join(sorted(allowed))})")
+        hint_t = allowed[key]
+        if not _type_ok(value, hint_t):
+            raise UsageError(f"{source}: {where}.{key} must be {_type_name(hint_t)}, got {_describe(value)}")
+        if key == "threshold" and not isinstance(value, str):
+            value = f"{value:g}"
+        elif hint_t is float and isinstance(value, int):
+            value = float(value)
+        out[key] = value
+    return out
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: a TOML value (``3``, ``true``, ``[0, 1]``, ``"x"``), else the text itself."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
+    """Apply ``key.path=value`` overrides to a parsed recipe (a copy is returned).
+
+    Raises:
+        UsageError: an override without ``=`` or whose path runs through a value that is not a table.
+    """
+    data = copy.deepcopy(data)
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UsageError(f"--set takes key.path=value, got {item!r}")
+        parts = key.split(".")
+        if any(not p for p in parts):
+            raise UsageError(f"--set: bad key path {key!r}")
+        node = data
+        for i, p in enumerate(parts[:-1]):
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise UsageError(f"--set {key}: {'.'.join(parts[: i + 1])} is {_describe(nxt)}, not a table")
+            node = nxt
+        node[parts[-1]] = parse_value(raw.strip())
+    return data
+
+
+# --------------------------------------------------------------------------- the recipe
+
+
+@dataclass
+class Recipe:
+    """A validated recipe (see the module docstring for the schema)."""
+
+    info: RecipeInfo
+    env: EnvSection
+    collect: dict[str, CollectConfig]
+    mix: MixConfig | None
+    train: dict[str, Any]
+    matrix: TrainMatrix
+    eval: EvalSection
+    report: ReportOptions
+    source: str
+    data: dict[str, Any]
+
+    @property
+    def name(self) -> str:
+        return self.info.name
+
+    def mix_configs(self) -> list[MixConfig]:
+        """One mix config per output dataset (a sweep's values one by one, each named ``<name>-e<K>``).
+
+        Each output is selected exactly as the sweep would select it (the choice
+        of episodes depends on the seed and the counts only), so a run killed in
+        the middle of a sweep redoes only the missing datasets.
+        """
+        if self.mix is None:
+            return []
+        m = self.mix
+        if len(m.expert_trajectories) <= 1:
+            return [m]
+        return [
+            MixConfig(**{**asdict(m), "expert_trajectories": [k], "name": sweep_name(m.name, k)})
+            for k in m.expert_trajectories
+        ]
+
+    def dataset_names(self) -> list[str]:
+        """Datasets the recipe trains on, in order."""
+        if self.matrix.datasets:
+            return list(self.matrix.datasets)
+        return [m.name for m in self.mix_configs()]
+
+    def train_configs(self) -> list[TrainConfig]:
+        """The train matrix: one config per dataset x sampler x seed."""
+        out = []
+        for ds in self.dataset_names():
+            for sampler in self.matrix.samplers:
+                for seed in self.matrix.seeds:
+                    out.append(TrainConfig(**{**self.train, "dataset": ds, "sampler": sampler, "seed": seed}))
+        return out
+
+    def resolved(self) -> dict[str, Any]:
+        """The recipe after overrides and defaults, as plain data (saved in the run directory)."""
+        return {
+            "recipe": asdict(self.info),
+            "source": self.source,
+            "env": asdict(self.env),
+            "collect": {k: asdict(v) for k, v in self.collect.items()},
+            "mix": asdict(self.mix) if self.mix else None,
+            "train": {**asdict(TrainConfig(**self.train)), **asdict(self.matrix)},
+            "eval": asdict(self.eval),
+            "report": asdict(self.report),
+        }
+
+
+def _prefixed(source: str, where: str, fn) -> Any:
+    try:
+        return fn()
+    except UsageError as exc:
+        raise UsageError(f"{source} [{where}]: {exc}") from None
+
+
+def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe") -> Recipe:
+    """Validate a parsed recipe (see the module docstring).
+
+    Raises:
+        UsageError: unknown sections or keys, wrong types, inconsistent values.
+    """
+    for section in data:
+        if section not in SECTIONS:
+            raise UsageError(f"{source}: unknown section [{section}] (known: {', '.join(SECTIONS)})")
+    info = RecipeInfo(**check_table(data.get("recipe", {}), RecipeInfo, "recipe", source))
+    info.name = info.name or default_name
+    env = EnvSection(**check_table(data.get("env", {}), EnvSection, "env", source))
+
+    collect_tables = data.get("collect", {})
+    if not isinstance(collect_tables, dict):
+        raise UsageError(f"{source}: collect must hold one table per dataset ([collect.<name>])")
+    collect = {}
+    for name, table in collect_tables.items():
+        where = f"collect.{name}"
+        kw = check_table(table, CollectConfig, where, source, exclude=COLLECT_MANAGED)
+        cfg = CollectConfig(**{**kw, "env": env.id, "env_options": dict(env.options), "name": name})
+        _prefixed(source, where, cfg.validate)
+        collect[name] = cfg
+
+    mix = None
+    if "mix" in data:
+        kw = check_table(data["mix"], MixConfig, "mix", source, exclude=MIX_MANAGED)
+        for side in ("soa", "expert"):
+            if side not in kw:
+                raise UsageError(f"{source}: mix.{side} is missing (the name of a [collect] dataset)")
+            if kw[side] not in collect:
+                raise UsageError(f"{source}: mix.{side} = {kw[side]!r} is not a [collect] dataset "
+                                 f"(the recipe collects: {', '.join(collect) or 'none'})")
+        mix = MixConfig(**kw)
+        _prefixed(source, "mix", mix.validate)
+        if mix.name in collect:
+            raise UsageError(f"{source}: mix.name = {mix.name!r} is also a [collect] dataset")
+
+    matrix_hints = {"samplers": list[str], "seeds": list[int], "datasets": list[str]}
+    kw = check_table(data.get("train", {}), TrainConfig, "train", source, exclude=TRAIN_MANAGED, extra=matrix_hints)
+    matrix = TrainMatrix(**{k: kw.pop(k) for k in list(kw) if k in matrix_hints})
+    for key in ("samplers", "seeds"):
+        if not getattr(matrix, key):
+            raise UsageError(f"{source}: train.{key} is missing or empty (the train matrix is samplers x seeds)")
+        vals = getattr(matrix, key)
+        if len(set(vals)) != len(vals):
+            raise UsageError(f"{source}: train.{key} has repeated values: {vals}")
+    recipe = Recipe(info, env, collect, mix, kw, matrix, EvalSection(), ReportOptions(), source, data)
+    made = [m.name for m in recipe.mix_configs()] + list(collect)
+    for ds in matrix.datasets:
+        if ds not in made:
+            raise UsageError(f"{source}: train.datasets: {ds!r} is not made by the recipe (it makes: {', '.join(made)})")
+    if not recipe.dataset_names():
+        raise UsageError(f"{source}: nothing to train on: add a [mix] section or train.datasets")
+    for cfg in recipe.train_configs():
+        _prefixed(source, "train", cfg.validate)
+
+    recipe.eval = EvalSection(**check_table(data.get("eval", {}), EvalSection, "eval", source))
+    if recipe.eval.episodes <= 0:
+        raise UsageError(f"{source}: eval.episodes must be a positive number, got {recipe.eval.episodes}")
+    recipe.report = ReportOptions(**check_table(data.get("report", {}), ReportOptions, "report", source))
+    _prefixed(source, "report", recipe.report.validate)
+    return recipe
+
+
+def load_recipe(path: Path | str, overrides: list[str] | None = None) -> Recipe:
+    """Read, override and validate the recipe at ``path``.
+
+    Raises:
+        UsageError: missing file, bad TOML, or anything :func:`parse_recipe` rejects.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise UsageError(f"no recipe at {path}") from None
+    except OSError as exc:
+        raise UsageError(f"cannot read recipe {path} ({exc.strerror})") from None
+    return loads_recipe(text, str(path), path.stem, overrides)
+
+
+def loads_recipe(text: str, source: str, default_name: str = "recipe", overrides: list[str] | None = None) -> Recipe:
+    """Parse, override and validate recipe text (``source`` names it in messages)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{source}: not valid TOML ({exc})") from None
+    data = apply_overrides(data, overrides or [], source)
+    return parse_recipe(data, source, default_name)
+
+
+def demo_recipe(overrides: list[str] | None = None) -> Recipe:
+    """The recipe embedded in the package for ``uges demo``."""
+    try:
+        text = resources.files("uges_cli").joinpath("recipes_data", DEMO_RECIPE).read_text()
+    except (FileNotFoundError, OSError) as exc:
+        raise UgesError(f"the embedded demo recipe is missing from the installed package ({exc})") from None
+    return loads_recipe(text, f"<embedded {DEMO_RECIPE}>", "demo", overrides)
