@@ -95,6 +95,25 @@ def _parse_env_options(obs: Optional[str], image_size: Optional[int]) -> dict[st
     return opts
 
 
+THREADS_HELP = (
+    "Torch CPU threads for training and evaluation (0 = torch's default, one per core). At batch 32 a "
+    "second thread gains little, and on a busy 2-core machine it made training 4-7x slower. "
+    "Results depend on it: resume with the same value."
+)
+
+
+def set_torch_threads(threads: int) -> None:
+    """Apply --threads (0 keeps torch's default)."""
+    from uges_cli.errors import UsageError
+
+    if threads < 0:
+        raise UsageError(f"--threads must be 0 or more, got {threads}")
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 # --------------------------------------------------------------------------- collect
 
 
@@ -477,6 +496,7 @@ def train(
     name: Optional[str] = typer.Option(None, "--name", help="Training run name \\[default: <dataset>-<sampler>-s<seed>]."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run from its last checkpoint."),
+    threads: int = typer.Option(1, "--threads", help=THREADS_HELP),
     force: bool = typer.Option(False, "--force", help="Discard an existing run of the same name and start again."),
     run_dir: Path = typer.Option(Path("runs/default"), "--run-dir", help=RUN_DIR_HELP),
 ) -> None:
@@ -495,6 +515,7 @@ def train(
         log_every=log_every, name=name, device=device, resume=resume, force=force,
     )
     cfg.validate()
+    set_torch_threads(threads)
     last = {"eval": "-", "train": ""}
     with Progress(
         TextColumn(f"train {sampler}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[detail]}"),
@@ -641,25 +662,13 @@ def report(
 # --------------------------------------------------------------------------- run, demo
 
 
-THREADS_HELP = (
-    "Torch CPU threads for training and evaluation (0 = torch's default, one per core). At batch 32 a "
-    "second thread gains little, and on a busy 2-core machine it made training 4-7x slower."
-)
-
-
 def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int) -> None:
     """Run a recipe with a line per step and a live bar for training, then print the report."""
     from uges_cli.commands.run import run_recipe
     from uges_cli.errors import UsageError
     from uges_cli.runs import RunDir
 
-    if threads < 0:
-        raise UsageError(f"--threads must be 0 or more, got {threads}")
-    if threads:
-        import torch
-
-        torch.set_num_threads(threads)
-
+    set_torch_threads(threads)
     run = RunDir(run_dir or Path("runs") / recipe.name)
     err.print(f"recipe {recipe.name} ({recipe.source}) -> {run.path}", highlight=False)
     if recipe.info.reproduces:

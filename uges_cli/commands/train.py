@@ -209,6 +209,8 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     resolved["dataset_hash"] = reader.content_hash
     resolved["env_id"] = env_spec.id
     resolved["env_options"] = dict(env_spec.kwargs)
+    # Float results depend on the thread count, so a resume must use the same one.
+    resolved["torch_threads"] = torch.get_num_threads()
 
     if out.exists() and not cfg.resume:
         if not cfg.force:
