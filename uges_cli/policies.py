@@ -1,4 +1,4 @@
-"""Policies that collect data: ``random``, ``scripted`` and ``human`` (later ``soa``).
+"""Policies that collect data: ``random``, ``scripted``, ``soa`` and ``human``.
 
 A collection policy is a callable ``policy(obs) -> action`` with ``reset(seed)``,
 called once before each episode so that a seeded episode is reproducible.
@@ -7,6 +7,12 @@ called once before each episode so that a seeded episode is reproducible.
 which a per-step callable cannot express, so it is not made by
 :func:`make_policy`; :func:`uges_cli.teleop.record_demonstrations` runs its own
 episodes, and :func:`check_policy_env` tells whether an env has it.
+
+``soa`` is a trained sub-optimal agent (:mod:`uges_cli.agents.qrdqn_online`),
+loaded from its agent file. It acts as it was evaluated when it was accepted:
+epsilon-greedy on the mean Q with the agent's ``rollout_epsilon`` (0.1 by
+default; greedy Monolith SOAs fail by spinning on the spot for whole episodes,
+which makes degenerate data), the epsilon draws seeded per episode by ``reset``.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ COLLECT_POLICIES = {
     "random": "uniformly random actions",
     "scripted": "the scripted near-optimal expert (Monolith only), a stand-in for human demos",
     "human": "a person drives with the keyboard in a window (Monolith only; needs a display)",
+    "soa": "a sub-optimal QR-DQN agent trained online to a fraction of optimal (--target), or --agent PATH",
 }
 #: Policies that exist only for Monolith (they read its true pose or drive its four actions).
 MONOLITH_ONLY = ("scripted", "human")
@@ -56,13 +63,84 @@ def check_policy_env(name: str, env: gym.Env) -> None:
                          f"it exists for {MONOLITH_ID}")
 
 
-def make_policy(name: str, env: gym.Env) -> Policy:
-    """Build the collection policy ``name`` for ``env``.
+class SOAPolicy:
+    """A trained sub-optimal agent acting in one env: epsilon-greedy on its mean Q.
+
+    Args:
+        agent: a loaded :class:`uges_cli.agents.qrdqn_online.SOAAgent`.
+        env: the env it will act in (checked against the agent's).
+        epsilon: rollout epsilon; default the agent's own ``rollout_epsilon``.
 
     Raises:
-        UsageError: unknown policy, ``human`` (see the module docstring), or
-            none of that kind for this env.
+        UgesError: the agent was trained for another env or observation mode.
     """
+
+    def __init__(self, agent: Any, env: gym.Env, epsilon: float | None = None):
+        import numpy as np
+        import torch
+
+        agent.check_env(env)
+        self.agent = agent
+        self.epsilon = agent.rollout_epsilon if epsilon is None else float(epsilon)
+        self._np, self._torch = np, torch
+        self._rng = np.random.default_rng()
+        self._n = agent.n_actions
+        if agent.learner.device.type == "cpu":
+            # States: the same greedy actions with the quantile mean folded into the last
+            # layer (checked at build time), a 4-output head instead of 4 x 200.
+            self._fast = agent.folded_greedy()
+        else:
+            self._fast = None
+        self.folded = self._fast is not None
+
+    def reset(self, seed: int | None = None) -> None:
+        """Seed the epsilon draws of the next episode."""
+        self._rng = self._np.random.default_rng(seed)
+
+    def __call__(self, obs: Any) -> int:
+        # One draw per step whether or not it explores, so an episode's draws
+        # depend only on its seed.
+        if self._rng.random() < self.epsilon:
+            return int(self._rng.integers(self._n))
+        return int(self._greedy(self._np.asarray(obs)[None])[0])
+
+    def _greedy(self, obs: Any) -> Any:
+        with self._torch.inference_mode():
+            if self._fast is not None:
+                return self._fast(obs)
+            return self.agent.learner.act(self._torch.from_numpy(obs)).cpu().numpy()
+
+    def act_batch(self, obs: Any, rngs: list) -> Any:
+        """Actions for ``k`` envs at once: ``obs [k, *obs_shape]``, one generator per env (its episode's)."""
+        actions = self._greedy(self._np.asarray(obs))
+        for i, rng in enumerate(rngs):  # the same draw sequence per episode as __call__
+            if rng.random() < self.epsilon:
+                actions[i] = rng.integers(self._n)
+        return actions
+
+
+def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
+    """Build the collection policy ``name`` for ``env``.
+
+    Args:
+        name: a key of ``COLLECT_POLICIES``.
+        env: the env it acts in.
+        agent: ``soa`` only: the agent file (or folder holding ``agent.pt``), or a
+            loaded ``SOAAgent``.
+
+    Raises:
+        UsageError: unknown policy, ``human`` (see the module docstring),
+            none of that kind for this env, or ``soa`` without an agent.
+        UgesError: ``soa``: an agent file that is not one, or is for another env
+            or observation mode.
+    """
+    if name == "soa":
+        if agent is None:
+            raise UsageError("the soa policy needs a trained agent: --agent PATH "
+                             "(uges collect --policy soa trains one when none is given)")
+        from uges_cli.agents.qrdqn_online import SOAAgent, load_agent
+
+        return SOAPolicy(agent if isinstance(agent, SOAAgent) else load_agent(agent), env)
     if name == "random":
         return RandomPolicy(env)
     if name == "human":

@@ -3,6 +3,10 @@
 Three ways in, one way out (a new dataset of the run, written atomically):
 
 * :func:`collect` with ``policy="random"`` / ``"scripted"``: seeded rollouts;
+* :func:`collect` with ``policy="soa"``: the sub-optimal agent (trained here
+  first unless the run already has a matching one, or ``agent`` names one),
+  rolled out in ``lockstep_envs`` envs at once so that its network runs once per
+  step for all of them (:func:`collect_episodes_lockstep`);
 * :func:`collect` with ``policy="human"``: the teleop recorder
   (:mod:`uges_cli.teleop`), episodes labelled ``human`` with the operator's name;
 * :func:`import_dataset`: an existing Minari dataset relabelled with a source
@@ -11,21 +15,29 @@ Three ways in, one way out (a new dataset of the run, written atomically):
 
 from __future__ import annotations
 
+import contextlib
+import math
 import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
+import numpy as np
+
+from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_io import DatasetStats, write_dataset
-from uges_cli.envs.make import make_env
+from uges_cli.envs.make import make_env, max_episode_steps
 from uges_cli.envs.reference import reference_scores
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.policies import COLLECT_POLICIES, check_policy_env, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes
+from uges_cli.rollout import SuccessRule, collect_episodes, episode_seed
 from uges_cli.runs import RunDir, default_author
 
 _LABEL_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
+#: Options of ``CollectConfig`` that only ``--policy soa`` takes.
+SOA_OPTIONS = ("target", "agent", "agent_steps", "optimal", "agent_name")
+DEFAULT_TARGET = 0.6
 
 
 @dataclass
@@ -48,6 +60,18 @@ class CollectConfig:
         author: recorded in the dataset; default the login name (``human``: the operator).
         operator: ``human`` only: who drives; default ``author``, else the login name.
         window_scale: ``human`` only: size of the teleop views (1.0 = 256 pixels).
+        target: ``soa`` only: the fraction of optimal to train the agent to, in
+            (0, 1]; default 0.6 (accepted band: target..target + 0.15 of optimal).
+        agent: ``soa`` only: use this trained agent (an ``agent.pt`` or its folder);
+            nothing is trained.
+        agent_steps: ``soa`` only: training budget in env steps (default 100,000).
+        optimal: ``soa`` only: the optimal mean return (default: the env's
+            reference, for Monolith the scripted expert's measured success rate).
+        agent_name: ``soa`` only: the agent's folder in ``RUN/agents/`` (default
+            ``soa``). An agent there is reused when it was trained for the same env,
+            env options, target and optimal; another one there is an error.
+        lockstep_envs: ``soa``: episodes rolled out side by side (one batched forward
+            pass per step for all of them); 1 = one env, one forward pass per step.
     """
 
     env: str = "uges/Monolith-v0"
@@ -63,6 +87,12 @@ class CollectConfig:
     author: str | None = None
     operator: str | None = None
     window_scale: float = 1.0
+    target: float | None = None
+    agent: str | None = None
+    agent_steps: int | None = None
+    optimal: float | None = None
+    agent_name: str | None = None
+    lockstep_envs: int = 16
 
     def validate(self) -> None:
         """Raise UsageError on inconsistent options (UgesError: ``human`` without a display)."""
@@ -74,6 +104,7 @@ class CollectConfig:
             v = getattr(self, key)
             if v is not None and v <= 0:
                 raise UsageError(f"--{key.replace('_', '-')} must be a positive number, got {v}")
+        self._validate_soa()
         if self.policy != "human":
             if self.operator is not None:
                 raise UsageError("--operator is for --policy human (use --author for other policies)")
@@ -91,6 +122,28 @@ class CollectConfig:
         from uges_cli.teleop import check_display
 
         check_display()  # before anything is made: no display, no session
+
+    def _validate_soa(self) -> None:
+        given = [f"--{k.replace('_', '-')}" for k in SOA_OPTIONS if getattr(self, k) is not None]
+        if self.policy != "soa":
+            if given:
+                raise UsageError(f"{', '.join(given)}: only for --policy soa")
+            return
+        t = self.target
+        if t is not None and (not isinstance(t, (int, float)) or not math.isfinite(t) or not 0 < t <= 1):
+            raise UsageError(f"--target must be a fraction of optimal in (0, 1], got {t}")
+        if self.agent is not None:
+            train_only = [f for f in given if f not in ("--agent",)]
+            if train_only:
+                raise UsageError(f"{', '.join(train_only)}: these train an agent; --agent uses one as it is")
+        if self.agent_steps is not None and self.agent_steps <= 0:
+            raise UsageError(f"--agent-steps must be a positive number, got {self.agent_steps}")
+        if self.optimal is not None and (not math.isfinite(self.optimal) or self.optimal <= 0):
+            raise UsageError(f"--optimal must be a positive mean return, got {self.optimal}")
+        if self.agent_name is not None and not _LABEL_RE.match(self.agent_name):
+            raise UsageError(f"--agent-name must be a word of letters, digits, '-' or '_', got {self.agent_name!r}")
+        if self.lockstep_envs < 1:
+            raise UsageError(f"lockstep_envs must be >= 1, got {self.lockstep_envs}")
 
 
 @dataclass
@@ -120,6 +173,7 @@ def collect(
     cfg: CollectConfig,
     run: RunDir,
     on_episode: Callable[[int, int, int], None] | None = None,
+    on_train: Callable[[dict], None] | None = None,
 ) -> CollectResult:
     """Collect episodes with ``cfg.policy`` into a new dataset of ``run``.
 
@@ -127,6 +181,8 @@ def collect(
         cfg: the options.
         run: the run directory.
         on_episode: called after each episode with (episodes, successful, steps) so far.
+        on_train: ``soa`` only: training progress records (see
+            :func:`uges_cli.agents.qrdqn_online.train_soa`), when an agent is trained.
 
     Returns:
         Where the dataset went and what is in it.
@@ -134,7 +190,9 @@ def collect(
     Raises:
         UsageError: bad options, unknown env or policy.
         UgesError: the dataset exists (without force), ``successful`` was not
-            reached, no display for ``human``, or the operator kept nothing.
+            reached, no display for ``human``, or the operator kept nothing;
+            ``soa``: an agent for another env, observation mode, target or
+            optimal, or training that ran out of budget.
     """
     cfg.validate()
     name = cfg.name or cfg.policy
@@ -145,6 +203,7 @@ def collect(
     human = cfg.policy == "human"
     notes: list[str] = []
     facts: dict[str, Any] = {}
+    stack = contextlib.ExitStack()  # the soa branch's extra envs and torch threads
     try:
         rule = SuccessRule(cfg.success_return)
         counts = {"episodes": 0, "successful": 0, "steps": 0}
@@ -172,6 +231,28 @@ def collect(
             extra_meta = {"operator": operator, "teleop": {"keys": dict(teleop.KEY_HELP), "one_press_one_step": True}}
             description = (f"human demonstrations on {cfg.env} by {operator}, teleoperated with the keyboard "
                            f"(one key press = one step); recorded by uges.")
+        elif cfg.policy == "soa":
+            agent, soa_facts, soa_notes = prepare_soa_agent(cfg, run, env, on_train)
+            notes.extend(soa_notes)
+            facts["soa_agent"] = soa_facts
+            policy = make_policy("soa", env, agent=agent)
+            max_eps = cfg.max_episodes
+            if cfg.successful is not None and max_eps is None:
+                max_eps = 50 * cfg.successful
+            envs = [env] + [make_env(cfg.env, **cfg.env_options) for _ in range(cfg.lockstep_envs - 1)]
+            stack.callback(lambda: [e.close() for e in envs[1:]])
+            stack.enter_context(_torch_threads(1))  # see collect_episodes_lockstep
+            episodes = collect_episodes_lockstep(
+                envs, policy, seed=cfg.seed, source="soa", success_rule=rule,
+                episodes=cfg.episodes, successful=cfg.successful, max_episodes=max_eps,
+                on_episode=count,
+            )
+            extra_meta = {"soa_agent": soa_facts}
+            description = (f"soa policy on {cfg.env}: a QR-DQN agent trained online to "
+                           f"{soa_facts['target']:g} x optimal (measured mean return "
+                           f"{soa_facts['measured_success']:.3f}; optimal {soa_facts['optimal']:g} = "
+                           f"{soa_facts['optimal_means']}), acting epsilon-greedy with epsilon "
+                           f"{soa_facts['rollout_epsilon']:g}; collected by uges.")
         else:
             policy = make_policy(cfg.policy, env)
             max_eps = cfg.max_episodes
@@ -211,6 +292,7 @@ def collect(
             raise UgesError(str(exc)) from None
         seconds = time.perf_counter() - t0
     finally:
+        stack.close()
         env.close()
     if human:
         facts["teleop"] = summary.to_dict()
@@ -225,6 +307,241 @@ def collect(
         **facts,
     )
     return CollectResult(dest, digest, stats, seconds, notes)
+
+
+# --------------------------------------------------------------------------- soa
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Run with ``n`` torch CPU threads, then restore the previous number."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_relative(path: Path, run: RunDir) -> str:
+    """``path`` relative to the run directory when it lies inside it, else absolute."""
+    p = Path(path).absolute()
+    try:
+        return str(p.relative_to(run.path.absolute()))
+    except ValueError:
+        return str(p)
+
+
+def _agent_mismatch(meta: dict[str, Any], env: Any, target: float, optimal: float | None) -> list[str]:
+    """How an agent's recorded setup differs from what a collection asks for (empty: it matches)."""
+    from uges_cli.agents.qrdqn_online import _env_facts
+
+    env_id, obs_mode, obs_shape, _ = _env_facts(env)
+    out = []
+    if meta.get("env_id") != env_id:
+        out.append(f"env {meta.get('env_id')} there, {env_id} now")
+    if meta.get("obs_mode") != obs_mode:
+        out.append(f"obs {meta.get('obs_mode')} there, {obs_mode} now")
+    elif list(meta.get("obs_shape", [])) != list(obs_shape):
+        out.append(f"observations {tuple(meta.get('obs_shape', []))} there, {obs_shape} now")
+    if not math.isclose(float(meta.get("target", -1)), target, abs_tol=1e-9):
+        out.append(f"target {meta.get('target')} there, {target:g} now")
+    if optimal is None and meta.get("optimal_given"):
+        out.append(f"optimal {meta.get('optimal')} (given) there, the reference optimum now")
+    elif optimal is not None and not math.isclose(float(meta.get("optimal", -1)), optimal, abs_tol=1e-9):
+        out.append(f"optimal {meta.get('optimal')} there, {optimal:g} now")
+    return out
+
+
+def prepare_soa_agent(cfg: CollectConfig, run: RunDir, env: Any,
+                      on_train: Callable[[dict], None] | None = None) -> tuple[Any, dict[str, Any], list[str]]:
+    """The SOA to collect with: ``cfg.agent``, else a matching one in ``RUN/agents/<name>``, else train it.
+
+    An agent already in ``RUN/agents/<name>/agent.pt`` is reused when it was
+    trained for the same env id, observation mode and shape, target and optimal
+    (the reference one, or the same ``--optimal``); the seed and ``--agent-steps``
+    do not matter. An unfinished training there (``training.pt``) is resumed.
+
+    Returns:
+        The loaded agent, the facts recorded with the dataset, and notes for the user.
+
+    Raises:
+        UgesError: the agent is for another setup, or training ran out of budget.
+    """
+    from uges_cli.agents.qrdqn_online import (AGENT_FILE, SOAConfig, agent_file, file_sha256, load_agent,
+                                              train_soa)
+
+    notes: list[str] = []
+    if cfg.agent is not None:
+        path = agent_file(cfg.agent)
+        agent = load_agent(path)
+        agent.check_env(env, what=f"{cfg.env} here")
+        how = "given (--agent)"
+    else:
+        folder = run.agent_dir(cfg.agent_name or "soa")
+        target = DEFAULT_TARGET if cfg.target is None else float(cfg.target)
+        path = folder / AGENT_FILE
+        if path.is_file():
+            agent = load_agent(path)
+            diff = _agent_mismatch(agent.meta, env, target, cfg.optimal)
+            if diff:
+                raise UgesError(f"{folder} holds an agent for another setup ({'; '.join(diff)}): give --agent-name "
+                                f"NAME to train another, --agent {folder} to collect with it as it is, or remove it")
+            how = "reused"
+            notes.append(f"reused the agent in {folder} (measured success {agent.meta['measured_success']:.3f}, "
+                         f"target {target:g} x optimal {agent.meta['optimal']:g}); --agent-name trains another")
+        else:
+            soa = SOAConfig(env=cfg.env, env_options=dict(cfg.env_options), target=target, optimal=cfg.optimal,
+                            seed=cfg.seed)
+            if cfg.agent_steps is not None:
+                soa.agent_steps = int(cfg.agent_steps)
+            result = train_soa(soa, folder, on_progress=on_train)
+            agent = load_agent(result.path)
+            how = "resumed and trained" if result.resumed else "trained"
+            notes.append(f"{how} the agent in {folder}: {result.env_steps:,} env steps in {result.seconds:.0f} s, "
+                         f"measured success {result.measured_success:.3f} (band {result.band[0]:.3f}.."
+                         f"{result.band[1]:.3f})")
+    m = agent.meta
+    facts = {
+        "path": _run_relative(path, run),
+        "sha256": file_sha256(path),
+        "how": how,
+        "env_id": m["env_id"],
+        "env_options": m.get("env_options", {}),
+        "obs_mode": m.get("obs_mode"),
+        "measured_success": m["measured_success"],
+        "measured_success_means": m.get("measured_success_means"),
+        "selection_success": m.get("selection_success"),
+        "target": m["target"],
+        "band": m.get("band"),
+        "optimal": m["optimal"],
+        "optimal_means": m["optimal_means"],
+        "rollout_epsilon": m.get("rollout_epsilon", 0.0),
+        "train_env_steps": m.get("train_env_steps"),
+        "train_seconds": m.get("train_seconds"),
+        "checkpoint_step": m.get("checkpoint_step"),
+    }
+    return agent, facts, notes
+
+
+def collect_episodes_lockstep(
+    envs: list,
+    policy: Any,
+    *,
+    seed: int,
+    source: str,
+    success_rule: SuccessRule,
+    episodes: int | None = None,
+    successful: int | None = None,
+    max_episodes: int | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> Iterator[Episode]:
+    """:func:`uges_cli.rollout.collect_episodes` for a policy with ``act_batch``, over ``len(envs)`` envs at once.
+
+    Episode ``i`` still resets with ``episode_seed(seed, i)`` and its policy draws
+    come from ``default_rng(episode_seed(seed, i))`` (what ``policy.reset`` seeds),
+    episodes are yielded in index order, and the stopping rules are those of
+    ``collect_episodes``, so the dataset is the one a single env would give (up
+    to float rounding in batched matrix products, which could only flip an
+    argmax on an exact tie). The policy's network runs once per step for all
+    live envs. Measured on Monolith ``state`` (2-core CPU, ``bench/bench_collect_soa.py``):
+    a bare env step is ~75 us; the SOA's forward pass through ``learner.act``
+    ~70 us for one observation and ~11 us per observation in a batch of 16, and
+    with the quantile mean folded into the last layer (what ``SOAPolicy`` runs
+    for states) ~20 us and ~3 us; rollouts run at 10-20% over bare stepping
+    here against 50-60% with one env. At most ``len(envs) - 1`` episodes are
+    run and dropped at the end. Runs best with one torch thread (``collect``
+    sets it): the batches are small and a second thread only adds
+    synchronisation (10x slower when other jobs share the cores).
+
+    Raises:
+        RuntimeError: ``max_episodes`` reached before ``successful`` successes.
+    """
+    limit = max_episode_steps(envs[0])
+    act_shape = envs[0].action_space.shape or ()
+    act_dtype = envs[0].action_space.dtype if envs[0].action_space.dtype is not None else np.int64
+    n_launched = 0
+    n_finished_ok = 0  # successes among finished episodes, in any order
+    finished: dict[int, Episode] = {}
+    slots: list[dict | None] = [None] * len(envs)
+
+    def may_launch() -> bool:
+        if episodes is not None and n_launched >= episodes:
+            return False
+        if max_episodes is not None and n_launched >= max_episodes:
+            return False
+        # Once the finished episodes hold enough successes, the in-order stopping
+        # point lies among the episodes already launched.
+        return successful is None or n_finished_ok < successful
+
+    def launch(k: int) -> None:
+        nonlocal n_launched
+        i = n_launched
+        n_launched += 1
+        s = episode_seed(seed, i)
+        obs, _ = envs[k].reset(seed=s)
+        obs = np.asarray(obs)
+        buf = np.empty((limit + 1, *obs.shape), dtype=obs.dtype)
+        buf[0] = obs
+        slots[k] = {"index": i, "seed": s, "rng": np.random.default_rng(s), "t": 0, "obs": buf,
+                    "actions": np.empty((limit, *act_shape), dtype=act_dtype),
+                    "rewards": np.zeros(limit, dtype=np.float64), "terms": np.zeros(limit, dtype=bool),
+                    "truncs": np.zeros(limit, dtype=bool)}
+
+    for k in range(len(envs)):
+        if may_launch():
+            launch(k)
+    next_yield = 0
+    n_success = 0
+    while True:
+        live = [k for k, sl in enumerate(slots) if sl is not None]
+        if live:
+            obs = np.stack([slots[k]["obs"][slots[k]["t"]] for k in live])
+            actions = policy.act_batch(obs, [slots[k]["rng"] for k in live])
+            for k, action in zip(live, actions):
+                sl = slots[k]
+                o, reward, terminated, truncated, info = envs[k].step(action)
+                t = sl["t"]
+                sl["actions"][t] = action
+                sl["rewards"][t] = reward
+                sl["terms"][t] = terminated
+                sl["truncs"][t] = truncated and not terminated  # as run_episode records it
+                sl["t"] = t = t + 1
+                sl["obs"][t] = o
+                if terminated or truncated or t >= limit:
+                    ret = float(sl["rewards"][:t].sum())
+                    ep = Episode(observations=sl["obs"][: t + 1], actions=sl["actions"][:t],
+                                 rewards=sl["rewards"][:t], terminations=sl["terms"][:t],
+                                 truncations=sl["truncs"][:t], source=source,
+                                 success=success_rule(ret, info, bool(terminated or truncated)), seed=sl["seed"])
+                    finished[sl["index"]] = ep
+                    n_finished_ok += int(ep.success)
+                    slots[k] = None
+                    if may_launch():
+                        launch(k)
+        # Hand out finished episodes in index order, with collect_episodes' checks.
+        while True:
+            if episodes is not None and next_yield >= episodes:
+                return
+            if successful is not None and n_success >= successful:
+                return
+            if max_episodes is not None and next_yield >= max_episodes:
+                raise RuntimeError(
+                    f"only {n_success} successful trajectories after {next_yield} episodes "
+                    f"(wanted {successful}); raise --max-episodes or use a better policy"
+                )
+            if next_yield not in finished:
+                break
+            ep = finished.pop(next_yield)
+            n_success += int(ep.success)
+            next_yield += 1
+            if on_episode is not None:
+                on_episode(ep)
+            yield ep
+        if not live and not finished:
+            return  # nothing running and nothing left to hand out (cannot happen with the checks above)
 
 
 # --------------------------------------------------------------------------- import
