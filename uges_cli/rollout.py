@@ -7,7 +7,7 @@ so a step costs the env step, the policy call and one row copy.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -49,6 +49,69 @@ class SuccessRule:
         return complete
 
 
+class EpisodeRecorder:
+    """Records one episode into buffers preallocated for the env's time limit.
+
+    Every collector (``run_episode``, the lockstep collector, the teleop recorder)
+    records through this class, so the recording rules live in one place: T+1
+    observations, and a step that ends the MDP is terminal even when the time limit
+    falls on it too (recording both would make tools such as d3rlpy reject the data).
+    """
+
+    def __init__(self, env: gym.Env, first_obs: np.ndarray, seed: int | None):
+        self.limit = max_episode_steps(env)
+        first_obs = np.asarray(first_obs)
+        space = env.action_space
+        act_shape = space.shape or ()
+        act_dtype = space.dtype if space.dtype is not None else np.int64
+        self.seed = seed
+        self.observations = np.empty((self.limit + 1, *first_obs.shape), dtype=first_obs.dtype)
+        self.actions = np.empty((self.limit, *act_shape), dtype=act_dtype)
+        self.rewards = np.zeros(self.limit, dtype=np.float64)
+        self.terminations = np.zeros(self.limit, dtype=bool)
+        self.truncations = np.zeros(self.limit, dtype=bool)
+        self.observations[0] = first_obs
+        self.t = 0
+        self.done = False
+        self.complete = False  # ended by the env (terminated or truncated), not cut by us
+        self.last_info: dict = {}
+
+    @property
+    def obs(self) -> np.ndarray:
+        """The latest observation."""
+        return self.observations[self.t]
+
+    def add(self, action: Any, obs: Any, reward: float, terminated: bool, truncated: bool, info: dict) -> bool:
+        """Record one step; returns whether the episode is over."""
+        t = self.t
+        self.actions[t] = action
+        self.rewards[t] = reward
+        self.terminations[t] = terminated
+        self.truncations[t] = truncated and not terminated
+        self.t = t + 1
+        self.observations[self.t] = obs
+        self.last_info = info
+        self.complete = bool(terminated or truncated)
+        self.done = self.complete or self.t >= self.limit
+        return self.done
+
+    def episode(self, source: str, success_rule: SuccessRule, extra: dict | None = None) -> Episode:
+        """The recorded steps as an :class:`Episode` (views into the buffers, no copy)."""
+        n = self.t
+        ep_return = float(self.rewards[:n].sum())
+        return Episode(
+            observations=self.observations[: n + 1],
+            actions=self.actions[:n],
+            rewards=self.rewards[:n],
+            terminations=self.terminations[:n],
+            truncations=self.truncations[:n],
+            source=source,
+            success=success_rule(ep_return, self.last_info, self.complete),
+            seed=self.seed,
+            extra=dict(extra or {}),
+        )
+
+
 def run_episode(
     env: gym.Env,
     policy: Callable,
@@ -57,45 +120,15 @@ def run_episode(
     success_rule: SuccessRule,
 ) -> Episode:
     """Roll ``policy`` out for one episode from ``env.reset(seed=seed)``."""
-    limit = max_episode_steps(env)
     if hasattr(policy, "reset"):
         policy.reset(seed)
-    obs, info = env.reset(seed=seed)
-    obs = np.asarray(obs)
-    obs_buffer = np.empty((limit + 1, *obs.shape), dtype=obs.dtype)
-    act_shape = env.action_space.shape or ()
-    act_dtype = env.action_space.dtype if env.action_space.dtype is not None else np.int64
-    actions = np.empty((limit, *act_shape), dtype=act_dtype)
-    rewards = np.zeros(limit, dtype=np.float64)
-    terms = np.zeros(limit, dtype=bool)
-    truncs = np.zeros(limit, dtype=bool)
-    obs_buffer[0] = obs
-    t = 0
-    terminated = truncated = False
-    while not (terminated or truncated) and t < limit:
-        action = policy(obs)
+    obs, _ = env.reset(seed=seed)
+    rec = EpisodeRecorder(env, obs, seed)
+    while not rec.done:
+        action = policy(rec.obs)
         obs, reward, terminated, truncated, info = env.step(action)
-        actions[t] = action
-        rewards[t] = reward
-        terms[t] = terminated
-        # A step that ends the MDP is terminal even when the time limit falls on it too:
-        # recording both would make tools such as d3rlpy reject the dataset.
-        truncs[t] = truncated and not terminated
-        t += 1
-        obs_buffer[t] = obs
-    ep_return = float(rewards[:t].sum())
-    complete = bool(terminated or truncated)
-    # Views into the preallocated buffers: no copy of the episode.
-    return Episode(
-        observations=obs_buffer[: t + 1],
-        actions=actions[:t],
-        rewards=rewards[:t],
-        terminations=terms[:t],
-        truncations=truncs[:t],
-        source=source,
-        success=success_rule(ep_return, info, complete),
-        seed=seed,
-    )
+        rec.add(action, obs, reward, terminated, truncated, info)
+    return rec.episode(source, success_rule)
 
 
 def collect_episodes(

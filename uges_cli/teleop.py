@@ -61,7 +61,7 @@ from uges_cli.data.episodes import Episode  # noqa: E402
 from uges_cli.envs.make import max_episode_steps  # noqa: E402
 from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, MONOLITH_XY, RIGHT, Action, wrap_angle  # noqa: E402
 from uges_cli.errors import UgesError, UsageError  # noqa: E402
-from uges_cli.rollout import SuccessRule, episode_seed  # noqa: E402
+from uges_cli.rollout import EpisodeRecorder, SuccessRule, episode_seed  # noqa: E402
 
 __all__ = [
     "KEY_ACTIONS",
@@ -382,16 +382,8 @@ def _record_attempt(
     rule: SuccessRule,
 ) -> tuple[str, Episode | None]:
     """One attempt from ``env.reset(seed=seed)`` until it ends, or a discard/re-record/quit key."""
-    limit = max_episode_steps(env)
     obs, info = env.reset(seed=seed)
-    obs = np.asarray(obs)
-    # Preallocated for the time limit, as in uges_cli.rollout.run_episode.
-    obs_buf = np.empty((limit + 1, *obs.shape), dtype=obs.dtype)
-    actions = np.empty(limit, dtype=np.int64)
-    rewards = np.zeros(limit, dtype=np.float64)
-    terms = np.zeros(limit, dtype=bool)
-    truncs = np.zeros(limit, dtype=bool)
-    obs_buf[0] = obs
+    rec = EpisodeRecorder(env, obs, seed)
     status.step = 0
     while True:
         window.draw(status, obs)
@@ -409,20 +401,11 @@ def _record_attempt(
             action = KEY_ACTIONS.get(event.key)
             if action is None:
                 continue
-            t = status.step
             obs, reward, terminated, truncated, info = env.step(action)
             obs = np.asarray(obs)
-            actions[t], rewards[t], terms[t], truncs[t] = action, reward, terminated, truncated and not terminated
-            obs_buf[t + 1] = obs
-            status.step = t + 1
-            if terminated or truncated or status.step >= limit:
-                n = status.step
-                ep_return = float(rewards[:n].sum())
+            done = rec.add(action, obs, reward, terminated, truncated, info)
+            status.step = rec.t
+            if done:
                 # Any keys left in this batch are dropped: they were typed before the
                 # operator saw the next start pose.
-                return _KEPT, Episode(
-                    observations=obs_buf[: n + 1], actions=actions[:n], rewards=rewards[:n],
-                    terminations=terms[:n], truncations=truncs[:n], source="human",
-                    success=rule(ep_return, info, bool(terminated or truncated)), seed=seed,
-                    extra={"operator": status.operator},
-                )
+                return _KEPT, rec.episode("human", rule, extra={"operator": status.operator})

@@ -27,11 +27,11 @@ import numpy as np
 
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_io import DatasetStats, write_dataset
-from uges_cli.envs.make import make_env, max_episode_steps
+from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import reference_scores
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.policies import COLLECT_POLICIES, check_policy_env, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes, episode_seed
+from uges_cli.rollout import EpisodeRecorder, SuccessRule, collect_episodes, episode_seed
 from uges_cli.runs import RunDir, default_author
 
 _LABEL_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
@@ -459,13 +459,10 @@ def collect_episodes_lockstep(
     Raises:
         RuntimeError: ``max_episodes`` reached before ``successful`` successes.
     """
-    limit = max_episode_steps(envs[0])
-    act_shape = envs[0].action_space.shape or ()
-    act_dtype = envs[0].action_space.dtype if envs[0].action_space.dtype is not None else np.int64
     n_launched = 0
     n_finished_ok = 0  # successes among finished episodes, in any order
     finished: dict[int, Episode] = {}
-    slots: list[dict | None] = [None] * len(envs)
+    slots: list[tuple[int, np.random.Generator, EpisodeRecorder] | None] = [None] * len(envs)
 
     def may_launch() -> bool:
         if episodes is not None and n_launched >= episodes:
@@ -482,13 +479,7 @@ def collect_episodes_lockstep(
         n_launched += 1
         s = episode_seed(seed, i)
         obs, _ = envs[k].reset(seed=s)
-        obs = np.asarray(obs)
-        buf = np.empty((limit + 1, *obs.shape), dtype=obs.dtype)
-        buf[0] = obs
-        slots[k] = {"index": i, "seed": s, "rng": np.random.default_rng(s), "t": 0, "obs": buf,
-                    "actions": np.empty((limit, *act_shape), dtype=act_dtype),
-                    "rewards": np.zeros(limit, dtype=np.float64), "terms": np.zeros(limit, dtype=bool),
-                    "truncs": np.zeros(limit, dtype=bool)}
+        slots[k] = (i, np.random.default_rng(s), EpisodeRecorder(envs[k], obs, s))
 
     for k in range(len(envs)):
         if may_launch():
@@ -498,25 +489,13 @@ def collect_episodes_lockstep(
     while True:
         live = [k for k, sl in enumerate(slots) if sl is not None]
         if live:
-            obs = np.stack([slots[k]["obs"][slots[k]["t"]] for k in live])
-            actions = policy.act_batch(obs, [slots[k]["rng"] for k in live])
+            obs = np.stack([slots[k][2].obs for k in live])
+            actions = policy.act_batch(obs, [slots[k][1] for k in live])
             for k, action in zip(live, actions):
-                sl = slots[k]
-                o, reward, terminated, truncated, info = envs[k].step(action)
-                t = sl["t"]
-                sl["actions"][t] = action
-                sl["rewards"][t] = reward
-                sl["terms"][t] = terminated
-                sl["truncs"][t] = truncated and not terminated  # as run_episode records it
-                sl["t"] = t = t + 1
-                sl["obs"][t] = o
-                if terminated or truncated or t >= limit:
-                    ret = float(sl["rewards"][:t].sum())
-                    ep = Episode(observations=sl["obs"][: t + 1], actions=sl["actions"][:t],
-                                 rewards=sl["rewards"][:t], terminations=sl["terms"][:t],
-                                 truncations=sl["truncs"][:t], source=source,
-                                 success=success_rule(ret, info, bool(terminated or truncated)), seed=sl["seed"])
-                    finished[sl["index"]] = ep
+                index, _, rec = slots[k]
+                if rec.add(action, *envs[k].step(action)):
+                    ep = rec.episode(source, success_rule)
+                    finished[index] = ep
                     n_finished_ok += int(ep.success)
                     slots[k] = None
                     if may_launch():
