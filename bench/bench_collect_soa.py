@@ -28,11 +28,10 @@ import torch
 
 import uges_cli  # noqa: F401
 from uges_cli.agents.qrdqn_online import SOAConfig, load_agent, train_soa
-from uges_cli.commands.collect import collect_episodes_lockstep
 from uges_cli.data.minari_io import write_dataset
 from uges_cli.envs.make import make_env
 from uges_cli.policies import RandomPolicy, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes, episode_seed
+from uges_cli.rollout import SuccessRule, collect_episodes, collect_episodes_lockstep, episode_seed
 
 
 def bare(env, steps: int) -> float:

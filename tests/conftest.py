@@ -50,5 +50,17 @@ def write_synthetic(dest, episodes, obs_space=None, env_id="uges/Monolith-v0", *
 
 
 @pytest.fixture
+def one_thread():
+    """Tiny tensors run faster on one torch thread, and on a shared 2-core machine idle
+    OpenMP workers spinning between ops would otherwise slow every op down."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -665,7 +665,6 @@ def report(
 def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int) -> None:
     """Run a recipe with a line per step and a live bar for training, then print the report."""
     from uges_cli.commands.run import run_recipe
-    from uges_cli.errors import UsageError
     from uges_cli.runs import RunDir
 
     set_torch_threads(threads)

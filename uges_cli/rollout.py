@@ -167,3 +167,100 @@ def collect_episodes(
         if on_episode is not None:
             on_episode(ep)
         yield ep
+
+
+def collect_episodes_lockstep(
+    envs: list,
+    policy: Any,
+    *,
+    seed: int,
+    source: str,
+    success_rule: SuccessRule,
+    episodes: int | None = None,
+    successful: int | None = None,
+    max_episodes: int | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> Iterator[Episode]:
+    """:func:`uges_cli.rollout.collect_episodes` for a policy with ``act_batch``, over ``len(envs)`` envs at once.
+
+    Episode ``i`` still resets with ``episode_seed(seed, i)`` and its policy draws
+    come from ``default_rng(episode_seed(seed, i))`` (what ``policy.reset`` seeds),
+    episodes are yielded in index order, and the stopping rules are those of
+    ``collect_episodes``, so the dataset is the one a single env would give (up
+    to float rounding in batched matrix products, which could only flip an
+    argmax on an exact tie). The policy's network runs once per step for all
+    live envs. Measured on Monolith ``state`` (2-core CPU, ``bench/bench_collect_soa.py``):
+    a bare env step is ~75 us; the SOA's forward pass through ``learner.act``
+    ~70 us for one observation and ~11 us per observation in a batch of 16, and
+    with the quantile mean folded into the last layer (what ``SOAPolicy`` runs
+    for states) ~20 us and ~3 us; rollouts run at 10-20% over bare stepping
+    here against 50-60% with one env. At most ``len(envs) - 1`` episodes are
+    run and dropped at the end. Runs best with one torch thread (``collect``
+    sets it): the batches are small and a second thread only adds
+    synchronisation (10x slower when other jobs share the cores).
+
+    Raises:
+        RuntimeError: ``max_episodes`` reached before ``successful`` successes.
+    """
+    n_launched = 0
+    n_finished_ok = 0  # successes among finished episodes, in any order
+    finished: dict[int, Episode] = {}
+    slots: list[tuple[int, np.random.Generator, EpisodeRecorder] | None] = [None] * len(envs)
+
+    def may_launch() -> bool:
+        if episodes is not None and n_launched >= episodes:
+            return False
+        if max_episodes is not None and n_launched >= max_episodes:
+            return False
+        # Once the finished episodes hold enough successes, the in-order stopping
+        # point lies among the episodes already launched.
+        return successful is None or n_finished_ok < successful
+
+    def launch(k: int) -> None:
+        nonlocal n_launched
+        i = n_launched
+        n_launched += 1
+        s = episode_seed(seed, i)
+        obs, _ = envs[k].reset(seed=s)
+        slots[k] = (i, np.random.default_rng(s), EpisodeRecorder(envs[k], obs, s))
+
+    for k in range(len(envs)):
+        if may_launch():
+            launch(k)
+    next_yield = 0
+    n_success = 0
+    while True:
+        live = [k for k, sl in enumerate(slots) if sl is not None]
+        if live:
+            obs = np.stack([slots[k][2].obs for k in live])
+            actions = policy.act_batch(obs, [slots[k][1] for k in live])
+            for k, action in zip(live, actions):
+                index, _, rec = slots[k]
+                if rec.add(action, *envs[k].step(action)):
+                    ep = rec.episode(source, success_rule)
+                    finished[index] = ep
+                    n_finished_ok += int(ep.success)
+                    slots[k] = None
+                    if may_launch():
+                        launch(k)
+        # Hand out finished episodes in index order, with collect_episodes' checks.
+        while True:
+            if episodes is not None and next_yield >= episodes:
+                return
+            if successful is not None and n_success >= successful:
+                return
+            if max_episodes is not None and next_yield >= max_episodes:
+                raise RuntimeError(
+                    f"only {n_success} successful trajectories after {next_yield} episodes "
+                    f"(wanted {successful}); raise --max-episodes or use a better policy"
+                )
+            if next_yield not in finished:
+                break
+            ep = finished.pop(next_yield)
+            n_success += int(ep.success)
+            next_yield += 1
+            if on_episode is not None:
+                on_episode(ep)
+            yield ep
+        if not live and not finished:
+            return  # nothing running and nothing left to hand out (cannot happen with the checks above)

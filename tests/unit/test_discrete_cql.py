@@ -17,14 +17,7 @@ from uges_cli.algos import (
 SMALL = dict(n_quantiles=8, hidden_sizes=(32, 32))
 
 
-@pytest.fixture(autouse=True)
-def _one_intra_op_thread():
-    """These are tiny tensors: one thread is faster, and on a shared 2-core machine
-    idle OpenMP workers spinning between ops would otherwise slow every op down."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_batch(obs_shape=(7,), b=16, n_actions=4, seed=0):

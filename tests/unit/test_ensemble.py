@@ -15,14 +15,7 @@ STATE = (7,)
 IMAGE = (2, 48, 48)
 
 
-@pytest.fixture(autouse=True)
-def _one_intra_op_thread():
-    """These are tiny tensors: one thread is faster, and on a shared 2-core machine
-    idle OpenMP workers spinning between ops would otherwise slow every op down."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_obs(shape, b=5, seed=0):

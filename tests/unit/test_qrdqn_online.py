@@ -18,12 +18,11 @@ from uges_cli.agents.qrdqn_online import (
     load_agent,
     train_soa,
 )
-from uges_cli.commands.collect import collect_episodes_lockstep
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.evaluation import evaluate
 from uges_cli.policies import RandomPolicy, SOAPolicy, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes
+from uges_cli.rollout import SuccessRule, collect_episodes, collect_episodes_lockstep
 
 ENV = "uges/Monolith-v0"
 #: Fixed test evaluation set, apart from the training's own evaluation seeds.

@@ -87,8 +87,6 @@ import copy
 import hashlib
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -102,7 +100,7 @@ from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.evaluation import EVAL_SEED, evaluate
-from uges_cli.fsutil import atomic_write_json, atomic_write_text, to_json
+from uges_cli.fsutil import atomic_save, atomic_write_json, atomic_write_text, to_json
 from uges_cli.rollout import episode_seed
 
 __all__ = [
@@ -595,18 +593,7 @@ def load_agent(path: Path | str, device: str = "cpu") -> SOAAgent:
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     """``torch.save`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_save(path, lambda tmp: torch.save(obj, tmp))
 
 
 def file_sha256(path: Path) -> str:

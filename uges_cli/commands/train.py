@@ -39,7 +39,7 @@ from uges_cli.data.replay import ReplayData
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.evaluation import evaluate
 from uges_cli.envs.make import make_env
-from uges_cli.fsutil import atomic_write_json, atomic_write_text, to_json
+from uges_cli.fsutil import atomic_save, atomic_write_json, atomic_write_text, to_json
 from uges_cli.runs import RunDir, resolve_dataset
 from uges_cli.sampling import SAMPLERS, Threshold, make_sampler
 
@@ -284,16 +284,9 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
             "sampler": json.dumps(sampler.state_dict()),
             "torch_rng": torch.get_rng_state(),
         }
-        tmp = out / f".last.pt.{step}.tmp"
-        torch.save(state, tmp)
-        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-        periodic = out / "checkpoints" / f"{step:07d}.pt"
-        import os
-        import shutil
-
-        shutil.copyfile(tmp, periodic.with_suffix(".pt.tmp"))
-        os.replace(periodic.with_suffix(".pt.tmp"), periodic)
-        os.replace(tmp, ckpt_path)
+        # The periodic checkpoint first, then last.pt: both complete or absent.
+        atomic_save(out / "checkpoints" / f"{step:07d}.pt", lambda tmp: torch.save(state, tmp))
+        atomic_save(ckpt_path, lambda tmp: torch.save(state, tmp))
 
     first_eval = None
     last_eval = None
