@@ -26,7 +26,6 @@ through Minari's own ``MinariDataset.iterate_episodes``.
 from __future__ import annotations
 
 import hashlib
-import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 from uges_cli.data.episodes import Episode
-from uges_cli.data.minari_io import DatasetReader, is_dataset_dir, open_dataset
+from uges_cli.data.minari_io import DatasetReader, episodes_with_infos, is_dataset_dir, minari_local_path, open_dataset
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout import SuccessRule
@@ -90,34 +89,6 @@ class ImportSource:
                 "dataset_id": self.reader.dataset_id}
 
 
-# ---- The Minari calls of this module, kept together: minari_io has no id lookup
-# and its reader does not expose infos. (They would fit in minari_io.py.)
-
-
-def _minari_local_path(dataset_id: str | None = None) -> Path | None:
-    """Where Minari keeps ``dataset_id`` locally (the root without an id); None for a malformed id."""
-    from minari.dataset.minari_dataset import parse_dataset_id
-    from minari.storage.datasets_root_dir import get_dataset_path
-
-    if dataset_id is not None:
-        try:
-            parse_dataset_id(dataset_id)
-        except Exception:  # ValueError, or a TypeError for an id without -vN
-            return None
-    # MINARI_DATASETS_PATH, else ~/.minari/datasets (Minari creates the root if missing).
-    return Path(get_dataset_path(dataset_id or ""))
-
-
-def _episodes_with_infos(reader: DatasetReader) -> Iterator[Any]:
-    """Minari's own ``EpisodeData`` (with ``infos``), lazily, one HDF5 open for the whole pass."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return iter(reader.load_with_minari().iterate_episodes())
-    except Exception as exc:
-        raise UgesError(f"{reader.path}: Minari cannot open it ({type(exc).__name__}: {exc})") from None
-
-
 # ---- finding, checking, relabelling
 
 
@@ -130,7 +101,7 @@ def resolve_source(ref: str) -> ImportSource:
     p = Path(ref).expanduser()
     if p.exists():
         return ImportSource(ref, _main_dir(p), "path", open_dataset(p))
-    path = _minari_local_path(ref)
+    path = minari_local_path(ref)
     if path is None:
         raise UgesError(
             f"no dataset at {ref!r}: not an existing path, nor a Minari dataset id (namespace/name-vN)"
@@ -138,7 +109,7 @@ def resolve_source(ref: str) -> ImportSource:
     if not is_dataset_dir(path):
         raise UgesError(
             f"no dataset at {ref!r}: not an existing path, and no Minari dataset with that id under "
-            f"{_minari_local_path()} (set MINARI_DATASETS_PATH, or fetch it first with `minari download {ref}`; "
+            f"{minari_local_path()} (set MINARI_DATASETS_PATH, or fetch it first with `minari download {ref}`; "
             f"uges does not download)"
         )
     return ImportSource(ref, path, "minari id", open_dataset(path))
@@ -279,7 +250,7 @@ def relabelled_episodes(
         UgesError: the source cannot be read, or an episode is malformed.
     """
     metas = reader.episode_metadata()
-    episodes = _episodes_with_infos(reader)
+    episodes = episodes_with_infos(reader)
     default_source = reader.metadata.get("algorithm_name")
     for i, (meta, raw) in enumerate(zip(metas, episodes)):
         rewards = np.asarray(raw.rewards, dtype=np.float64)

@@ -450,3 +450,30 @@ def read_raw_metadata(path: Path) -> dict[str, Any]:
         return json.loads((Path(path) / "data" / "metadata.json").read_text())
     except Exception:
         return {}
+
+
+# --------------------------------------------------------------------------- lookups for imports
+
+
+def minari_local_path(dataset_id: str | None = None) -> Path | None:
+    """Where Minari keeps ``dataset_id`` locally (the root without an id); None for a malformed id."""
+    from minari.dataset.minari_dataset import parse_dataset_id
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    if dataset_id is not None:
+        try:
+            parse_dataset_id(dataset_id)
+        except Exception:  # ValueError, or a TypeError for an id without -vN
+            return None
+    # MINARI_DATASETS_PATH, else ~/.minari/datasets (Minari creates the root if missing).
+    return Path(get_dataset_path(dataset_id or ""))
+
+
+def episodes_with_infos(reader: "DatasetReader") -> Iterator[Any]:
+    """Minari's own ``EpisodeData`` (with ``infos``), lazily, one HDF5 open for the whole pass."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return iter(reader.load_with_minari().iterate_episodes())
+    except Exception as exc:
+        raise UgesError(f"{reader.path}: Minari cannot open it ({type(exc).__name__}: {exc})") from None
