@@ -30,24 +30,10 @@ import uges_cli  # noqa: F401
 from uges_cli.agents.qrdqn_online import SOAConfig, load_agent, train_soa
 from uges_cli.data.minari_io import write_dataset
 from uges_cli.envs.make import make_env
-from uges_cli.policies import RandomPolicy, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes, collect_episodes_lockstep, episode_seed
+from uges_cli.policies import make_policy
+from uges_cli.rollout import SuccessRule, collect_episodes, collect_episodes_lockstep
 
-
-def bare(env, steps: int) -> float:
-    policy = RandomPolicy(env)
-    t0 = time.perf_counter()
-    n = i = 0
-    while n < steps:
-        policy.reset(episode_seed(0, i))
-        env.reset(seed=episode_seed(0, i))
-        i += 1
-        done = False
-        while not done:
-            _, _, term, trunc, _ = env.step(policy(None))
-            done = term or trunc
-            n += 1
-    return n / (time.perf_counter() - t0)
+from bench_collect import bare  # noqa: E402  (same folder: run as python bench/bench_collect_soa.py)
 
 
 def _take(gen, steps: int):

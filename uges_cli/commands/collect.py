@@ -166,6 +166,21 @@ class CollectResult:
         return self.stats.steps / self.seconds if self.seconds > 0 else float("nan")
 
 
+class _EpisodeCounter:
+    """Counts episodes as they stream by and reports (episodes, successful, steps) so far."""
+
+    def __init__(self, on_episode: Callable[[int, int, int], None] | None):
+        self.on_episode = on_episode
+        self.episodes = self.successful = self.steps = 0
+
+    def __call__(self, ep) -> None:
+        self.episodes += 1
+        self.successful += int(ep.success)
+        self.steps += ep.length
+        if self.on_episode is not None:
+            self.on_episode(self.episodes, self.successful, self.steps)
+
+
 def collect(
     cfg: CollectConfig,
     run: RunDir,
@@ -203,14 +218,7 @@ def collect(
     stack = contextlib.ExitStack()  # the soa branch's extra envs and torch threads
     try:
         rule = SuccessRule(cfg.success_return)
-        counts = {"episodes": 0, "successful": 0, "steps": 0}
-
-        def count(ep) -> None:
-            counts["episodes"] += 1
-            counts["successful"] += int(ep.success)
-            counts["steps"] += ep.length
-            if on_episode is not None:
-                on_episode(counts["episodes"], counts["successful"], counts["steps"])
+        count = _EpisodeCounter(on_episode)
 
         author = cfg.author or default_author()
         extra_meta: dict[str, Any] = {}
@@ -529,14 +537,7 @@ def import_dataset(
 
     rule = SuccessRule(cfg.success_return)
     tally = importing.SuccessTally()
-    counts = {"episodes": 0, "successful": 0, "steps": 0}
-
-    def count(ep) -> None:
-        counts["episodes"] += 1
-        counts["successful"] += int(ep.success)
-        counts["steps"] += ep.length
-        if on_episode is not None:
-            on_episode(counts["episodes"], counts["successful"], counts["steps"])
+    count = _EpisodeCounter(on_episode)
 
     old_description = str(meta.get("description", "")).strip()
     description = (f"{reader.dataset_id} imported by uges from {cfg.source}, every episode labelled "
