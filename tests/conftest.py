@@ -49,6 +49,16 @@ def write_synthetic(dest, episodes, obs_space=None, env_id="uges/Monolith-v0", *
         env.close()
 
 
+@pytest.fixture(scope="session")
+def spaces():
+    """Monolith's `state` observation and action spaces."""
+    env = gym.make("uges/Monolith-v0")
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
 @pytest.fixture
 def one_thread():
     """Tiny tensors run faster on one torch thread, and on a shared 2-core machine idle

@@ -26,15 +26,6 @@ SOA_SUCCESS = [i % 4 != 3 for i in range(20)]
 EXPERT_SUCCESS = [True, True, False, True, True, False, True, True]
 
 
-@pytest.fixture(scope="session")
-def spaces():
-    env = gym.make("uges/Monolith-v0")
-    try:
-        return env.observation_space, env.action_space
-    finally:
-        env.close()
-
-
 def write_source(dest: Path, success: list[bool], source: str, spaces, env_spec=None) -> Path:
     def episodes():
         for i, ok in enumerate(success):

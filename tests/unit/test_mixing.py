@@ -61,15 +61,6 @@ def write_source(dest: Path, tag: float, success: list[bool], source: str, space
     return dest
 
 
-@pytest.fixture(scope="session")
-def spaces():
-    env = gym.make("uges/Monolith-v0")
-    try:
-        return env.observation_space, env.action_space
-    finally:
-        env.close()
-
-
 #: 40 SOA episodes, every 4th unsuccessful: 30 successful.
 SOA_SUCCESS = [i % 4 != 3 for i in range(40)]
 #: 12 expert episodes, 9 successful.
