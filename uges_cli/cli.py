@@ -121,7 +121,7 @@ def set_torch_threads(threads: int) -> None:
 @handle_errors
 def collect(
     env: Optional[str] = typer.Option(None, "--env", help="Gymnasium env id: uges/Monolith-v0, HalfCheetah-v5, Ant-v5 \\[default: uges/Monolith-v0; with --import: the env the dataset records]."),
-    policy: Optional[str] = typer.Option(None, "--policy", help="Who acts: random | scripted | soa (a sub-optimal QR-DQN agent, trained first unless --agent or a matching RUN/agents/soa) | human (a person at the keyboard, in a window) \\[default: scripted]."),
+    policy: Optional[str] = typer.Option(None, "--policy", help="Who acts: random | scripted | soa (a sub-optimal agent, trained first unless --agent or a matching one in RUN/agents: QR-DQN on Monolith, a SAC snapshot on MuJoCo) | expert (MuJoCo: the fully trained SAC agent) | human (a person at the keyboard, in a window) \\[default: scripted]."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Collect exactly this many episodes."),
     successful: Optional[int] = typer.Option(None, "--successful", help="Collect until this many successful trajectories."),
     max_episodes: Optional[int] = typer.Option(None, "--max-episodes", help="With --successful: give up after this many episodes \\[default: 50 x N]."),
@@ -135,11 +135,12 @@ def collect(
     window_scale: Optional[float] = typer.Option(None, "--window-scale", help="--policy human: size of the window's views, 1 = 256 pixels \\[default: 1]."),
     import_source: Optional[str] = typer.Option(None, "--import", help="Import this Minari dataset instead of collecting: a dataset folder, or an id under MINARI_DATASETS_PATH (else ~/.minari/datasets). Nothing is downloaded."),
     label: Optional[str] = typer.Option(None, "--label", help="With --import: the source label every episode gets (human, soa, ...)."),
-    target: Optional[float] = typer.Option(None, "--target", help="--policy soa: train the agent to this fraction of optimal, in (0, 1]; accepted: target..target+0.15 \\[default: 0.6]."),
-    agent: Optional[str] = typer.Option(None, "--agent", help="--policy soa: collect with this trained agent (agent.pt or its folder); nothing is trained."),
-    agent_steps: Optional[int] = typer.Option(None, "--agent-steps", help="--policy soa: training budget in env steps \\[default: 100000]."),
-    optimal: Optional[float] = typer.Option(None, "--optimal", help="--policy soa: the optimal mean return \\[default: the env's reference; Monolith: the scripted expert's measured success rate]."),
-    agent_name: Optional[str] = typer.Option(None, "--agent-name", help="--policy soa: the agent's folder RUN/agents/NAME, reused when it matches env, obs, target and optimal \\[default: soa]."),
+    target: Optional[float] = typer.Option(None, "--target", help="--policy soa: train the agent to this fraction of optimal, in (0, 1]; accepted: target..target+0.15 (MuJoCo: of the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6]."),
+    agent: Optional[str] = typer.Option(None, "--agent", help="--policy soa|expert: collect with this trained agent (QR-DQN: agent.pt or its folder; SAC: its folder); nothing is trained."),
+    agent_steps: Optional[int] = typer.Option(None, "--agent-steps", help="--policy soa|expert: training budget in env steps \\[default: 100000 for QR-DQN, 1000000 for SAC]."),
+    optimal: Optional[float] = typer.Option(None, "--optimal", help="--policy soa|expert: the optimal mean return \\[default: the env's reference; Monolith: the scripted expert's measured success rate; MuJoCo: R_ref, e.g. a D4RL reference score, default the trained expert's measured return]."),
+    agent_name: Optional[str] = typer.Option(None, "--agent-name", help="--policy soa|expert: the agent's folder RUN/agents/NAME, reused when it matches env, obs, target and optimal (SAC: env, options, seed and --agent-steps) \\[default: soa; SAC: sac]."),
+    device: Optional[str] = typer.Option(None, "--device", help="--policy soa|expert on MuJoCo: torch device of the SAC training, cpu or cuda \\[default: cpu]."),
     force: bool = typer.Option(False, "--force", help="Replace a dataset of the same name."),
     run_dir: Path = typer.Option(Path("runs/default"), "--run-dir", help=RUN_DIR_HELP),
 ) -> None:
@@ -151,7 +152,10 @@ def collect(
     --import PATH_OR_ID --label LABEL copies an existing dataset after checking its
     spaces against the env. --policy soa trains QR-DQN online until its evaluated
     mean return is in target..target+0.15 of optimal (saved in RUN/agents/soa,
-    resumed after an interruption), then collects with it. Prints the dataset's path on stdout.
+    resumed after an interruption), then collects with it. On MuJoCo envs one SAC training
+    (RUN/agents/sac) gives --policy expert (its final snapshot) and --policy soa (the earliest
+    snapshot in the band of the share (R - R_random)/(R_ref - R_random), R_ref = --optimal or the
+    expert's return). Prints the dataset's path on stdout.
     """
     from uges_cli.commands.collect import CollectConfig, ImportConfig, collect as run_collect, import_dataset
     from uges_cli.errors import UsageError
@@ -162,7 +166,8 @@ def collect(
         not_for_import = {"--policy": policy, "--episodes": episodes, "--successful": successful,
                           "--max-episodes": max_episodes, "--seed": seed, "--operator": operator,
                           "--window-scale": window_scale, "--target": target, "--agent": agent,
-                          "--agent-steps": agent_steps, "--optimal": optimal, "--agent-name": agent_name}
+                          "--agent-steps": agent_steps, "--optimal": optimal, "--agent-name": agent_name,
+                          "--device": device}
         given = [flag for flag, value in not_for_import.items() if value is not None]
         if given:
             raise UsageError(f"{', '.join(given)}: not with --import (it copies every episode of the dataset)")
@@ -181,6 +186,7 @@ def collect(
             force=force, success_return=success_return, author=author, operator=operator,
             window_scale=1.0 if window_scale is None else window_scale,
             target=target, agent=agent, agent_steps=agent_steps, optimal=optimal, agent_name=agent_name,
+            device=device,
         )
         cfg.validate()
         title = f"collect {cfg.policy}"
@@ -192,9 +198,9 @@ def collect(
     )
     task = progress.add_task("collect", total=total, detail="", start=False)
 
-    # --policy soa: training progress first (rich shows one live display at a time).
+    # --policy soa|expert: training progress first (rich shows one live display at a time).
     train_progress = Progress(
-        TextColumn("train soa"), BarColumn(), MofNCompleteColumn(), TextColumn("env steps"),
+        TextColumn("train {task.fields[agent]}"), BarColumn(), MofNCompleteColumn(), TextColumn("env steps"),
         TextColumn("{task.fields[detail]}"), TimeElapsedColumn(), console=err,
     )
     train_state: dict[str, Any] = {"eval": "eval -"}
@@ -203,9 +209,10 @@ def collect(
         kind = rec["kind"]
         if kind == "start":
             train_progress.start()
-            lo, hi = rec["band"]
-            train_state["band"] = f"band {lo:.2f}..{hi:.2f}"
+            lo, hi = rec["band"] or (None, None)  # SAC: no band while training (it is chosen after)
+            train_state["band"] = f" (band {lo:.2f}..{hi:.2f})" if lo is not None else ""
             train_state["task"] = train_progress.add_task("train", total=rec["agent_steps"], completed=rec["step"],
+                                                          agent=rec.get("agent", "soa"),
                                                           detail=("resumed " if rec["resumed"] else "") + train_state["band"])
             return
         if "task" not in train_state:
@@ -218,7 +225,7 @@ def collect(
             eps = f"eps {rec['epsilon']:.2f} " if "epsilon" in rec else ""
             completed = rec.get("at_step", rec["step"])
             train_progress.update(train_state["task"], completed=completed,
-                                  detail=f"{eps}{train_state['eval']} ({train_state['band']})")
+                                  detail=f"{eps}{train_state['eval']}{train_state['band']}")
 
     def show() -> None:
         # Started at the first news, so that a refusal prints nothing but its error.
@@ -475,20 +482,27 @@ def _parse_widths(text: str) -> list[int]:
 @handle_errors
 def train(
     dataset: str = typer.Option("mix", "--dataset", help="Dataset: its name in --run-dir, its id, or a path."),
+    algo: str = typer.Option("auto", "--algo", help="auto (from the dataset's actions) | discrete-cql (Discrete) | cql-sac (Box)."),
     sampler: str = typer.Option("uges", "--sampler", help="naive | uges | soa-only | expert-only | ratio."),
     threshold: str = typer.Option("auto", "--threshold", help="UGES eps: 'auto' (relative to sigma's running mean) or a positive number in units of Q."),
     threshold_scale: float = typer.Option(1.0, "--threshold-scale", help="With --threshold auto: expert batch when sigma > scale x running mean."),
     expert_ratio: float = typer.Option(0.5, "--expert-ratio", help="With --sampler ratio: expert share of every batch."),
     steps: int = typer.Option(50_000, "--steps", help="Gradient steps."),
     seed: int = typer.Option(0, "--seed", help="Seeds network init and the sampler."),
-    batch_size: int = typer.Option(32, "--batch-size"),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="\\[default: 32 discrete-cql, 256 cql-sac]"),
     n_critics: int = typer.Option(10, "--critics", help="Ensemble size M."),
-    n_quantiles: int = typer.Option(200, "--quantiles", help="QR-DQN quantiles per action (1 = mean Q)."),
-    lr: float = typer.Option(1e-4, "--lr", help="Critic learning rate."),
+    n_quantiles: int = typer.Option(200, "--quantiles", help="discrete-cql: QR-DQN quantiles per action (1 = mean Q)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Critic learning rate \\[default: 1e-4 discrete-cql, 3e-4 cql-sac]."),
     gamma: float = typer.Option(0.99, "--gamma"),
-    alpha: float = typer.Option(4.0, "--alpha", help="CQL conservative weight (d3rlpy's QR Atari setting)."),
-    target_update_interval: int = typer.Option(500, "--target-update", help="Steps between target-network copies."),
-    hidden: str = typer.Option("256,256", "--hidden", help="Hidden layer widths of each critic, comma-separated."),
+    alpha: Optional[float] = typer.Option(None, "--alpha", help="CQL conservative weight \\[default: 4 discrete-cql (d3rlpy's QR Atari setting), 5 cql-sac (d3rlpy's CQL)]."),
+    target_update_interval: int = typer.Option(500, "--target-update", help="discrete-cql: steps between target-network copies."),
+    hidden: str = typer.Option("256,256", "--hidden", help="Hidden layer widths of each critic (and of the cql-sac actor), comma-separated."),
+    actor_lr: Optional[float] = typer.Option(None, "--actor-lr", help="cql-sac: actor learning rate \\[default: 1e-4]."),
+    n_action_samples: int = typer.Option(10, "--action-samples", help="cql-sac: actions sampled per state for CQL's logsumexp."),
+    auto_alpha: bool = typer.Option(True, "--auto-alpha/--fixed-alpha", help="cql-sac: learn CQL's Lagrange multiplier (d3rlpy's default) or keep it at 1."),
+    alpha_threshold: float = typer.Option(10.0, "--alpha-threshold", help="cql-sac: the conservative gap the Lagrangian aims for."),
+    actor_reduction: str = typer.Option("min", "--actor-reduction", help="cql-sac: the actor maximises the min (pessimistic) or the mean of the M critics."),
+    precision: str = typer.Option("auto", "--precision", help="cql-sac: auto | fp32 | bf16 for the conservative term's sampled actions (auto: bf16 on CPUs with AVX512-BF16/AMX)."),
     eval_every: int = typer.Option(5000, "--eval-every", help="Steps between online evaluations (0: start and end only)."),
     eval_episodes: int = typer.Option(20, "--eval-episodes"),
     checkpoint_every: int = typer.Option(5000, "--checkpoint-every"),
@@ -500,7 +514,9 @@ def train(
     force: bool = typer.Option(False, "--force", help="Discard an existing run of the same name and start again."),
     run_dir: Path = typer.Option(Path("runs/default"), "--run-dir", help=RUN_DIR_HELP),
 ) -> None:
-    """Train discrete CQL (QR-DQN critics, an ensemble of M) offline, evaluating online as it goes.
+    """Train CQL on an ensemble of M critics offline, evaluating online as it goes.
+
+    Discrete actions: CQL on QR-DQN critics. Continuous (Box) actions: CQL-SAC.
 
     Prints the training run's folder on stdout.
     """
@@ -511,7 +527,8 @@ def train(
         dataset=dataset, sampler=sampler, threshold=threshold, threshold_scale=threshold_scale,
         expert_ratio=expert_ratio, steps=steps, seed=seed, batch_size=batch_size, n_critics=n_critics,
         n_quantiles=n_quantiles, lr=lr, gamma=gamma, alpha=alpha, target_update_interval=target_update_interval,
-        hidden=_parse_widths(hidden), eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every,
+        hidden=_parse_widths(hidden), algo=algo, actor_lr=actor_lr, n_action_samples=n_action_samples,
+        auto_alpha=auto_alpha, alpha_threshold=alpha_threshold, actor_reduction=actor_reduction, precision=precision, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every,
         log_every=log_every, name=name, device=device, resume=resume, force=force,
     )
     cfg.validate()

@@ -52,6 +52,7 @@ def evaluate(
     seed: int = EVAL_SEED,
     success_rule: SuccessRule | None = None,
     envs: list | None = None,
+    refs=None,
 ) -> EvalResult:
     """Run ``act`` (a batch of observations -> a batch of actions) for ``episodes`` episodes.
 
@@ -62,6 +63,8 @@ def evaluate(
         seed: base seed of the episodes' resets.
         success_rule: how success is decided (default: the env's ``is_success``).
         envs: env copies to reuse (at least ``episodes`` of them); made and closed here if None.
+        refs: reference scores for ``normalized_score`` (a ``ReferenceScores``);
+            default the env's own (:func:`uges_cli.envs.reference.reference_scores`).
     """
     rule = success_rule or SuccessRule()
     own = envs is None
@@ -90,7 +93,7 @@ def evaluate(
         if own:
             for e in envs:
                 e.close()
-    refs = reference_scores(env_id)
+    refs = refs if refs is not None else reference_scores(env_id)
     mean = float(returns.mean())
     return EvalResult(
         episodes=episodes,

@@ -1,4 +1,4 @@
-"""Policies that collect data: ``random``, ``scripted``, ``soa`` and ``human``.
+"""Policies that collect data: ``random``, ``scripted``, ``soa``, ``expert`` and ``human``.
 
 A collection policy is a callable ``policy(obs) -> action`` with ``reset(seed)``,
 called once before each episode so that a seeded episode is reproducible.
@@ -13,6 +13,11 @@ loaded from its agent file. It acts as it was evaluated when it was accepted:
 epsilon-greedy on the mean Q with the agent's ``rollout_epsilon`` (0.1 by
 default; greedy Monolith SOAs fail by spinning on the spot for whole episodes,
 which makes degenerate data), the epsilon draws seeded per episode by ``reset``.
+
+On MuJoCo (Box-action) envs ``soa`` and ``expert`` are snapshots of one SAC
+training run (:mod:`uges_cli.agents.sac_online`): :class:`SACPolicy` acts
+stochastically, as D4RL's SAC datasets were collected, its Gaussian noise drawn
+from a generator seeded per episode by ``reset``.
 """
 
 from __future__ import annotations
@@ -29,7 +34,10 @@ COLLECT_POLICIES = {
     "random": "uniformly random actions",
     "scripted": "the scripted near-optimal expert (Monolith only), a stand-in for human demos",
     "human": "a person drives with the keyboard in a window (Monolith only; needs a display)",
-    "soa": "a sub-optimal QR-DQN agent trained online to a fraction of optimal (--target), or --agent PATH",
+    "soa": ("a sub-optimal agent trained online to a share of the reference return (--target): QR-DQN on "
+            "Monolith, SAC on MuJoCo envs; or --agent PATH"),
+    "expert": ("a SAC agent trained online for the whole --agent-steps budget, acting stochastically "
+               "(MuJoCo envs only; Monolith's expert is scripted), or --agent PATH"),
 }
 #: Policies that exist only for Monolith (they read its true pose or drive its four actions).
 MONOLITH_ONLY = ("scripted", "human")
@@ -119,14 +127,64 @@ class SOAPolicy:
         return actions
 
 
+class SACPolicy:
+    """A SAC snapshot acting in one env, stochastically (``tanh(mu + std * noise)``) or by its mean action.
+
+    Args:
+        actor: a :class:`uges_cli.agents.sac_online.SACActor`.
+        env: the env it will act in (its spaces are checked against the actor's).
+        stochastic: sample actions (default, as D4RL's SAC datasets) or act ``tanh(mu)``.
+
+    Raises:
+        UgesError: the actor was trained for other observation or action spaces.
+    """
+
+    def __init__(self, actor: Any, env: gym.Env, stochastic: bool = True):
+        import numpy as np
+
+        from uges_cli.errors import UgesError
+
+        space, obs_space = env.action_space, env.observation_space
+        if (not isinstance(space, gym.spaces.Box) or space.shape != (actor.act_dim,)
+                or obs_space.shape != (actor.obs_dim,) or not np.allclose(space.low, actor.low)
+                or not np.allclose(space.high, actor.high)):
+            raise UgesError(f"the SAC snapshot acts on {actor.obs_dim}-D observations with {actor.act_dim} actions in "
+                            f"[{actor.low.min():g}, {actor.high.max():g}]; this env has {obs_space} and {space}")
+        self.actor = actor
+        self.stochastic = bool(stochastic)
+        self._np = np
+        self._dtype = space.dtype
+        self._rng = np.random.default_rng()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Seed the action noise of the next episode."""
+        self._rng = self._np.random.default_rng(seed)
+
+    def __call__(self, obs: Any) -> Any:
+        return self.act_batch(self._np.asarray(obs)[None], [self._rng])[0]
+
+    def act_batch(self, obs: Any, rngs: list) -> Any:
+        """Actions for ``k`` envs at once: ``obs [k, D]``, one generator per env (its episode's).
+
+        Each episode draws ``A`` standard normals per step from its own generator,
+        so its actions depend on its seed only, not on which episodes share the batch.
+        """
+        obs = self._np.asarray(obs)
+        if not self.stochastic:
+            return self.actor.deterministic(obs).astype(self._dtype)
+        noise = self._np.stack([rng.standard_normal(self.actor.act_dim) for rng in rngs])
+        return self.actor.stochastic(obs, noise).astype(self._dtype)
+
+
 def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
     """Build the collection policy ``name`` for ``env``.
 
     Args:
         name: a key of ``COLLECT_POLICIES``.
         env: the env it acts in.
-        agent: ``soa`` only: the agent file (or folder holding ``agent.pt``), or a
-            loaded ``SOAAgent``.
+        agent: ``soa``: the agent file (or folder holding ``agent.pt``), or a
+            loaded ``SOAAgent``; ``soa`` or ``expert`` on a MuJoCo env: a
+            :class:`uges_cli.agents.sac_online.SACActor` (the chosen snapshot).
 
     Raises:
         UsageError: unknown policy, ``human`` (see the module docstring),
@@ -134,6 +192,14 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
         UgesError: ``soa``: an agent file that is not one, or is for another env
             or observation mode.
     """
+    if name in ("soa", "expert") and agent is not None:
+        from uges_cli.agents.sac_online import SACActor
+
+        if isinstance(agent, SACActor):
+            return SACPolicy(agent, env)
+    if name == "expert":
+        raise UsageError("the expert policy needs a SAC snapshot (uges collect --policy expert trains one on a "
+                         "MuJoCo env, or --agent PATH names one)")
     if name == "soa":
         if agent is None:
             raise UsageError("the soa policy needs a trained agent: --agent PATH "

@@ -149,6 +149,13 @@ def _type_ok(value: Any, hint: Any) -> bool:
     return isinstance(value, hint) if isinstance(hint, type) else True
 
 
+def _is_float_hint(hint: Any) -> bool:
+    """``float`` or ``float | None``."""
+    if get_origin(hint) in (Union, types.UnionType):
+        return set(get_args(hint)) == {float, type(None)}
+    return hint is float
+
+
 def _describe(value: Any) -> str:
     kind = {bool: "boolean", int: "integer", float: "number", str: "string", list: "list", dict: "table"}.get(
         type(value), type(value).__name__)
@@ -189,7 +196,7 @@ def check_table(table: Any, schema: type, where: str, source: str, exclude: tupl
             raise UsageError(f"{source}: {where}.{key} must be {_type_name(hint_t)}, got {_describe(value)}")
         if key == "threshold" and not isinstance(value, str):
             value = f"{value:g}"
-        elif hint_t is float and isinstance(value, int):
+        elif _is_float_hint(hint_t) and isinstance(value, int):
             value = float(value)
         out[key] = value
     return out

@@ -1,8 +1,16 @@
-"""Learning is tested by learning: a short offline run on Monolith `state` must get clearly better."""
+"""Learning is tested by learning: short offline runs must get clearly better than their start.
+
+Discrete CQL on Monolith `state`; CQL-SAC on Pendulum-v1 (a small continuous task).
+"""
+
+import gymnasium as gym
+import numpy as np
 
 from uges_cli.commands.collect import CollectConfig, collect
 from uges_cli.commands.mix import MixConfig, mix
-from uges_cli.commands.train import TrainConfig, train
+from uges_cli.commands.train import TrainConfig, read_metrics, train
+from uges_cli.data.minari_io import write_dataset
+from uges_cli.rollout import SuccessRule, collect_episodes
 from uges_cli.runs import RunDir
 
 
@@ -18,3 +26,49 @@ def test_short_cql_run_beats_its_start(tmp_path):
     # an untrained greedy policy almost never reaches the monolith; the scripted expert always does
     assert end >= start + 0.4, (start, end)
     assert end >= 0.7, (start, end)
+
+
+class NoisySwingUp:
+    """Pendulum-v1 behaviour policy: energy pumping, PD control near the top, Gaussian noise.
+
+    Noise of 1.0 (half the torque range) keeps the data diverse: the controller alone
+    returns about -150, its noisy version about -175, an untrained actor about -1,500.
+    """
+
+    def __init__(self, noise: float):
+        self.noise = noise
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed=None):
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs):
+        cos, sin, vel = obs
+        if cos > 0.85:
+            u = -(8.0 * np.arctan2(sin, cos) + 1.5 * vel)
+        else:
+            energy = 0.5 * vel * vel + 15.0 * (cos - 1.0)  # 0 at rest upright
+            u = 2.0 * np.sign(vel) if energy < 0 else -0.5 * vel
+        return np.clip(np.array([u + self.noise * self.rng.normal()], dtype=np.float32), -2.0, 2.0)
+
+
+def test_short_cql_sac_run_on_pendulum_beats_its_start(tmp_path, one_thread):
+    env = gym.make("Pendulum-v1")
+    try:
+        episodes = list(collect_episodes(env, NoisySwingUp(1.0), seed=0, source="soa", success_rule=SuccessRule(),
+                                         episodes=30))
+        run = RunDir(tmp_path)
+        write_dataset(run.dataset_path("swing"), episodes, observation_space=env.observation_space,
+                      action_space=env.action_space, env_spec=env.spec, algorithm_name="swing-up",
+                      description="noisy swing-up controller", author="tests")
+    finally:
+        env.close()
+    result = train(TrainConfig(dataset="swing", sampler="naive", steps=2000, seed=0, n_critics=2, hidden=[64, 64],
+                               batch_size=64, gamma=0.95, lr=1e-3, actor_lr=1e-3, eval_every=500,
+                               eval_episodes=5, checkpoint_every=2000, log_every=500), run)
+    assert result.path.joinpath("config.json").exists()
+    evals = [r["return_mean"] for r in read_metrics(result.path / "metrics.jsonl") if r["kind"] == "eval"]
+    start, end = evals[0], evals[-1]
+    # untrained: the pendulum hangs, about -1,500; the behaviour data returns about -175
+    assert max(evals[1:]) >= start + 600, evals
+    assert end >= start + 300, evals

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from uges_cli.errors import UsageError
 from uges_cli.recipes import apply_overrides, demo_recipe, load_recipe, loads_recipe, parse_value
@@ -162,12 +163,25 @@ def test_bad_toml_and_missing_files(tmp_path):
         load_recipe(tmp_path / "missing.toml")
 
 
-@pytest.mark.parametrize("name", ["smoke", "monolith-state", "monolith-depth"])
+@pytest.mark.parametrize("name", ["smoke", "monolith-state", "monolith-depth", "halfcheetah-cpu", "ant-cpu"])
 def test_shipped_recipes_validate(name):
     r = load_recipe(RECIPES / f"{name}.toml")
     assert r.name == name and r.info.reproduces
     assert {"naive", "uges"} <= set(r.matrix.samplers)
     assert r.train_configs()
+
+
+@pytest.mark.parametrize("name", ["halfcheetah", "ant"])
+def test_full_scale_mujoco_recipes_validate_and_ask_for_a_gpu(name):
+    if not torch.cuda.is_available():
+        with pytest.raises(UsageError, match="no CUDA device here"):
+            load_recipe(RECIPES / f"{name}.toml")
+    on_cpu = ["train.device=cpu", "collect.expert.device=cpu", "collect.soa.device=cpu"]
+    r = load_recipe(RECIPES / f"{name}.toml", on_cpu)
+    cfgs = r.train_configs()
+    assert r.name == name and {"naive", "uges"} <= set(r.matrix.samplers)
+    # the paper's MuJoCo parameters
+    assert all(c.n_critics == 10 and c.batch_size == 256 and c.hidden == [256, 256] for c in cfgs)
 
 
 def test_embedded_demo_recipe_validates():

@@ -6,6 +6,7 @@ from uges_cli.algos.cql import (
     discrete_cql_penalty,
     ensemble_sigma,
 )
+from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner, continuous_cql_gap, reduce_ensemble
 from uges_cli.algos.qrdqn import (
     gather_action_quantiles,
     gather_actions,
@@ -16,6 +17,10 @@ from uges_cli.algos.qrdqn import (
 )
 
 __all__ = [
+    "CQLSACConfig",
+    "CQLSACLearner",
+    "continuous_cql_gap",
+    "reduce_ensemble",
     "DiscreteCQLConfig",
     "DiscreteCQLLearner",
     "discrete_cql_penalty",

@@ -23,7 +23,6 @@ import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Callable
 
 import numpy as np
@@ -146,7 +145,7 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
     """
     import torch
 
-    from uges_cli.commands.train import TrainConfig, _make_learner
+    from uges_cli.commands.train import TrainConfig, algo_for, make_learner
     from uges_cli.envs.make import make_env
 
     try:
@@ -167,14 +166,14 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
     env = make_env(env_id, **env_options)
     try:
         obs_shape = tuple(env.observation_space.shape)
-        n_actions = getattr(env.action_space, "n", None)
+        space = env.action_space
     finally:
         env.close()
-    if n_actions is None:
-        raise UgesError(f"{path}: {env_id} has continuous actions; this checkpoint is a discrete learner")
-    # _make_learner reads only the observation shape off the replay data.
-    shape_only = SimpleNamespace(observations=torch.empty((0, *obs_shape)))
-    learner = _make_learner(cfg, shape_only, int(n_actions))
+    # Checkpoints from before continuous control record no algo: they are discrete.
+    cfg.algo = saved.get("algo") or "discrete-cql"
+    if cfg.algo == "auto" or cfg.algo != algo_for(space):
+        raise UgesError(f"{path} is a {cfg.algo} checkpoint, which cannot act in {env_id} ({space} actions)")
+    learner = make_learner(cfg, obs_shape, space)
     try:
         learner.load_state_dict(state["learner"])
     except (RuntimeError, KeyError, ValueError) as exc:
@@ -248,6 +247,26 @@ def record_video(act: Callable[[np.ndarray], np.ndarray], env_id: str, env_optio
     return len(frames), total
 
 
+def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
+    """Reference scores for normalised returns: as the training run normalised them
+    (its dataset's ``ref_min_score`` / ``ref_max_score`` where the env has none)."""
+    from uges_cli.commands.train import dataset_reference_scores
+    from uges_cli.data.minari_io import open_dataset
+    from uges_cli.envs.reference import reference_scores
+
+    recorded = Path(str(saved.get("dataset_path", "")))
+    candidates = [recorded]
+    if ck.run_dir is not None:
+        candidates.insert(0, ck.run_dir / "datasets" / recorded.name)
+    for path in candidates:
+        if recorded.name and path.exists():
+            try:
+                return dataset_reference_scores(open_dataset(path).metadata, env_id)
+            except Exception:  # unreadable: fall back to the env's own references
+                break
+    return reference_scores(env_id)
+
+
 def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None,
                         video: Path | None = None, on_start: Callable[[Checkpoint], None] | None = None) -> EvalOutput:
     """Evaluate one checkpoint and write its JSON (and video); ``on_start`` once it has loaded."""
@@ -258,7 +277,7 @@ def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None
     act, saved, step, env_id, env_options = load_policy(ck.path, cfg.device, cfg.env)
     if on_start is not None:
         on_start(ck)
-    res = evaluate(act, env_id, env_options, cfg.episodes)
+    res = evaluate(act, env_id, env_options, cfg.episodes, refs=_training_refs(ck, saved, env_id))
     rec: dict[str, Any] = {
         "train_run": ck.train_dir.name,
         "checkpoint": str(ck.path),

@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from uges_cli.data.episodes import Episode
+from uges_cli.data.episodes import Episode, nonfinite_field
 from uges_cli.data.minari_io import DatasetReader, DatasetStats, dataset_id_for, open_dataset, write_dataset
 from uges_cli.data.mixing import (
     DEFAULT_RATIO,
@@ -248,6 +248,9 @@ def _mixed_episodes(
     for src in sources:
         indices = plan.selections[src.role].indices
         for i, ep in zip(indices, src.reader.iter_episodes(indices)):
+            bad = nonfinite_field(ep)
+            if bad:
+                raise UgesError(f"{src.reader.dataset_id}: episode {int(i)} has NaN or infinite values in its {bad}")
             ep.extra = {**ep.extra, "role": src.role, "origin": src.reader.dataset_id, "origin_episode": int(i)}
             yield ep
             if on_episode is not None:

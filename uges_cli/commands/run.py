@@ -137,7 +137,9 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
     cfg_path = out / "config.json"
     if cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
-        want = _plain(asdict(cfg))
+        # Options left to the learner's default (None, algo "auto") are resolved in config.json.
+        want = {k: v for k, v in _plain(asdict(cfg)).items()
+                if v is not None and not (k == "algo" and v == "auto")}
         diff = [k for k in _diff({k: saved.get(k) for k in want}, want, RESUMABLE_CHANGES)]
         if diff:
             detail = ", ".join(f"{k}: {saved.get(k)!r} -> {want.get(k)!r}" for k in diff)

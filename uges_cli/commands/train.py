@@ -1,5 +1,11 @@
 """``uges train``: offline CQL on a Q-ensemble with naive, UGES or baseline sampling.
 
+The learner follows the dataset's action space (``--algo auto``): Discrete
+actions train discrete CQL on QR-DQN critics (:mod:`uges_cli.algos.cql`), Box
+actions train CQL-SAC (:mod:`uges_cli.algos.cql_sac`). Options left at None take
+the learner's defaults (:data:`ALGO_DEFAULTS`: the paper's Monolith and MuJoCo
+parameters), and ``config.json`` records the resolved values.
+
 A training run lives in ``RUN/train/<name>/``::
 
     config.json            the resolved configuration (everything needed to rerun it)
@@ -28,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -44,24 +50,39 @@ from uges_cli.runs import RunDir, resolve_dataset
 from uges_cli.sampling import SAMPLERS, Threshold, make_sampler
 
 CHECKPOINT_FORMAT = 1
+ALGOS = ("auto", "discrete-cql", "cql-sac")
+#: Per-learner defaults of the options left at None (paper: Monolith; MuJoCo).
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "discrete-cql": {"batch_size": 32, "lr": 1e-4, "alpha": 4.0},
+    "cql-sac": {"batch_size": 256, "lr": 3e-4, "actor_lr": 1e-4, "alpha": 5.0},
+}
+#: Options that only one learner reads (a non-default value for the other is an error).
+DISCRETE_ONLY = {"n_quantiles": 200, "target_update_interval": 500}
+CONTINUOUS_ONLY = {"actor_lr": None, "n_action_samples": 10, "auto_alpha": True, "alpha_threshold": 10.0,
+                   "actor_reduction": "min", "precision": "auto"}
 #: Config fields that may differ between a run and its resume.
 RESUMABLE_CHANGES = ("steps", "resume", "force")
 
 
 @dataclass
 class TrainConfig:
-    """Options of ``uges train`` (defaults: the paper's Monolith parameters).
+    """Options of ``uges train`` (None: the learner's default, see ``ALGO_DEFAULTS``).
 
     Attributes:
         dataset: dataset name in the run, id or path.
+        algo: ``auto`` (from the dataset's action space), ``discrete-cql`` or ``cql-sac``.
         sampler: naive | uges | soa-only | expert-only | ratio.
         threshold: UGES's eps: ``auto`` or a positive number (units of Q).
         threshold_scale: with ``auto``, expert when sigma > scale x running mean of sigma.
         expert_ratio: with ``ratio``, the expert share of each batch.
         steps: gradient steps.
         seed: seeds network init and the sampler.
-        batch_size, n_critics (M), n_quantiles, lr, gamma, alpha (CQL weight),
-        target_update_interval, hidden: the learner's parameters.
+        batch_size, n_critics (M), lr (critic), gamma, alpha (CQL weight), hidden:
+            the learner's parameters.
+        n_quantiles, target_update_interval: discrete CQL only.
+        actor_lr, n_action_samples, auto_alpha (learn CQL's Lagrange multiplier),
+        alpha_threshold, actor_reduction (``min`` | ``mean`` over the ensemble),
+        precision (``auto`` | ``fp32`` | ``bf16``): CQL-SAC only.
         eval_every, eval_episodes: online evaluation schedule (0 = only at start and end).
         checkpoint_every: periodic checkpoints (``last.pt`` is written at each).
         log_every: steps per ``train`` metrics line.
@@ -70,20 +91,27 @@ class TrainConfig:
     """
 
     dataset: str = "mix"
+    algo: str = "auto"
     sampler: str = "uges"
     threshold: str = "auto"
     threshold_scale: float = 1.0
     expert_ratio: float = 0.5
     steps: int = 50_000
     seed: int = 0
-    batch_size: int = 32
+    batch_size: int | None = None
     n_critics: int = 10
     n_quantiles: int = 200
-    lr: float = 1e-4
+    lr: float | None = None
     gamma: float = 0.99
-    alpha: float = 4.0
+    alpha: float | None = None
     target_update_interval: int = 500
     hidden: list[int] = field(default_factory=lambda: [256, 256])
+    actor_lr: float | None = None
+    n_action_samples: int = 10
+    auto_alpha: bool = True
+    alpha_threshold: float = 10.0
+    actor_reduction: str = "min"
+    precision: str = "auto"
     eval_every: int = 5000
     eval_episodes: int = 20
     checkpoint_every: int = 5000
@@ -95,26 +123,59 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise UsageError on bad values."""
+        if self.algo not in ALGOS:
+            raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
         if self.sampler not in SAMPLERS:
             raise UsageError(f"unknown sampler {self.sampler!r} (known: {', '.join(SAMPLERS)})")
         Threshold.parse(self.threshold, self.threshold_scale)
         positive = ("steps", "batch_size", "n_critics", "n_quantiles", "target_update_interval",
-                    "checkpoint_every", "log_every", "eval_episodes")
+                    "checkpoint_every", "log_every", "eval_episodes", "n_action_samples")
         for key in positive:
-            if getattr(self, key) <= 0:
-                raise UsageError(f"--{key.replace('_', '-')} must be a positive number, got {getattr(self, key)}")
+            v = getattr(self, key)
+            if v is not None and v <= 0:
+                raise UsageError(f"--{key.replace('_', '-')} must be a positive number, got {v}")
         if self.eval_every < 0:
             raise UsageError(f"--eval-every must be >= 0, got {self.eval_every}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise UsageError(f"--lr must be a positive number, got {self.lr}")
+        for key in ("lr", "actor_lr"):
+            v = getattr(self, key)
+            if v is not None and not (v > 0 and math.isfinite(v)):
+                raise UsageError(f"--{key.replace('_', '-')} must be a positive number, got {v}")
         if not 0 < self.gamma <= 1:
             raise UsageError(f"--gamma must be in (0, 1], got {self.gamma}")
-        if self.alpha < 0:
+        if self.alpha is not None and not (self.alpha >= 0 and math.isfinite(self.alpha)):
             raise UsageError(f"--alpha must be >= 0, got {self.alpha}")
+        if not math.isfinite(self.alpha_threshold):
+            raise UsageError(f"--alpha-threshold must be a number, got {self.alpha_threshold}")
+        if self.actor_reduction not in ("min", "mean"):
+            raise UsageError(f"--actor-reduction must be min or mean, got {self.actor_reduction!r}")
+        from uges_cli.algos.cql_sac import PRECISIONS
+
+        if self.precision not in PRECISIONS:
+            raise UsageError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if not 0 <= self.expert_ratio <= 1:
             raise UsageError(f"--expert-ratio must be in [0, 1], got {self.expert_ratio}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise UsageError(f"--device {self.device}: no CUDA device here")
+
+    def resolved_for(self, action_space) -> "TrainConfig":
+        """A copy for the dataset's ``action_space``: ``algo`` decided, Nones filled.
+
+        Raises:
+            UsageError: ``--algo`` does not fit the action space, or an option of
+                the other learner was given.
+        """
+        algo = algo_for(action_space)
+        if self.algo not in ("auto", algo):
+            kind = "Discrete" if algo == "discrete-cql" else "continuous (Box)"
+            raise UsageError(f"--algo {self.algo} does not fit this dataset: its actions are {kind}; "
+                             f"use --algo {algo} (or auto)")
+        other = CONTINUOUS_ONLY if algo == "discrete-cql" else DISCRETE_ONLY
+        given = [k for k, default in other.items() if getattr(self, k) != default]
+        if given:
+            raise UsageError(f"{', '.join('--' + k.replace('_', '-') for k in given)}: not an option of "
+                             f"{algo} (the learner for this dataset's actions)")
+        filled = {k: v for k, v in ALGO_DEFAULTS[algo].items() if getattr(self, k) is None}
+        return replace(self, algo=algo, **filled)
 
     def run_name(self, dataset_name: str) -> str:
         return self.name or f"{dataset_name}-{self.sampler}-s{self.seed}"
@@ -142,21 +203,34 @@ class TrainResult:
 ProgressFn = Callable[[dict[str, Any]], None]
 
 
-def _learner_config(cfg: TrainConfig):
-    from uges_cli.algos.cql import DiscreteCQLConfig
+def algo_for(action_space) -> str:
+    """The learner for an action space: ``discrete-cql`` (Discrete) or ``cql-sac`` (1-D Box)."""
+    if hasattr(action_space, "n"):
+        return "discrete-cql"
+    shape = getattr(action_space, "shape", None)
+    if hasattr(action_space, "low") and shape is not None and len(shape) == 1:
+        return "cql-sac"
+    raise UsageError(f"uges trains on Discrete or 1-D Box actions, not {action_space}")
 
-    return DiscreteCQLConfig(
-        n_critics=cfg.n_critics, n_quantiles=cfg.n_quantiles, lr=cfg.lr, gamma=cfg.gamma,
-        alpha=cfg.alpha, target_update_interval=cfg.target_update_interval, hidden_sizes=tuple(cfg.hidden),
-        seed=cfg.seed, device=cfg.device,
-    )
 
+def make_learner(cfg: TrainConfig, obs_shape: tuple[int, ...], action_space):
+    """The learner of a resolved config (see ``TrainConfig.resolved_for``) for these spaces."""
+    if cfg.algo == "discrete-cql":
+        from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 
-def _make_learner(cfg: TrainConfig, data: ReplayData, n_actions: int):
-    from uges_cli.algos.cql import DiscreteCQLLearner
+        return DiscreteCQLLearner(obs_shape, int(action_space.n), DiscreteCQLConfig(
+            n_critics=cfg.n_critics, n_quantiles=cfg.n_quantiles, lr=cfg.lr, gamma=cfg.gamma,
+            alpha=cfg.alpha, target_update_interval=cfg.target_update_interval, hidden_sizes=tuple(cfg.hidden),
+            seed=cfg.seed, device=cfg.device))
+    from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 
-    obs_shape = tuple(data.observations.shape[1:])
-    return DiscreteCQLLearner(obs_shape, n_actions, _learner_config(cfg))
+    if len(obs_shape) != 1:
+        raise UsageError(f"cql-sac trains on state vectors; these observations have shape {obs_shape}")
+    return CQLSACLearner(obs_shape[0], action_space.low, action_space.high, CQLSACConfig(
+        n_critics=cfg.n_critics, hidden_sizes=tuple(cfg.hidden), actor_lr=cfg.actor_lr, critic_lr=cfg.lr,
+        alpha_lr=1e-4 if cfg.auto_alpha else 0.0, alpha_threshold=cfg.alpha_threshold,
+        conservative_weight=cfg.alpha, n_action_samples=cfg.n_action_samples, gamma=cfg.gamma,
+        actor_reduction=cfg.actor_reduction, precision=cfg.precision, seed=cfg.seed, device=cfg.device))
 
 
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
@@ -197,11 +271,11 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     ds_path = resolve_dataset(cfg.dataset, run)
     data = ReplayData.from_dataset(ds_path, device=cfg.device)
     reader = data.reader
-    if not hasattr(reader.action_space, "n"):
-        raise UsageError(f"{ds_path.name} has continuous actions; the discrete CQL learner needs Discrete actions")
+    cfg = cfg.resolved_for(reader.action_space)
     env_spec = reader.env_spec
     if env_spec is None:
         raise UgesError(f"{ds_path.name} records no env spec, so it cannot be evaluated online")
+    check_dataset_fits_env(ds_path.name, data, env_spec.id, dict(env_spec.kwargs))
     name = cfg.run_name(reader.dataset_id.rsplit("-v", 1)[0])
     out = run.train_dir(name)
     resolved = asdict(cfg)
@@ -241,12 +315,18 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
             f"{ds_path.name} has no {' and no '.join(missing)} ({data.roles.unassigned} transitions have no role; "
             f"roles come from `uges mix --soa ... --expert ...`)"
         )
+    soa_pool = data.roles.soa
+    if cfg.sampler == "naive" and data.roles.unassigned:
+        # Naive sampling is uniform over the whole dataset, role or no role (a
+        # dataset not made by `uges mix`, e.g. one collected or imported directly).
+        assigned = np.concatenate([data.roles.soa, data.roles.expert])
+        soa_pool = np.sort(np.concatenate([data.roles.soa, np.setdiff1d(np.arange(data.n), assigned)]))
     sampler = make_sampler(
-        cfg.sampler, data.roles.soa, data.roles.expert, cfg.batch_size, cfg.seed,
+        cfg.sampler, soa_pool, data.roles.expert, cfg.batch_size, cfg.seed,
         threshold=Threshold.parse(cfg.threshold, cfg.threshold_scale), expert_ratio=cfg.expert_ratio,
     )
     torch.manual_seed(cfg.seed)
-    learner = _make_learner(cfg, data, int(reader.action_space.n))
+    learner = make_learner(cfg, tuple(data.observations.shape[1:]), reader.action_space)
     log = _MetricsLog(out / "metrics.jsonl")
     start = 0
     if checkpoint is not None:
@@ -267,8 +347,10 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     def act(obs: np.ndarray) -> np.ndarray:
         return learner.act(torch.as_tensor(obs, device=cfg.device)).cpu().numpy()
 
+    refs = dataset_reference_scores(reader.metadata, env_id)
+
     def run_eval(step: int) -> dict[str, Any]:
-        res = evaluate(act, env_id, env_options, cfg.eval_episodes, envs=eval_envs).to_dict()
+        res = evaluate(act, env_id, env_options, cfg.eval_episodes, envs=eval_envs, refs=refs).to_dict()
         rec = {"kind": "eval", "step": step, **res}
         log.write(rec)
         if on_progress:
@@ -333,6 +415,65 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     return TrainResult(out, cfg.steps, last_eval, first_eval, sps)
 
 
+def dataset_reference_scores(metadata: dict[str, Any], env_id: str):
+    """The env's reference scores where uges has them (Monolith), else the dataset's
+    ``ref_min_score`` / ``ref_max_score`` (MuJoCo: the random policy and the expert
+    the data was collected against), else None."""
+    from uges_cli.envs.reference import ReferenceScores, reference_scores
+
+    own = reference_scores(env_id)
+    if own is not None:
+        return own
+    if metadata.get("ref_min_score") is None or metadata.get("ref_max_score") is None:
+        return None
+    return ReferenceScores(float(metadata["ref_min_score"]), float(metadata["ref_max_score"]),
+                           "dataset ref_min_score", "dataset ref_max_score", 0)
+
+
+def check_dataset_fits_env(name: str, data: ReplayData, env_id: str, env_options: dict[str, Any]) -> None:
+    """Raise UsageError when the dataset's spaces or actions do not fit the env it records.
+
+    Checked before anything is written: the same action space type and size,
+    Box bounds equal to the env's, and every dataset action inside them.
+    """
+    env = make_env(env_id, **env_options)
+    try:
+        space = env.action_space
+        obs_shape = tuple(env.observation_space.shape or ())
+    finally:
+        env.close()
+    ds_space = data.reader.action_space
+    if algo_for(space) != algo_for(ds_space):
+        raise UsageError(f"{name} has {ds_space} actions but its env {env_id} has {space}")
+    if tuple(data.observations.shape[1:]) != obs_shape:
+        raise UsageError(f"{name} has observations of shape {tuple(data.observations.shape[1:])}, "
+                         f"but {env_id} gives {obs_shape}")
+    if hasattr(space, "n"):
+        if int(ds_space.n) != int(space.n):
+            raise UsageError(f"{name} has {ds_space.n} actions but {env_id} has {space.n}")
+        bad = int(((data.actions < 0) | (data.actions >= int(space.n))).sum())
+        if bad:
+            raise UsageError(f"{name}: {bad} actions outside 0..{int(space.n) - 1}, the actions of {env_id}")
+        return
+    low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+    if ds_space.shape != space.shape or not (np.allclose(ds_space.low, low) and np.allclose(ds_space.high, high)):
+        raise UsageError(f"{name} records action bounds [{_fmt(ds_space.low)}, {_fmt(ds_space.high)}] but "
+                         f"{env_id} has [{_fmt(low)}, {_fmt(high)}]")
+    acts = data.actions.cpu().numpy()
+    tol = 1e-6 * np.maximum(1.0, np.abs(high - low))
+    outside = (acts < low - tol) | (acts > high + tol)
+    if outside.any():
+        i = int(np.flatnonzero(outside.any(axis=1))[0])
+        raise UsageError(f"{name}: {int(outside.any(axis=1).sum())} actions outside {env_id}'s bounds "
+                         f"[{_fmt(low)}, {_fmt(high)}] (first: transition {i}, {_fmt(acts[i])})")
+
+
+def _fmt(x) -> str:
+    x = np.asarray(x, dtype=np.float64).ravel()
+    vals = np.unique(x) if np.unique(x).size == 1 else x
+    return ", ".join(f"{v:g}" for v in vals)
+
+
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """All records of a metrics.jsonl file."""
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
@@ -348,4 +489,5 @@ def _mean_steps_per_s(path: Path) -> float:
     return float(np.median(rates)) if rates else float("nan")
 
 
-__all__ = ["TrainConfig", "TrainResult", "train", "read_metrics", "to_json"]
+__all__ = ["TrainConfig", "TrainResult", "train", "read_metrics", "to_json", "make_learner", "algo_for",
+           "check_dataset_fits_env", "ALGOS", "ALGO_DEFAULTS"]

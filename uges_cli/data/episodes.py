@@ -60,3 +60,12 @@ class Episode:
     def episode_return(self) -> float:
         """Undiscounted sum of rewards."""
         return float(np.sum(self.rewards, dtype=np.float64))
+
+
+def nonfinite_field(ep: Episode) -> str | None:
+    """The first of observations, actions, rewards holding NaN or inf, or None."""
+    for field_name in ("observations", "actions", "rewards"):
+        arr = np.asarray(getattr(ep, field_name))
+        if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+            return field_name
+    return None

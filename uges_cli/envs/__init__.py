@@ -8,7 +8,25 @@ import os
 # setdefault keeps a user's explicit choice (e.g. MUJOCO_GL=osmesa or glfw).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import sys  # noqa: E402
+
 import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+
+# Gymnasium's HalfCheetah and Ant models use the compiler attribute `settotalmass`,
+# which MuJoCo 3.4+ reports as deprecated every time such an env is made: dozens of
+# identical lines on stderr per command, about files uges does not own. That one
+# message is dropped; every other MuJoCo warning still goes to stderr as before.
+_IGNORED_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def _mujoco_warning(message: str) -> None:
+    if not any(message.startswith(m) for m in _IGNORED_WARNINGS):
+        print(f"WARNING: {message}", file=sys.stderr)
+
+
+if mujoco.get_mju_user_warning() is None:  # leave a handler someone else installed
+    mujoco.set_mju_user_warning(_mujoco_warning)
 
 MONOLITH_ID = "uges/Monolith-v0"
 

@@ -1,5 +1,6 @@
-"""Networks: observation encoders and the Q-ensemble."""
+"""Networks: observation encoders, the Q-ensembles (discrete and continuous) and the SAC actor."""
 
+from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor
 from uges_cli.nets.encoders import ConvEncoder, MLPEncoder, conv_output_shape, make_encoder
 from uges_cli.nets.ensemble import (
     CPU_LOOP_MIN_ROWS,
@@ -9,6 +10,9 @@ from uges_cli.nets.ensemble import (
 )
 
 __all__ = [
+    "ActionScaler",
+    "EnsembleContinuousCritic",
+    "TanhGaussianActor",
     "ConvEncoder",
     "MLPEncoder",
     "conv_output_shape",

@@ -117,19 +117,38 @@ class VectorizedMLP(nn.Module):
             return "batched"
         return "loop" if rows >= CPU_LOOP_MIN_ROWS else "batched"
 
-    def forward(self, x: Tensor) -> Tensor:
-        """``x``: ``[B, in]`` (shared by all members) or ``[M, B, in]`` -> ``[M, B, out]``."""
+    def forward(self, x: Tensor, compute_dtype: torch.dtype | None = None) -> Tensor:
+        """``x``: ``[B, in]`` (shared by all members) or ``[M, B, in]`` -> ``[M, B, out]``.
+
+        ``compute_dtype`` (e.g. ``torch.bfloat16``): the hidden layers run in that
+        dtype (weights cast per call, so gradients still reach the float32
+        parameters); the last layer and the output stay float32. None: all float32.
+        """
         last = len(self.layers) - 1
+        low = compute_dtype is not None and compute_dtype != torch.float32
+
+        def params(layer: VectorizedLinear, i: int) -> tuple[Tensor, Tensor]:
+            if low and i < last:
+                return layer.weight.to(compute_dtype), layer.bias.to(compute_dtype)
+            return layer.weight, layer.bias
+
+        if low:
+            x = x.to(compute_dtype)
         if self.resolve_impl(x.shape[-2], x.device) == "batched":
             for i, layer in enumerate(self.layers):
-                x = layer(x)
+                w, b = params(layer, i)
+                if i == last and low:
+                    x = x.float()
+                x = torch.baddbmm(b, x.expand(self.n_members, *x.shape) if x.dim() == 2 else x, w)
                 if i < last:
                     x = torch.relu_(x)  # baddbmm's backward does not need its output
             return x
         hs = [x] * self.n_members if x.dim() == 2 else list(x.unbind(0))
         for i, layer in enumerate(self.layers):
-            ws, bs = layer.weight.unbind(0), layer.bias.unbind(0)
-            hs = [torch.addmm(b, h, w) for h, w, b in zip(hs, ws, bs)]
+            w, b = params(layer, i)
+            if i == last and low:
+                hs = [h.float() for h in hs]
+            hs = [torch.addmm(bb, h, ww) for h, ww, bb in zip(hs, w.unbind(0), b.unbind(0))]
             if i < last:
                 hs = [torch.relu_(h) for h in hs]
         return torch.stack(hs)

@@ -1,0 +1,218 @@
+"""`uges train` on continuous actions (CQL-SAC): outputs, samplers, resume, eval, bad input."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from uges_cli.cli import app
+from uges_cli.commands.train import TrainConfig, read_metrics, train
+from uges_cli.data.episodes import Episode
+from uges_cli.data.minari_io import write_dataset
+from uges_cli.runs import RunDir
+
+runner = CliRunner()
+ENV = "Pendulum-v1"  # a small continuous task: 200-step episodes, actions in [-2, 2]
+TINY = ["--critics", "2", "--hidden", "16,16", "--batch-size", "16", "--action-samples", "2",
+        "--eval-episodes", "2"]
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def pendulum_run(tmp_path_factory):
+    rd = tmp_path_factory.mktemp("run")
+    for name, seed in (("soa", 0), ("expert", 1)):
+        r = run("collect", "--env", ENV, "--policy", "random", "--episodes", "3", "--seed", seed, "--name", name,
+                "--run-dir", rd)
+        assert r.exit_code == 0, r.output
+    r = run("mix", "--soa", "soa", "--expert", "expert", "--ratio", "2:1", "--run-dir", rd)
+    assert r.exit_code == 0, r.output
+    return rd
+
+
+def tiny_config(**kw):
+    base = dict(dataset="mix", sampler="uges", steps=30, n_critics=2, hidden=[16, 16], batch_size=16,
+                n_action_samples=2, eval_every=0, eval_episodes=2, checkpoint_every=10, log_every=10)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _flat(state, prefix=""):
+    if isinstance(state, dict):
+        out = {}
+        for k, v in state.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    if isinstance(state, (list, tuple)):
+        out = {}
+        for i, v in enumerate(state):
+            out.update(_flat(v, f"{prefix}{i}."))
+        return out
+    return {prefix: state}
+
+
+def _same(a, b):
+    fa, fb = _flat(a), _flat(b)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        if isinstance(fa[k], torch.Tensor):
+            assert torch.equal(fa[k], fb[k]), k
+        else:
+            assert fa[k] == fb[k], k
+
+
+@pytest.mark.parametrize("sampler", ["naive", "uges", "soa-only", "expert-only", "ratio"])
+def test_train_cql_sac_writes_run_and_resolves_defaults(pendulum_run, sampler):
+    r = run("train", "--dataset", "mix", "--sampler", sampler, "--steps", "20", "--eval-every", "10",
+            "--checkpoint-every", "10", "--log-every", "10", "--critics", "2", "--hidden", "16,16",
+            "--action-samples", "2", "--eval-episodes", "2", "--run-dir", pendulum_run)
+    assert r.exit_code == 0, r.output
+    out = pendulum_run / "train" / f"mix-{sampler}-s0"
+    cfg = json.loads((out / "config.json").read_text())
+    # left at None on the command line: the paper's MuJoCo parameters
+    assert cfg["algo"] == "cql-sac" and cfg["batch_size"] == 256 and cfg["lr"] == 3e-4
+    assert cfg["actor_lr"] == 1e-4 and cfg["alpha"] == 5.0 and cfg["env_id"] == ENV
+    recs = read_metrics(out / "metrics.jsonl")
+    trains = [x for x in recs if x["kind"] == "train"]
+    assert [t["step"] for t in trains] == [10, 20]
+    for t in trains:
+        for key in ("loss", "td_loss", "cql_loss", "q_mean", "sigma", "actor_loss", "temperature", "alpha",
+                    "expert_share"):
+            assert np.isfinite(t[key]), key
+    assert [e["step"] for e in recs if e["kind"] == "eval"] == [0, 10, 20]
+    shares = [t["expert_share"] for t in trains]
+    if sampler == "soa-only":
+        assert shares == [0.0, 0.0]
+    elif sampler == "expert-only":
+        assert shares == [1.0, 1.0]
+    elif sampler == "ratio":
+        assert all(s == pytest.approx(0.5, abs=0.07) for s in shares)
+    else:
+        assert all(0.0 <= s <= 1.0 for s in shares)
+
+
+def test_eval_acts_with_a_cql_sac_checkpoint(pendulum_run):
+    train(tiny_config(sampler="naive", name="for-eval", steps=10), RunDir(pendulum_run))
+    r = run("eval", pendulum_run / "train" / "for-eval", "--episodes", "2")
+    assert r.exit_code == 0, r.output
+    res = json.loads((pendulum_run / "eval" / "for-eval.json").read_text())
+    assert res["episodes"] == 2 and res["length_mean"] == 200 and res["return_mean"] < 0
+
+
+def test_resume_gives_the_same_result(pendulum_run):
+    rd = RunDir(pendulum_run)
+    full = train(tiny_config(name="full"), rd)
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(rec):
+        if rec["kind"] == "train" and rec["step"] >= 20:
+            raise Stop  # after the checkpoint at 10... and 20's line, before its checkpoint
+
+    with pytest.raises(Stop):
+        train(tiny_config(name="cut", checkpoint_every=10, log_every=5), rd, on_progress=interrupt)
+    resumed = train(tiny_config(name="cut", checkpoint_every=10, log_every=5, resume=True), rd)
+    ref = train(tiny_config(name="ref", checkpoint_every=10, log_every=5), rd)
+    _same(torch.load(ref.path / "last.pt", weights_only=True)["learner"],
+          torch.load(resumed.path / "last.pt", weights_only=True)["learner"])
+    assert full.steps == resumed.steps == 30
+
+
+def test_same_seed_same_run_other_seed_differs(pendulum_run):
+    rd = RunDir(pendulum_run)
+    a = train(tiny_config(steps=10, name="sa"), rd)
+    b = train(tiny_config(steps=10, name="sb"), rd)
+    c = train(tiny_config(steps=10, name="sc", seed=1), rd)
+    la, lb, lc = (torch.load(x.path / "last.pt", weights_only=True)["learner"] for x in (a, b, c))
+    _same(la, lb)
+    assert not torch.equal(la["actor"]["mlp.layers.0.weight"], lc["actor"]["mlp.layers.0.weight"])
+
+
+# ----------------------------------------------------------------------- bad input
+
+
+def _no_train_dir(rd, name):
+    return not (rd / "train" / name).exists()
+
+
+def test_discrete_learner_on_continuous_data_is_refused(pendulum_run):
+    r = run("train", "--dataset", "mix", "--algo", "discrete-cql", "--name", "bad1", *TINY, "--run-dir", pendulum_run)
+    assert r.exit_code == 2
+    assert "--algo discrete-cql does not fit" in r.output and "continuous" in r.output
+    assert "Traceback" not in r.output and _no_train_dir(pendulum_run, "bad1")
+
+
+def test_continuous_learner_on_discrete_data_is_refused(tmp_path):
+    assert run("collect", "--policy", "random", "--episodes", "2", "--run-dir", tmp_path).exit_code == 0
+    r = run("train", "--dataset", "random", "--algo", "cql-sac", "--sampler", "naive", "--name", "bad2",
+            "--run-dir", tmp_path)
+    assert r.exit_code == 2 and "Discrete" in r.output and "--algo discrete-cql" in r.output
+    r = run("train", "--dataset", "random", "--sampler", "naive", "--actor-lr", "1e-3", "--name", "bad3",
+            "--run-dir", tmp_path)
+    assert r.exit_code == 2 and "--actor-lr: not an option of discrete-cql" in r.output
+    assert _no_train_dir(tmp_path, "bad2") and _no_train_dir(tmp_path, "bad3")
+
+
+def test_discrete_only_option_on_continuous_data_is_refused(pendulum_run):
+    r = run("train", "--dataset", "mix", "--quantiles", "8", "--name", "bad4", *TINY, "--run-dir", pendulum_run)
+    assert r.exit_code == 2 and "--n-quantiles: not an option of cql-sac" in r.output
+    assert _no_train_dir(pendulum_run, "bad4")
+
+
+def _pendulum_episode(rng, actions=None, rewards=None, obs=None, length=20):
+    obs = rng.normal(size=(length + 1, 3)).astype(np.float32) if obs is None else obs
+    acts = rng.uniform(-2, 2, size=(length, 1)).astype(np.float32) if actions is None else actions
+    rew = -rng.uniform(0, 5, size=length) if rewards is None else rewards
+    truncs = np.zeros(length, dtype=bool)
+    truncs[-1] = True
+    return Episode(obs, acts, rew, np.zeros(length, dtype=bool), truncs, "soa", True)
+
+
+def _write(rd, name, episodes, action_space=None):
+    env = gym.make(ENV)
+    try:
+        write_dataset(RunDir(rd).dataset_path(name), episodes, observation_space=env.observation_space,
+                      action_space=action_space or env.action_space, env_spec=env.spec, algorithm_name="test",
+                      description="test data")
+    finally:
+        env.close()
+
+
+def test_action_bounds_that_do_not_match_the_env_are_refused(tmp_path, rng):
+    _write(tmp_path, "wide", [_pendulum_episode(rng)], action_space=gym.spaces.Box(-1.0, 1.0, (1,), np.float32))
+    r = run("train", "--dataset", "wide", "--sampler", "naive", "--name", "bad5", *TINY, "--run-dir", tmp_path)
+    assert r.exit_code == 2 and "action bounds [-1, 1]" in r.output and "Pendulum-v1 has [-2, 2]" in r.output
+    assert _no_train_dir(tmp_path, "bad5")
+
+
+def test_actions_outside_the_env_bounds_are_refused(tmp_path, rng):
+    acts = np.full((20, 1), 0.5, dtype=np.float32)
+    acts[7] = 3.5
+    _write(tmp_path, "out", [_pendulum_episode(rng, actions=acts)])
+    r = run("train", "--dataset", "out", "--sampler", "naive", "--name", "bad6", *TINY, "--run-dir", tmp_path)
+    assert r.exit_code == 2 and "1 actions outside Pendulum-v1's bounds" in r.output and "transition 7" in r.output
+    assert _no_train_dir(tmp_path, "bad6")
+
+
+@pytest.mark.parametrize("where", ["rewards", "observations", "actions"])
+def test_nan_or_inf_in_a_dataset_is_refused_by_train_and_mix(tmp_path, rng, where):
+    bad = _pendulum_episode(rng)
+    arr = getattr(bad, where)
+    arr.flat[3] = np.nan if where != "actions" else np.inf
+    _write(tmp_path, "good", [_pendulum_episode(rng)])
+    _write(tmp_path, "bad", [_pendulum_episode(rng), bad])
+    r = run("train", "--dataset", "bad", "--sampler", "naive", "--name", "bad7", *TINY, "--run-dir", tmp_path)
+    assert r.exit_code == 1 and f"episode 1 has NaN or infinite values in its {where}" in r.output
+    assert "Traceback" not in r.output and _no_train_dir(tmp_path, "bad7")
+    datasets_before = sorted(p.name for p in (tmp_path / "datasets").iterdir())
+    r = run("mix", "--soa", "bad", "--expert", "good", "--ratio", "2:1", "--include-unsuccessful",
+            "--run-dir", tmp_path)
+    assert r.exit_code == 1 and "NaN or infinite" in r.output, r.output
+    assert sorted(p.name for p in (tmp_path / "datasets").iterdir()) == datasets_before  # nothing written
