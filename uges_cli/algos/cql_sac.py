@@ -198,8 +198,9 @@ class CQLSACLearner:
         fused = dev.type in ("cpu", "cuda")  # one kernel per tensor (see algos.cql)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, fused=fused)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=fused)
-        self.temp_opt = torch.optim.Adam([self.log_temp], lr=cfg.temp_lr or 1.0)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr or 1.0)
+        # lr 0 = fixed (update() then never steps these)
+        self.temp_opt = torch.optim.Adam([self.log_temp], lr=cfg.temp_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
         self.target_entropy = -float(act_dim)
         self.compute_dtype = cfg.compute_dtype()
         self.num_updates = 0

@@ -41,7 +41,6 @@ from uges_cli.runs import RunDir, default_author
 _LABEL_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
 #: Options of ``CollectConfig`` that only the trained agents (``--policy soa`` or ``expert``) take.
 AGENT_OPTIONS = ("target", "agent", "agent_steps", "optimal", "agent_name", "device")
-SOA_OPTIONS = AGENT_OPTIONS  # the name before --policy expert existed
 #: The agent options that train an agent (meaningless with ``--agent``, which uses one as it is).
 TRAIN_OPTIONS = ("agent_steps", "agent_name", "device")
 #: Env ids whose action space is known without making the env (True: Box, SAC; False: discrete, QR-DQN).

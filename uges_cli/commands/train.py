@@ -57,9 +57,8 @@ ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
     "cql-sac": {"batch_size": 256, "lr": 3e-4, "actor_lr": 1e-4, "alpha": 5.0},
 }
 #: Options that only one learner reads (a non-default value for the other is an error).
-DISCRETE_ONLY = {"n_quantiles": 200, "target_update_interval": 500}
-CONTINUOUS_ONLY = {"actor_lr": None, "n_action_samples": 10, "auto_alpha": True, "alpha_threshold": 10.0,
-                   "actor_reduction": "min", "precision": "auto"}
+DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
+CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction", "precision")
 #: Config fields that may differ between a run and its resume.
 RESUMABLE_CHANGES = ("steps", "resume", "force")
 
@@ -170,7 +169,8 @@ class TrainConfig:
             raise UsageError(f"--algo {self.algo} does not fit this dataset: its actions are {kind}; "
                              f"use --algo {algo} (or auto)")
         other = CONTINUOUS_ONLY if algo == "discrete-cql" else DISCRETE_ONLY
-        given = [k for k, default in other.items() if getattr(self, k) != default]
+        defaults = {f.name: f.default for f in fields(self)}
+        given = [k for k in other if getattr(self, k) != defaults[k]]
         if given:
             raise UsageError(f"{', '.join('--' + k.replace('_', '-') for k in given)}: not an option of "
                              f"{algo} (the learner for this dataset's actions)")
@@ -469,8 +469,9 @@ def check_dataset_fits_env(name: str, data: ReplayData, env_id: str, env_options
 
 
 def _fmt(x) -> str:
+    """Bounds as text: one number when every dimension has the same, else all of them."""
     x = np.asarray(x, dtype=np.float64).ravel()
-    vals = np.unique(x) if np.unique(x).size == 1 else x
+    vals = x[:1] if np.all(x == x[0]) else x
     return ", ".join(f"{v:g}" for v in vals)
 
 

@@ -79,11 +79,20 @@ class VectorizedLinear(nn.Module):
         self.weight.uniform_(-bound, bound, generator=generator)
         self.bias.uniform_(-bound, bound, generator=generator)
 
-    def forward(self, x: Tensor) -> Tensor:
-        """Batched form; ``x`` is ``[M, B, in]`` or ``[B, in]`` (one input for all members)."""
+    def params(self, dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+        """``(weight, bias)``, cast to ``dtype`` when given (a differentiable cast:
+        gradients still reach the float32 parameters)."""
+        if dtype is None or dtype == self.weight.dtype:
+            return self.weight, self.bias
+        return self.weight.to(dtype), self.bias.to(dtype)
+
+    def forward(self, x: Tensor, dtype: torch.dtype | None = None) -> Tensor:
+        """Batched form; ``x`` is ``[M, B, in]`` or ``[B, in]`` (one input for all members),
+        computed in ``dtype`` (default: the parameters' own)."""
         if x.dim() == 2:
             x = x.expand(self.n_members, *x.shape)
-        return torch.baddbmm(self.bias, x, self.weight)
+        weight, bias = self.params(dtype)
+        return torch.baddbmm(bias, x, weight)
 
     def extra_repr(self) -> str:
         return f"n_members={self.n_members}, in={self.in_features}, out={self.out_features}"
@@ -125,30 +134,22 @@ class VectorizedMLP(nn.Module):
         parameters); the last layer and the output stay float32. None: all float32.
         """
         last = len(self.layers) - 1
-        low = compute_dtype is not None and compute_dtype != torch.float32
-
-        def params(layer: VectorizedLinear, i: int) -> tuple[Tensor, Tensor]:
-            if low and i < last:
-                return layer.weight.to(compute_dtype), layer.bias.to(compute_dtype)
-            return layer.weight, layer.bias
-
-        if low:
-            x = x.to(compute_dtype)
+        low = compute_dtype if compute_dtype not in (None, torch.float32) else None
+        # hidden layers in `low`, the output layer in float32
+        dtypes = [low] * last + [None]
+        if low is not None:
+            x = x.to(low)
         if self.resolve_impl(x.shape[-2], x.device) == "batched":
-            for i, layer in enumerate(self.layers):
-                w, b = params(layer, i)
-                if i == last and low:
-                    x = x.float()
-                x = torch.baddbmm(b, x.expand(self.n_members, *x.shape) if x.dim() == 2 else x, w)
+            for i, (layer, dtype) in enumerate(zip(self.layers, dtypes)):
+                x = layer(x.float() if i == last else x, dtype)
                 if i < last:
                     x = torch.relu_(x)  # baddbmm's backward does not need its output
             return x
         hs = [x] * self.n_members if x.dim() == 2 else list(x.unbind(0))
-        for i, layer in enumerate(self.layers):
-            w, b = params(layer, i)
-            if i == last and low:
-                hs = [h.float() for h in hs]
-            hs = [torch.addmm(bb, h, ww) for h, ww, bb in zip(hs, w.unbind(0), b.unbind(0))]
+        for i, (layer, dtype) in enumerate(zip(self.layers, dtypes)):
+            w, b = layer.params(dtype)
+            hs = [torch.addmm(bb, h.float() if i == last else h, ww)
+                  for h, ww, bb in zip(hs, w.unbind(0), b.unbind(0))]
             if i < last:
                 hs = [torch.relu_(h) for h in hs]
         return torch.stack(hs)
