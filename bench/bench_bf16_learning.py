@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.commands.train import TrainConfig, read_metrics, train
+from uges_cli.commands.train import TrainConfig, train
+from uges_cli.metrics_log import read_metrics
 from uges_cli.data.minari_io import write_dataset
 from uges_cli.rollout import SuccessRule, collect_episodes
 from uges_cli.runs import RunDir

@@ -27,11 +27,12 @@ import numpy as np
 import torch
 
 import uges_cli  # noqa: F401
-from uges_cli.agents.qrdqn_online import SOAConfig, load_agent, train_soa
+from uges_cli.agents.qrdqn_agent import load_agent
+from uges_cli.agents.qrdqn_online import SOAConfig, train_soa
 from uges_cli.data.minari_io import write_dataset
 from uges_cli.envs.make import make_env
 from uges_cli.policies import make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes, collect_episodes_lockstep
+from uges_cli.rollout import SuccessRule, collect_episodes
 
 from bench_collect import bare  # noqa: E402  (same folder: run as python bench/bench_collect_soa.py)
 
@@ -107,7 +108,7 @@ def main() -> None:
         return collect_episodes(env, policy, seed=0, source="soa", success_rule=rule, episodes=10**9)
 
     def lockstep():
-        return collect_episodes_lockstep(envs, policy, seed=0, source="soa", success_rule=rule, episodes=10**9)
+        return collect_episodes(envs, policy, seed=0, source="soa", success_rule=rule, episodes=10**9)
 
     rows = {"bare": [], "soa 1 env": [], "soa lockstep": [], "+ write": []}
     for _ in range(a.repeats):  # interleaved so that machine noise hits all alike

@@ -17,3 +17,11 @@ class UsageError(UgesError):
     """Bad command-line usage or option values. Exit code 2, like typer's own usage errors."""
 
     exit_code = 2
+
+
+class DiskError(UgesError):
+    """A write failed for want of room or permission (full disk, quota, read-only folder).
+
+    Raised after the partial output has been removed, so the message can promise
+    that nothing was kept. Exit code 1.
+    """

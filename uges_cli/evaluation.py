@@ -16,7 +16,7 @@ import numpy as np
 
 from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import reference_scores
-from uges_cli.rollout import SuccessRule, episode_seed
+from uges_cli.rollout import BatchFunction, EpisodeRecorder, SuccessRule, run_episodes
 
 #: Base seed of evaluation episodes (episode i resets with episode_seed(EVAL_SEED, i)).
 EVAL_SEED = 1_000_003
@@ -44,6 +44,13 @@ class EvalResult:
         return d
 
 
+def _outcome(rule: SuccessRule) -> Callable[[EpisodeRecorder], tuple[float, int, bool]]:
+    """(return, length, success) of a finished evaluation episode."""
+    def finish(rec: EpisodeRecorder) -> tuple[float, int, bool]:
+        return rec.running_return, rec.t, bool(rule(rec.running_return, rec.last_info, rec.complete))
+    return finish
+
+
 def evaluate(
     act: Callable[[np.ndarray], np.ndarray],
     env_id: str,
@@ -63,6 +70,7 @@ def evaluate(
         seed: base seed of the episodes' resets.
         success_rule: how success is decided (default: the env's ``is_success``).
         envs: env copies to reuse (at least ``episodes`` of them); made and closed here if None.
+            One env per episode, so that the policy's batch is every live episode.
         refs: reference scores for ``normalized_score`` (a ``ReferenceScores``);
             default the env's own (:func:`uges_cli.envs.reference.reference_scores`).
     """
@@ -70,29 +78,16 @@ def evaluate(
     own = envs is None
     envs = envs if envs is not None else [make_env(env_id, **env_options) for _ in range(episodes)]
     try:
-        obs = [None] * episodes
-        live = list(range(episodes))
-        returns = np.zeros(episodes)
-        lengths = np.zeros(episodes, dtype=np.int64)
-        success = np.zeros(episodes, dtype=bool)
-        for i in range(episodes):
-            obs[i], _ = envs[i].reset(seed=episode_seed(seed, i))
-        while live:
-            actions = act(np.stack([obs[i] for i in live]))
-            still = []
-            for i, a in zip(live, actions):
-                obs[i], r, term, trunc, info = envs[i].step(a)
-                returns[i] += r
-                lengths[i] += 1
-                if term or trunc:
-                    success[i] = rule(returns[i], info, True)
-                else:
-                    still.append(i)
-            live = still
+        # All episodes start at once, one per env copy: the policy sees one batch per step.
+        done = list(run_episodes(envs[:episodes], BatchFunction(act), _outcome(rule), lambda o: o[2],
+                                 seed=seed, episodes=episodes))
     finally:
         if own:
             for e in envs:
                 e.close()
+    returns = np.array([o[0] for o in done], dtype=np.float64)
+    lengths = np.array([o[1] for o in done], dtype=np.int64)
+    success = np.array([o[2] for o in done], dtype=bool)
     refs = refs if refs is not None else reference_scores(env_id)
     mean = float(returns.mean())
     return EvalResult(

@@ -8,7 +8,7 @@ which a per-step callable cannot express, so it is not made by
 :func:`make_policy`; :func:`uges_cli.teleop.record_demonstrations` runs its own
 episodes, and :func:`check_policy_env` tells whether an env has it.
 
-``soa`` is a trained sub-optimal agent (:mod:`uges_cli.agents.qrdqn_online`),
+``soa`` is a trained sub-optimal agent (:mod:`uges_cli.agents.qrdqn_agent`),
 loaded from its agent file. It acts as it was evaluated when it was accepted:
 epsilon-greedy on the mean Q with the agent's ``rollout_epsilon`` (0.1 by
 default; greedy Monolith SOAs fail by spinning on the spot for whole episodes,
@@ -75,7 +75,7 @@ class SOAPolicy:
     """A trained sub-optimal agent acting in one env: epsilon-greedy on its mean Q.
 
     Args:
-        agent: a loaded :class:`uges_cli.agents.qrdqn_online.SOAAgent`.
+        agent: a loaded :class:`uges_cli.agents.qrdqn_agent.SOAAgent`.
         env: the env it will act in (checked against the agent's).
         epsilon: rollout epsilon; default the agent's own ``rollout_epsilon``.
 
@@ -131,7 +131,7 @@ class SACPolicy:
     """A SAC snapshot acting in one env, stochastically (``tanh(mu + std * noise)``) or by its mean action.
 
     Args:
-        actor: a :class:`uges_cli.agents.sac_online.SACActor`.
+        actor: a :class:`uges_cli.agents.sac_agent.SACActor`.
         env: the env it will act in (its spaces are checked against the actor's).
         stochastic: sample actions (default, as D4RL's SAC datasets) or act ``tanh(mu)``.
 
@@ -184,7 +184,7 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
         env: the env it acts in.
         agent: ``soa``: the agent file (or folder holding ``agent.pt``), or a
             loaded ``SOAAgent``; ``soa`` or ``expert`` on a MuJoCo env: a
-            :class:`uges_cli.agents.sac_online.SACActor` (the chosen snapshot).
+            :class:`uges_cli.agents.sac_agent.SACActor` (the chosen snapshot).
 
     Raises:
         UsageError: unknown policy, ``human`` (see the module docstring),
@@ -193,7 +193,7 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
             or observation mode.
     """
     if name in ("soa", "expert") and agent is not None:
-        from uges_cli.agents.sac_online import SACActor
+        from uges_cli.agents.sac_agent import SACActor
 
         if isinstance(agent, SACActor):
             return SACPolicy(agent, env)
@@ -204,7 +204,7 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
         if agent is None:
             raise UsageError("the soa policy needs a trained agent: --agent PATH "
                              "(uges collect --policy soa trains one when none is given)")
-        from uges_cli.agents.qrdqn_online import SOAAgent, load_agent
+        from uges_cli.agents.qrdqn_agent import SOAAgent, load_agent
 
         return SOAPolicy(agent if isinstance(agent, SOAAgent) else load_agent(agent), env)
     if name == "random":

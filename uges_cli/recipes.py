@@ -27,21 +27,16 @@ value is read as a TOML value, and as a plain string when it is not one.
 
 from __future__ import annotations
 
-import copy
 import tomllib
-import types
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Union, get_args, get_origin, get_type_hints
+from typing import Any
 
-from uges_cli.commands.collect import CollectConfig
-from uges_cli.commands.mix import MixConfig
-from uges_cli.commands.train import TrainConfig
-from uges_cli.data.mixing import sweep_name
-from uges_cli.envs import MONOLITH_ID
+from uges_cli.config import CollectConfig, MixConfig, ReportOptions, TrainConfig
+from uges_cli.config.collect import MONOLITH_ID
+from uges_cli.config.schema import apply_overrides, check_table, parse_value
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.reporting import ReportOptions
 
 #: The recipe ``uges demo`` runs, shipped inside the package.
 DEMO_RECIPE = "demo.toml"
@@ -108,134 +103,8 @@ class TrainMatrix:
 COLLECT_MANAGED = ("env", "env_options", "name", "force")
 MIX_MANAGED = ("force",)
 TRAIN_MANAGED = ("dataset", "sampler", "seed", "name", "resume", "force")
-#: Recipe-friendly types: a UGES threshold may be written as a number (``threshold = 16``).
-TYPE_OVERRIDES = {"threshold": Union[str, float]}
-
-
-# --------------------------------------------------------------------------- type checks
-
-
-def _type_name(hint: Any) -> str:
-    origin = get_origin(hint)
-    if origin in (Union, types.UnionType):
-        parts = [_type_name(a) for a in get_args(hint) if a is not type(None)]
-        return " or ".join(parts)
-    if origin is list:
-        return f"a list of {_type_name(get_args(hint)[0]).removeprefix('a ').removeprefix('an ')}s"
-    if origin is dict:
-        return "a table"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
-
-
-def _type_ok(value: Any, hint: Any) -> bool:
-    if hint is Any:
-        return True
-    origin = get_origin(hint)
-    if origin in (Union, types.UnionType):
-        return any(_type_ok(value, a) for a in get_args(hint) if a is not type(None))
-    if hint is bool:
-        return isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is str:
-        return isinstance(value, str)
-    if origin is list:
-        (item,) = get_args(hint) or (Any,)
-        return isinstance(value, list) and all(_type_ok(v, item) for v in value)
-    if origin is dict:
-        return isinstance(value, dict)
-    return isinstance(value, hint) if isinstance(hint, type) else True
-
-
-def _is_float_hint(hint: Any) -> bool:
-    """``float`` or ``float | None``."""
-    if get_origin(hint) in (Union, types.UnionType):
-        return set(get_args(hint)) == {float, type(None)}
-    return hint is float
-
-
-def _describe(value: Any) -> str:
-    kind = {bool: "boolean", int: "integer", float: "number", str: "string", list: "list", dict: "table"}.get(
-        type(value), type(value).__name__)
-    text = repr(value)
-    return f"{text if len(text) <= 40 else text[:37] + '...'} ({kind})"
-
-
-def check_table(table: Any, schema: type, where: str, source: str, exclude: tuple[str, ...] = (),
-                extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Check a recipe table's keys and value types against a config dataclass.
-
-    Args:
-        table: the parsed TOML table.
-        schema: the dataclass whose fields are the allowed keys.
-        where: the table's dotted name, for messages (``train``, ``collect.soa``).
-        source: the recipe's name, for messages.
-        exclude: fields a recipe may not set.
-        extra: further allowed keys and their types.
-
-    Returns:
-        The table with numbers converted where the field is a float or a threshold.
-
-    Raises:
-        UsageError: an unknown key or a wrong type, naming the key.
-    """
-    if not isinstance(table, dict):
-        raise UsageError(f"{source}: {where} must be a table, got {_describe(table)}")
-    hints = {k: v for k, v in get_type_hints(schema).items() if k in {f.name for f in fields(schema)}}
-    allowed = {k: TYPE_OVERRIDES.get(k, v) for k, v in hints.items() if k not in exclude}
-    allowed.update(extra or {})
-    out = {}
-    for key, value in table.items():
-        if key not in allowed:
-            hint = " (set by uges run)" if key in exclude else ""
-            raise UsageError(f"{source}: unknown key {where}.{key}{hint} (known: {', '.join(sorted(allowed))})")
-        hint_t = allowed[key]
-        if not _type_ok(value, hint_t):
-            raise UsageError(f"{source}: {where}.{key} must be {_type_name(hint_t)}, got {_describe(value)}")
-        if key == "threshold" and not isinstance(value, str):
-            value = f"{value:g}"
-        elif _is_float_hint(hint_t) and isinstance(value, int):
-            value = float(value)
-        out[key] = value
-    return out
-
-
-# --------------------------------------------------------------------------- overrides
-
-
-def parse_value(text: str) -> Any:
-    """A ``--set`` value: a TOML value (``3``, ``true``, ``[0, 1]``, ``"x"``), else the text itself."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
-    """Apply ``key.path=value`` overrides to a parsed recipe (a copy is returned).
-
-    Raises:
-        UsageError: an override without ``=`` or whose path runs through a value that is not a table.
-    """
-    data = copy.deepcopy(data)
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise UsageError(f"--set takes key.path=value, got {item!r}")
-        parts = key.split(".")
-        if any(not p for p in parts):
-            raise UsageError(f"--set: bad key path {key!r}")
-        node = data
-        for i, p in enumerate(parts[:-1]):
-            nxt = node.setdefault(p, {})
-            if not isinstance(nxt, dict):
-                raise UsageError(f"--set {key}: {'.'.join(parts[: i + 1])} is {_describe(nxt)}, not a table")
-            node = nxt
-        node[parts[-1]] = parse_value(raw.strip())
-    return data
+#: What ``--set`` and this module's callers may import from here.
+__all__ = ["Recipe", "load_recipe", "loads_recipe", "demo_recipe", "parse_recipe", "apply_overrides", "parse_value"]
 
 
 # --------------------------------------------------------------------------- the recipe
@@ -273,8 +142,8 @@ class Recipe:
         if len(m.expert_trajectories) <= 1:
             return [m]
         return [
-            MixConfig(**{**asdict(m), "expert_trajectories": [k], "name": sweep_name(m.name, k)})
-            for k in m.expert_trajectories
+            MixConfig(**{**asdict(m), "expert_trajectories": [k], "name": name})
+            for k, name in zip(m.expert_trajectories, m.output_names())
         ]
 
     def dataset_names(self) -> list[str]:

@@ -1,19 +1,44 @@
-"""Rolling a policy out in an env, one :class:`Episode` at a time.
+"""The one rollout core: a policy acting in one or several envs, one :class:`EpisodeRecorder` per episode.
 
-Observations go straight into a buffer preallocated for the env's time limit,
-so a step costs the env step, the policy call and one row copy.
+Collection (:func:`collect_episodes`), evaluation (:func:`uges_cli.evaluation.evaluate`),
+videos and the reference scores all run their episodes through :func:`run_episodes`,
+so the seeding and recording rules live in one place:
+
+* episode ``i`` resets with ``episode_seed(seed, i)``, and a policy's own draws for
+  it come from that seed (``reset(seed)`` of a per-step policy, or a
+  ``default_rng(seed)`` handed to ``act_batch``), so an episode depends on its
+  index only, not on which env ran it or which episodes shared its batch;
+* with several envs the policy is called once per step on the stacked
+  observations of all live episodes (one batched forward pass for a network);
+* finished episodes are handed out in index order with the stopping rules of a
+  single env, so the episodes are those one env would give (up to float rounding
+  in batched matrix products, which could only flip an argmax on an exact tie);
+  at most ``len(envs) - 1`` episodes are run and dropped at the end.
+
+Gymnasium's vector envs are not used: they reset a finished sub-env without a
+seed of ours (or, with autoreset off, need a masked reset whose seeds are drawn
+for every sub-env), and they stack every sub-env each step, also the ones whose
+episode is over; keeping per-episode seeds exact is what makes collection and
+evaluation reproducible and paired, so the core steps a plain list of envs.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Protocol, Sequence, TypeVar
 
 import gymnasium as gym
 import numpy as np
 
 from uges_cli.data.episodes import Episode
 from uges_cli.envs.make import max_episode_steps
+from uges_cli.errors import UgesError
+
+T = TypeVar("T")
+
+
+class TooFewSuccesses(UgesError):
+    """``max_episodes`` ran out before ``successful`` episodes succeeded (the user raises it or changes policy)."""
 
 
 def episode_seed(base_seed: int, index: int) -> int:
@@ -52,19 +77,22 @@ class SuccessRule:
 class EpisodeRecorder:
     """Records one episode into buffers preallocated for the env's time limit.
 
-    Every collector (``run_episode``, the lockstep collector, the teleop recorder)
-    records through this class, so the recording rules live in one place: T+1
-    observations, and a step that ends the MDP is terminal even when the time limit
-    falls on it too (recording both would make tools such as d3rlpy reject the data).
+    Every rollout (the core here and the teleop recorder) records through this
+    class, so the recording rules live in one place: T+1 observations, and a step
+    that ends the MDP is terminal even when the time limit falls on it too
+    (recording both would make tools such as d3rlpy reject the data).
+    ``running_return`` adds the rewards up step by step, in the order evaluation
+    has always summed them (a pairwise sum can differ in the last bit).
     """
 
-    def __init__(self, env: gym.Env, first_obs: np.ndarray, seed: int | None):
+    def __init__(self, env: gym.Env, first_obs: np.ndarray, seed: int | None, index: int = 0):
         self.limit = max_episode_steps(env)
         first_obs = np.asarray(first_obs)
         space = env.action_space
         act_shape = space.shape or ()
         act_dtype = space.dtype if space.dtype is not None else np.int64
         self.seed = seed
+        self.index = index
         self.observations = np.empty((self.limit + 1, *first_obs.shape), dtype=first_obs.dtype)
         self.actions = np.empty((self.limit, *act_shape), dtype=act_dtype)
         self.rewards = np.zeros(self.limit, dtype=np.float64)
@@ -72,6 +100,7 @@ class EpisodeRecorder:
         self.truncations = np.zeros(self.limit, dtype=bool)
         self.observations[0] = first_obs
         self.t = 0
+        self.running_return = 0.0
         self.done = False
         self.complete = False  # ended by the env (terminated or truncated), not cut by us
         self.last_info: dict = {}
@@ -86,6 +115,7 @@ class EpisodeRecorder:
         t = self.t
         self.actions[t] = action
         self.rewards[t] = reward
+        self.running_return += float(reward)  # float64 whatever the env's reward dtype
         self.terminations[t] = terminated
         self.truncations[t] = truncated and not terminated
         self.t = t + 1
@@ -112,100 +142,103 @@ class EpisodeRecorder:
         )
 
 
-def run_episode(
-    env: gym.Env,
-    policy: Callable,
-    seed: int,
-    source: str,
-    success_rule: SuccessRule,
-) -> Episode:
-    """Roll ``policy`` out for one episode from ``env.reset(seed=seed)``."""
-    if hasattr(policy, "reset"):
-        policy.reset(seed)
-    obs, _ = env.reset(seed=seed)
-    rec = EpisodeRecorder(env, obs, seed)
-    while not rec.done:
-        action = policy(rec.obs)
-        obs, reward, terminated, truncated, info = env.step(action)
-        rec.add(action, obs, reward, terminated, truncated, info)
-    return rec.episode(source, success_rule)
+# --------------------------------------------------------------------------- how a policy is called
 
 
-def collect_episodes(
-    env: gym.Env,
-    policy: Callable,
-    *,
-    seed: int,
-    source: str,
-    success_rule: SuccessRule,
-    episodes: int | None = None,
-    successful: int | None = None,
-    max_episodes: int | None = None,
-    on_episode: Callable[[Episode], None] | None = None,
-    start_index: int = 0,
-) -> Iterator[Episode]:
-    """Yield episodes until ``episodes`` are collected or ``successful`` of them succeeded.
+class Actor(Protocol):
+    """What the core calls: ``begin`` when env slot ``k`` starts an episode, ``act`` each step."""
 
-    Raises:
-        RuntimeError: ``max_episodes`` reached before ``successful`` successes.
+    def begin(self, k: int, seed: int) -> None: ...
+
+    def act(self, obs: np.ndarray, slots: list[int]) -> Sequence[Any]: ...
+
+
+class BatchFunction:
+    """A deterministic batch policy ``obs [k, *obs_shape] -> actions [k, ...]`` (evaluation, videos)."""
+
+    def __init__(self, fn: Callable[[np.ndarray], Any]):
+        self.fn = fn
+
+    def begin(self, k: int, seed: int) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, slots: list[int]) -> Any:
+        return self.fn(obs)
+
+
+class SeededBatchPolicy:
+    """A policy with ``act_batch(obs, rngs)``: one generator per episode, ``default_rng(seed)``."""
+
+    def __init__(self, policy: Any, n_envs: int):
+        self.policy = policy
+        self.rngs: list[np.random.Generator | None] = [None] * n_envs
+
+    def begin(self, k: int, seed: int) -> None:
+        self.rngs[k] = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray, slots: list[int]) -> Any:
+        return self.policy.act_batch(obs, [self.rngs[k] for k in slots])
+
+
+class PerStepPolicy:
+    """A callable ``policy(obs) -> action`` with an optional ``reset(seed)``.
+
+    One env only: such a policy's state (its seeded generator) is one episode's.
     """
-    i = start_index
-    n_success = 0
-    while True:
-        if episodes is not None and i >= episodes:
-            return
-        if successful is not None and n_success >= successful:
-            return
-        if max_episodes is not None and i >= max_episodes:
-            raise RuntimeError(
-                f"only {n_success} successful trajectories after {i} episodes "
-                f"(wanted {successful}); raise --max-episodes or use a better policy"
-            )
-        ep = run_episode(env, policy, episode_seed(seed, i), source, success_rule)
-        n_success += int(ep.success)
-        i += 1
-        if on_episode is not None:
-            on_episode(ep)
-        yield ep
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+
+    def begin(self, k: int, seed: int) -> None:
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(seed)
+
+    def act(self, obs: np.ndarray, slots: list[int]) -> list[Any]:
+        return [self.policy(obs[0])]
 
 
-def collect_episodes_lockstep(
-    envs: list,
-    policy: Any,
+def actor_for(policy: Any, n_envs: int) -> Actor:
+    """The :class:`Actor` of a collection policy: batched when it has ``act_batch``, else per step (one env)."""
+    if hasattr(policy, "act_batch"):
+        return SeededBatchPolicy(policy, n_envs)
+    if n_envs != 1:
+        raise ValueError(f"a per-step policy ({type(policy).__name__}) runs in one env, not {n_envs}")
+    return PerStepPolicy(policy)
+
+
+# --------------------------------------------------------------------------- the core
+
+
+def run_episodes(
+    envs: Sequence[gym.Env],
+    actor: Actor,
+    finish: Callable[[EpisodeRecorder], T],
+    succeeded: Callable[[T], bool],
     *,
     seed: int,
-    source: str,
-    success_rule: SuccessRule,
     episodes: int | None = None,
     successful: int | None = None,
     max_episodes: int | None = None,
-    on_episode: Callable[[Episode], None] | None = None,
-) -> Iterator[Episode]:
-    """:func:`uges_cli.rollout.collect_episodes` for a policy with ``act_batch``, over ``len(envs)`` envs at once.
+    on_episode: Callable[[T], None] | None = None,
+) -> Iterator[T]:
+    """Yield ``finish(recorder)`` of each episode in index order until ``episodes`` ran or ``successful`` succeeded.
 
-    Episode ``i`` still resets with ``episode_seed(seed, i)`` and its policy draws
-    come from ``default_rng(episode_seed(seed, i))`` (what ``policy.reset`` seeds),
-    episodes are yielded in index order, and the stopping rules are those of
-    ``collect_episodes``, so the dataset is the one a single env would give (up
-    to float rounding in batched matrix products, which could only flip an
-    argmax on an exact tie). The policy's network runs once per step for all
-    live envs. Measured on Monolith ``state`` (2-core CPU, ``bench/bench_collect_soa.py``):
-    a bare env step is ~75 us; the SOA's forward pass through ``learner.act``
-    ~70 us for one observation and ~11 us per observation in a batch of 16, and
-    with the quantile mean folded into the last layer (what ``SOAPolicy`` runs
-    for states) ~20 us and ~3 us; rollouts run at 10-20% over bare stepping
-    here against 50-60% with one env. At most ``len(envs) - 1`` episodes are
-    run and dropped at the end. Runs best with one torch thread (``collect``
-    sets it): the batches are small and a second thread only adds
-    synchronisation (10x slower when other jobs share the cores).
+    Args:
+        envs: the envs to run side by side (one is fine).
+        actor: how the policy is called (see :func:`actor_for`, :class:`BatchFunction`).
+        finish: turns a finished episode's recorder into what is yielded.
+        succeeded: whether a yielded item counts towards ``successful``.
+        seed: base seed; episode ``i`` resets with ``episode_seed(seed, i)``.
+        episodes, successful, max_episodes: the stopping rules.
+        on_episode: called with each item just before it is yielded.
 
     Raises:
-        RuntimeError: ``max_episodes`` reached before ``successful`` successes.
+        TooFewSuccesses: ``max_episodes`` reached before ``successful`` successes.
     """
     n_launched = 0
     n_finished_ok = 0  # successes among finished episodes, in any order
-    finished: dict[int, Episode] = {}
-    slots: list[tuple[int, np.random.Generator, EpisodeRecorder] | None] = [None] * len(envs)
+    finished: dict[int, T] = {}
+    slots: list[EpisodeRecorder | None] = [None] * len(envs)
 
     def may_launch() -> bool:
         if episodes is not None and n_launched >= episodes:
@@ -221,8 +254,9 @@ def collect_episodes_lockstep(
         i = n_launched
         n_launched += 1
         s = episode_seed(seed, i)
+        actor.begin(k, s)
         obs, _ = envs[k].reset(seed=s)
-        slots[k] = (i, np.random.default_rng(s), EpisodeRecorder(envs[k], obs, s))
+        slots[k] = EpisodeRecorder(envs[k], obs, s, index=i)
 
     for k in range(len(envs)):
         if may_launch():
@@ -230,37 +264,63 @@ def collect_episodes_lockstep(
     next_yield = 0
     n_success = 0
     while True:
-        live = [k for k, sl in enumerate(slots) if sl is not None]
+        live = [k for k, rec in enumerate(slots) if rec is not None]
         if live:
-            obs = np.stack([slots[k][2].obs for k in live])
-            actions = policy.act_batch(obs, [slots[k][1] for k in live])
+            obs = np.stack([slots[k].obs for k in live])
+            actions = actor.act(obs, live)
             for k, action in zip(live, actions):
-                index, _, rec = slots[k]
+                rec = slots[k]
                 if rec.add(action, *envs[k].step(action)):
-                    ep = rec.episode(source, success_rule)
-                    finished[index] = ep
-                    n_finished_ok += int(ep.success)
+                    item = finish(rec)
+                    finished[rec.index] = item
+                    n_finished_ok += int(succeeded(item))
                     slots[k] = None
                     if may_launch():
                         launch(k)
-        # Hand out finished episodes in index order, with collect_episodes' checks.
+        # Hand out finished episodes in index order, with a single env's stopping checks.
         while True:
             if episodes is not None and next_yield >= episodes:
                 return
             if successful is not None and n_success >= successful:
                 return
             if max_episodes is not None and next_yield >= max_episodes:
-                raise RuntimeError(
+                raise TooFewSuccesses(
                     f"only {n_success} successful trajectories after {next_yield} episodes "
                     f"(wanted {successful}); raise --max-episodes or use a better policy"
                 )
             if next_yield not in finished:
                 break
-            ep = finished.pop(next_yield)
-            n_success += int(ep.success)
+            item = finished.pop(next_yield)
+            n_success += int(succeeded(item))
             next_yield += 1
             if on_episode is not None:
-                on_episode(ep)
-            yield ep
+                on_episode(item)
+            yield item
         if not live and not finished:
             return  # nothing running and nothing left to hand out (cannot happen with the checks above)
+
+
+def collect_episodes(
+    envs: gym.Env | Sequence[gym.Env],
+    policy: Any,
+    *,
+    seed: int,
+    source: str,
+    success_rule: SuccessRule,
+    episodes: int | None = None,
+    successful: int | None = None,
+    max_episodes: int | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> Iterator[Episode]:
+    """Yield recorded :class:`Episode` objects of ``policy`` until ``episodes`` ran or ``successful`` succeeded.
+
+    ``envs`` is one env or several; a policy with ``act_batch`` (a trained agent)
+    runs in all of them side by side, any other policy in one.
+
+    Raises:
+        TooFewSuccesses: ``max_episodes`` reached before ``successful`` successes.
+    """
+    envs = [envs] if isinstance(envs, gym.Env) else list(envs)
+    return run_episodes(envs, actor_for(policy, len(envs)), lambda rec: rec.episode(source, success_rule),
+                        lambda ep: ep.success, seed=seed, episodes=episodes, successful=successful,
+                        max_episodes=max_episodes, on_episode=on_episode)

@@ -23,25 +23,39 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import fcntl
+import functools
 import json
 import os
 import platform
 import shlex
 import subprocess
 import sys
+import threading
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Iterator
 
 from uges_cli.data.minari_io import base_name, dataset_id_for, is_dataset_dir, version_of
 from uges_cli.errors import UgesError
-from uges_cli.fsutil import atomic_write_json
+from uges_cli.fsutil import atomic_write_json, clean_stale_temps
+from uges_cli.names import check_name, safe_child  # noqa: F401  (names that become paths)
 
 MANIFEST = "manifest.json"
 DATASETS = "datasets"
 AGENTS = "agents"
 TRAIN = "train"
 EVAL = "eval"
+#: Held with the lock file: one manifest writer at a time among this process's threads.
+_THREAD_LOCK = threading.Lock()
+
+
+def _fresh_thread_lock() -> None:
+    global _THREAD_LOCK
+    _THREAD_LOCK = threading.Lock()  # a child forked while another thread held it must not inherit it held
+
+
+os.register_at_fork(after_in_child=_fresh_thread_lock)
+
 #: Packages whose versions go in every manifest entry.
 TRACKED_PACKAGES = ("uges", "torch", "numpy", "gymnasium", "mujoco", "minari", "h5py", "typer", "rich")
 
@@ -60,14 +74,39 @@ class RunDir:
         return self.path / DATASETS
 
     def dataset_path(self, name: str) -> Path:
-        """Where the dataset called ``name`` is (or would be) stored."""
-        return self.datasets_dir / dataset_id_for(name)
+        """Where the dataset called ``name`` is (or would be) stored.
+
+        Raises:
+            UsageError: ``name`` could lead outside ``datasets/`` (see :mod:`uges_cli.names`).
+        """
+        return safe_child(self.datasets_dir, dataset_id_for(check_name(name, "dataset name")), "dataset name")
 
     def agent_dir(self, name: str) -> Path:
-        return self.path / AGENTS / name
+        """``RUN/agents/<name>``; raises UsageError for a name that could lead outside it."""
+        return safe_child(self.path / AGENTS, name, "agent name")
 
     def train_dir(self, name: str) -> Path:
-        return self.path / TRAIN / name
+        """``RUN/train/<name>``; raises UsageError for a name that could lead outside it."""
+        return safe_child(self.path / TRAIN, name, "training run name")
+
+    def prepare_to_write(self) -> list[Path]:
+        """What every command does before it writes here.
+
+        Refuses a damaged manifest first, so nothing is written that could not be
+        recorded, then removes the temporary outputs of uges processes that died
+        (see :func:`uges_cli.fsutil.clean_stale_temps`).
+
+        Returns:
+            The temporary outputs removed.
+
+        Raises:
+            UgesError: ``manifest.json`` is not a readable uges manifest.
+        """
+        m = self.manifest()
+        if not isinstance(m, dict) or not isinstance(m.get("entries", []), list):
+            raise UgesError(f"{self.path / MANIFEST} is not a uges manifest (no list of entries); "
+                            f"move it away to start a fresh record")
+        return clean_stale_temps(self.path)
 
     def eval_dir(self) -> Path:
         return self.path / EVAL
@@ -103,14 +142,20 @@ class RunDir:
             return {"uges_manifest": 1, "entries": []}
         try:
             return json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
             raise UgesError(f"{p} is not readable JSON ({exc})") from None
 
     @contextlib.contextmanager
     def _lock(self) -> Iterator[None]:
+        """Exclusive use of the manifest: across processes and machines (a lock on ``RUN/.lock``)
+        and across this process's threads (where a shared file system's locks are per process)."""
         self.path.mkdir(parents=True, exist_ok=True)
-        with open(self.path / ".lock", "w") as fh:
-            fcntl.flock(fh, fcntl.LOCK_EX)
+        with _THREAD_LOCK, open(self.path / ".lock", "a") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX)
+            except OSError as exc:
+                raise UgesError(f"cannot lock {self.path / '.lock'} ({exc.strerror}): the run directory must be "
+                                f"on a file system with file locks") from None
             try:
                 yield
             finally:
@@ -178,6 +223,7 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+@functools.lru_cache(maxsize=None)  # the code a process runs is the code it started with
 def git_commit() -> str | None:
     """The commit of the checkout uges runs from, with ``-dirty`` when it has changes; None outside git."""
     here = Path(__file__).resolve().parent

@@ -35,6 +35,12 @@ put ``render_mode`` into the env spec recorded in the dataset. So the camera is
 shown at a readable size whatever the observation mode; in image modes the
 observation itself (what the agent will learn from) is shown beside it.
 
+On an X server with Mesa, SDL's window surface is kept in software
+(``SDL_FRAMEBUFFER_ACCELERATION=0`` while the window is open): an accelerated
+one would open a GLX context beside MuJoCo's EGL one, and Mesa aborts the
+process with ``BadAccess ... X_GLXMakeCurrent``. SDL's dummy driver never shows
+this, so the tests also drive the recorder under Xvfb with real key events.
+
 Testing headless: set ``SDL_VIDEODRIVER=dummy`` and give an event source, a
 callable ``source(status) -> iterable of pygame events`` that replaces
 ``pygame.event.wait()``. ``record_demonstrations(event_source=...)`` takes one
@@ -98,6 +104,9 @@ KEY_HELP: dict[str, str] = {
 #: Side of each view at ``window_scale=1``, in screen pixels.
 VIEW_PIXELS = 256
 _MAX_SCALE = 4.0
+_MIN_WIDTH = 560
+# SDL's software framebuffer for the window surface (see _Window.__init__).
+_SDL_SOFTWARE = {"SDL_FRAMEBUFFER_ACCELERATION": "0"}
 # Cameras of the Monolith model (uges_cli/envs/assets/monolith.xml).
 _EGO_CAMERA, _TOP_CAMERA = "ego", "top"
 
@@ -201,16 +210,26 @@ class _Window:
             self.panels.append(("observation: rgb", "obs_rgb"))
         if self.obs_mode in ("depth", "rgbd"):
             self.panels.append(("observation: depth", "obs_depth"))
+        # MuJoCo's renderer holds a GL context (EGL by default); an SDL window surface
+        # with framebuffer acceleration creates a second, GLX one on the same X
+        # display, and Mesa then aborts the process with "BadAccess X_GLXMakeCurrent".
+        # The views are blitted numpy frames, so SDL's software framebuffer costs nothing.
+        self._saved_env = {k: os.environ.get(k) for k in _SDL_SOFTWARE}
+        os.environ.update(_SDL_SOFTWARE)
         pygame.display.init()
         pygame.font.init()
         self.font = pygame.font.Font(None, max(14, round(20 * min(scale, 1.5))))
         self.line = self.font.get_linesize()
         self.gap = 6
-        self.text_lines = 4 + len(KEY_HELP)
         width = len(self.panels) * (self.px + self.gap) + self.gap
+        self.width = max(width, _MIN_WIDTH)  # room for the key help
+        # Room for the status text at its longest (wrapped to the window's width), so
+        # nothing is ever cut at the edge, whatever the numbers or the operator's name.
+        self.text_lines = len(self._wrap(_longest_status(env, operator)))
         height = self.line + self.px + self.gap + self.text_lines * self.line + 2 * self.gap
-        width = max(width, 560)  # room for the key help
-        self.screen = pygame.display.set_mode((width, height))
+        self.screen = pygame.display.set_mode((self.width, height))
+        #: Each line of text of the last draw and where it went (all inside the window).
+        self.drawn_text: list[tuple[str, pygame.Rect]] = []
         pygame.display.set_caption(f"uges teleop: {operator}")
         pygame.key.set_repeat()  # off: one press is one step, holding a key does not repeat
 
@@ -244,31 +263,46 @@ class _Window:
         depth = obs[-1]  # depth is the last plane in depth and rgbd modes
         return self._surface(np.repeat(depth[:, :, None], 3, axis=2), smooth=False)
 
+    def _wrap(self, lines: list[tuple[list[str], tuple[int, int, int]]]) -> list[tuple[str, tuple[int, int, int]]]:
+        """Lay out ``(fields, colour)`` lines to the window's width: fields stay whole where they fit."""
+        room = self.width - 2 * self.gap
+        out = []
+        for fields, colour in lines:
+            current = ""
+            for f in fields:
+                joined = f"{current}{_FIELD_SEP}{f}" if current else f
+                if self.font.size(joined)[0] <= room:
+                    current = joined
+                    continue
+                if current:
+                    out.append((current, colour))
+                current = f
+                while self.font.size(current)[0] > room:  # one field wider than the window: break it
+                    cut = len(current) - 1
+                    while cut > 1 and self.font.size(current[:cut])[0] > room:
+                        cut -= 1
+                    out.append((current[:cut], colour))
+                    current = current[cut:]
+            out.append((current, colour))
+        return out
+
     def draw(self, status: TeleopStatus, obs: np.ndarray) -> None:
         """Redraw everything for the current state."""
+        lines = self._wrap(_status_lines(status, status.env.unwrapped.robot_pose(), max_episode_steps(status.env)))
+        if len(lines) > self.text_lines:  # longer than foreseen: grow the window rather than cut text
+            self.text_lines = len(lines)
+            height = self.line + self.px + self.gap + self.text_lines * self.line + 2 * self.gap
+            self.screen = pygame.display.set_mode((self.width, height))
         self.screen.fill((24, 24, 28))
-        white, grey, accent = (235, 235, 235), (160, 160, 170), (255, 200, 80)
+        grey = _GREY
         for i, (title, key) in enumerate(self.panels):
             x = self.gap + i * (self.px + self.gap)
             self.screen.blit(self.font.render(title, True, grey), (x, 2))
             self.screen.blit(self._panel_image(key, obs), (x, self.line))
         y = self.line + self.px + self.gap
-        x0, y0, yaw = status.env.unwrapped.robot_pose()
-        dx, dy = MONOLITH_XY[0] - x0, MONOLITH_XY[1] - y0
-        bearing = math.degrees(wrap_angle(math.atan2(dy, dx) - yaw))
-        limit = max_episode_steps(status.env)
-        lines = [
-            (f"operator {status.operator}   attempt {status.attempt + 1}   kept {status.kept} "
-             f"({status.successful} successful)   target {status.target} {status.target_kind}", white),
-            (f"step {status.step}/{limit}   x {x0:+.2f} m   y {y0:+.2f} m   yaw {math.degrees(yaw):+.0f} deg   "
-             f"distance {math.hypot(dx, dy):.2f} m   monolith {abs(bearing):.0f} deg "
-             f"{'left' if bearing > 0 else 'right'}", white),
-            (status.message, accent),
-            ("", white),
-            *((f"{k}: {v}", grey) for k, v in KEY_HELP.items()),
-        ]
+        self.drawn_text = []
         for text, colour in lines:
-            self.screen.blit(self.font.render(text, True, colour), (self.gap, y))
+            self.drawn_text.append((text, self.screen.blit(self.font.render(text, True, colour), (self.gap, y))))
             y += self.line
         pygame.display.flip()
 
@@ -277,6 +311,44 @@ class _Window:
             r.close()
         self._renderers.clear()
         pygame.display.quit()
+        for k, v in self._saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+_WHITE, _GREY, _ACCENT = (235, 235, 235), (160, 160, 170), (255, 200, 80)
+_FIELD_SEP = "   "
+
+
+def _status_lines(status: TeleopStatus, pose: tuple[float, float, float],
+                  limit: int) -> list[tuple[list[str], tuple[int, int, int]]]:
+    """The status panel's text as ``(fields, colour)`` lines; fields are wrapped as units."""
+    x0, y0, yaw = pose
+    dx, dy = MONOLITH_XY[0] - x0, MONOLITH_XY[1] - y0
+    bearing = math.degrees(wrap_angle(math.atan2(dy, dx) - yaw))
+    return [
+        ([f"operator {status.operator}", f"attempt {status.attempt + 1}",
+          f"kept {status.kept} ({status.successful} successful)", f"target {status.target} {status.target_kind}"],
+         _WHITE),
+        ([f"step {status.step}/{limit}", f"x {x0:+.2f} m", f"y {y0:+.2f} m", f"yaw {math.degrees(yaw):+.0f} deg",
+          f"distance {math.hypot(dx, dy):.2f} m", f"monolith {abs(bearing):.0f} deg {'left' if bearing > 0 else 'right'}"],
+         _WHITE),
+        ([status.message], _ACCENT),
+        ([""], _WHITE),
+        *(([f"{k}: {v}"], _GREY) for k, v in KEY_HELP.items()),
+    ]
+
+
+def _longest_status(env: gym.Env, operator: str) -> list[tuple[list[str], tuple[int, int, int]]]:
+    """The status text with every number at its widest, to size the window once."""
+    limit = max_episode_steps(env)
+    big = 10**5 - 1
+    status = TeleopStatus(env=env, operator=operator, target=big, target_kind="successful", attempt=big,
+                          step=limit, kept=big, successful=big,
+                          message=f"episode {big} kept: no success in {limit} steps")
+    return _status_lines(status, (-88.88, -88.88, -math.pi * 179 / 180), limit)
 
 
 # What an attempt ended with.

@@ -116,3 +116,90 @@ def test_bad_human_input(tmp_path, args, message):
     assert message in r.output and "Traceback" not in r.output
     datasets = tmp_path / "run" / "datasets"
     assert not datasets.exists() or not list(datasets.iterdir())
+
+
+# --- the real thing: `uges collect --policy human` on an X server (Xvfb with Mesa), keys typed by xdotool ---
+
+XDOTOOL_KEYS = {LEFT: "Left", RIGHT: "Right", FORWARD: "Up", BACKWARD: "Down"}
+
+
+def start_xvfb():
+    """Start Xvfb on a free display number; returns (process, ':N'), or skips when Xvfb is absent."""
+    import os
+    import select
+    import shutil
+    import subprocess
+
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
+    r, w = os.pipe()
+    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(w)
+    number = b""
+    while not number.endswith(b"\n") and select.select([r], [], [], 30)[0]:  # Xvfb writes it once listening
+        chunk = os.read(r, 64)
+        if not chunk:
+            break
+        number += chunk
+    os.close(r)
+    number = number.decode().strip()
+    if not number:
+        proc.kill()
+        raise RuntimeError("Xvfb did not start")
+    return proc, f":{number}"
+
+
+def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path):
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    import gymnasium as gym
+
+    from uges_cli.rollout import episode_seed
+
+    xvfb, display = start_xvfb()
+    if shutil.which("xdotool") is None:
+        xvfb.kill()
+        pytest.skip("xdotool is not installed (Debian: apt-get install xdotool); CI installs it")
+    # The keys: the scripted expert's actions from the first start pose of --seed 4.
+    env = gym.make("uges/Monolith-v0")
+    env.reset(seed=episode_seed(4, 0))
+    actions, done = [], False
+    while not done:
+        actions.append(expert_action(*env.unwrapped.robot_pose()))
+        done = any(env.step(actions[-1])[2:4])
+    env.close()
+    child_env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
+    child_env.update(DISPLAY=display, MUJOCO_GL="egl")
+    uges = [sys.executable, "-c", "import sys; from uges_cli.cli import main; sys.argv[0] = 'uges'; main()"]
+    cmd = [*uges, "collect", "--policy", "human", "--episodes", "1", "--seed", "4", "--operator", "xvfb",
+           "--window-scale", "0.5", "--run-dir", str(tmp_path / "run")]
+    child = subprocess.Popen(cmd, env=child_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        xdo = {"env": child_env, "capture_output": True, "text": True, "timeout": 30}
+        window, deadline = "", time.monotonic() + 90
+        while not window:  # the window, found by its _NET_WM_PID (--name misses UTF-8 titles in some locales)
+            assert child.poll() is None, child.communicate()[1][-2000:]  # died before showing a window
+            assert time.monotonic() < deadline, "no teleop window in 90 s"
+            time.sleep(0.2)
+            found = subprocess.run(["xdotool", "search", "--pid", str(child.pid)], **xdo)
+            window = found.stdout.split()[0] if found.returncode == 0 and found.stdout.split() else ""
+        subprocess.run(["xdotool", "windowfocus", "--sync", window], check=True, **xdo)
+        for a in actions:  # one press = one step; the recorder redraws between presses
+            subprocess.run(["xdotool", "key", XDOTOOL_KEYS[a]], check=True, **xdo)
+            time.sleep(0.03)
+        out, err = child.communicate(timeout=90)
+    finally:
+        if child.poll() is None:
+            child.kill()
+        xvfb.kill()
+        xvfb.wait()
+    assert child.returncode == 0 and "X Error" not in err, err[-2000:]
+    ds = open_dataset(out.strip().splitlines()[-1])
+    ep = next(ds.iter_episodes())
+    assert ds.total_episodes == 1 and ds.episode_metadata()[0]["success"]
+    assert [int(a) for a in ep.actions] == [int(a) for a in actions]

@@ -88,7 +88,7 @@ def test_collect_depth_images(tmp_path):
         (["--episodes", "1", "--successful", "1"], 2, "exactly one of"),
         (["--obs", "smell", "--episodes", "1"], 2, "obs"),
         (["--env", "HalfCheetah-v5", "--policy", "scripted", "--episodes", "1"], 2, "no scripted policy"),
-        (["--name", "bad name", "--episodes", "1"], 1, "invalid dataset name"),
+        (["--name", "bad name", "--episodes", "1"], 2, "invalid dataset name"),  # typed wrong: 2
         (["--policy", "random", "--successful", "5", "--max-episodes", "2"], 1, "only"),
     ],
 )

@@ -1,7 +1,7 @@
 """``uges eval``, ``uges report``, ``uges run`` and ``uges demo`` through the command line.
 
 A tiny real training run (seconds) gives the checkpoints; the report's numbers are
-tested on synthetic logs in tests/unit/test_reporting.py.
+tested on synthetic logs in tests/unit/test_reporting.py, its figures in tests/unit/test_plots.py.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def test_eval_bad_input(run_copy, tmp_path):
 
 
 def test_eval_mp4_needs_an_ffmpeg_backend(run_copy, tmp_path):
-    from uges_cli.commands.eval import mp4_available
+    from uges_cli.rollout_video import mp4_available
 
     mp4 = tmp_path / "x.mp4"
     r = invoke("eval", run_copy / "train" / "mix-naive-s0", "--episodes", 1, "--video", mp4)
@@ -158,6 +158,17 @@ def test_report_on_a_trained_run(run_copy):
     assert r.exit_code == 0 and (run_copy / "elsewhere" / "curves.png").exists()
 
 
+def test_report_figure_formats(run_copy):
+    r = invoke("report", run_copy, "--n-boot", 10, "--format", "svg", "--format", "pdf,png")
+    assert r.exit_code == 0, r.output
+    out = run_copy / "report"
+    assert {p.name for p in out.iterdir() if p.stem == "curves"} == {"curves.svg", "curves.pdf", "curves.png"}
+    assert "plot:" in r.output and "curves.svg" in r.output  # the first format asked for
+    r = invoke("report", run_copy, "--n-boot", 10, "--format", "svg", "--out", run_copy / "svg-only")
+    assert r.exit_code == 0, r.output
+    assert sorted(p.suffix for p in (run_copy / "svg-only").iterdir()) == [".csv", ".json", ".md", ".svg"]
+
+
 def test_report_bad_input(run_copy, tmp_path):
     other = tmp_path / "other"
     shutil.copytree(run_copy, other)
@@ -171,6 +182,9 @@ def test_report_bad_input(run_copy, tmp_path):
     assert r.exit_code == 1 and "no run directory" in one_line_error(r)
     r = invoke("report", run_copy, "--metric", "speed")
     assert r.exit_code == 2 and "unknown metric" in one_line_error(r)
+    r = invoke("report", run_copy, "--format", "png,gif")
+    assert r.exit_code == 2 and "unknown --format 'gif' (known: png, svg, pdf)" in one_line_error(r)
+    assert not (run_copy / "report").exists()  # refused before writing anything
 
 
 # --------------------------------------------------------------------------- run, demo

@@ -142,12 +142,15 @@ def test_existing_run_and_config_mismatch(mixed_run):
     before = (mixed_run / "train" / "dup" / "last.pt").read_bytes()
     r = run(*args, "--run-dir", mixed_run)
     assert r.exit_code == 1 and "already exists" in r.output
-    r = run(*args, "--resume", "--lr", "0.5", "--run-dir", mixed_run)
-    assert r.exit_code == 1 and "config differs in lr" in r.output
+    r = run(*args, "--resume", "--lr", "0.5", "--run-dir", mixed_run)  # config.json fixes --lr: refused
+    assert r.exit_code == 2 and "with a different --lr" in r.output
     assert (mixed_run / "train" / "dup" / "last.pt").read_bytes() == before
     r = run(*args[:2], "30", *args[3:], "--resume", "--run-dir", mixed_run)  # more steps: allowed
     assert r.exit_code == 0, r.output
     assert torch.load(mixed_run / "train" / "dup" / "last.pt", weights_only=True)["step"] == 30
+    r = run("train", "--resume", mixed_run / "train" / "dup", "--steps", "40")  # the folder is enough
+    assert r.exit_code == 0, r.output
+    assert torch.load(mixed_run / "train" / "dup" / "last.pt", weights_only=True)["step"] == 40
 
 
 def test_cli_defaults_match_the_config_defaults():

@@ -9,7 +9,8 @@ import torch
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
-from uges_cli.commands.train import TrainConfig, read_metrics, train
+from uges_cli.commands.train import TrainConfig, train
+from uges_cli.metrics_log import read_metrics
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_io import write_dataset
 from uges_cli.runs import RunDir
@@ -162,7 +163,7 @@ def test_continuous_learner_on_discrete_data_is_refused(tmp_path):
 
 def test_discrete_only_option_on_continuous_data_is_refused(pendulum_run):
     r = run("train", "--dataset", "mix", "--quantiles", "8", "--name", "bad4", *TINY, "--run-dir", pendulum_run)
-    assert r.exit_code == 2 and "--n-quantiles: not an option of cql-sac" in r.output
+    assert r.exit_code == 2 and "--quantiles: not an option of cql-sac" in r.output
     assert _no_train_dir(pendulum_run, "bad4")
 
 

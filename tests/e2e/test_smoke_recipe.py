@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
 from uges_cli.errors import UgesError
+from uges_cli.executors import InProcessExecutor
 from uges_cli.recipes import load_recipe
 from uges_cli.runs import RunDir
 
@@ -68,7 +69,7 @@ def test_the_killed_run_stopped_inside_a_training_run(smoke_run):
     run, state, _ = smoke_run
     assert state["step_at_kill"] == load_recipe(SMOKE).train.get("checkpoint_every")
     kinds = [k for k, _ in state["done_before"]]
-    assert kinds == ["collect", "collect", "mix", "mix", "train"]  # the first training run finished
+    assert kinds == ["collect", "collect", "mix", "mix", "train", "eval"]  # the first cell finished
 
 
 def test_the_rerun_skips_completed_steps_and_resumes(smoke_run):
@@ -107,10 +108,41 @@ def test_a_third_run_has_nothing_left_but_the_report(smoke_run):
 
 def test_a_changed_recipe_is_refused_not_mixed_in(smoke_run):
     run, _, _ = smoke_run
+    before = {p: p.read_bytes() for p in run.path.rglob("*") if p.is_file()}
     with pytest.raises(UgesError, match=r"dataset .*soa-v0 was made with another config \(seed: 1 -> 5\)"):
         run_recipe(load_recipe(SMOKE, ["collect.soa.seed=5"]), run)
     with pytest.raises(UgesError, match=r"training run .* exists with another config \(n_critics: 2 -> 3\)"):
         run_recipe(load_recipe(SMOKE, ["train.n_critics=3"]), run)
+    # refused before anything is written: recipe.json still records what the run holds
+    assert {p: p.read_bytes() for p in run.path.rglob("*") if p.is_file()} == before
+
+
+def test_an_unreadable_checkpoint_is_named_not_loaded(smoke_run):
+    run, _, _ = smoke_run
+    victim = run.train_dir("mix-e1-naive-s0") / "last.pt"
+    saved = victim.read_bytes()
+    try:
+        victim.write_bytes(saved[: len(saved) // 2])  # a truncated checkpoint
+        with pytest.raises(UgesError, match=r"last.pt is not a uges checkpoint .*it was not loaded"):
+            run_recipe(load_recipe(SMOKE), run)
+    finally:
+        victim.write_bytes(saved)
+
+
+class _Unshared(InProcessExecutor):
+    """An executor whose workers do not see the run directory."""
+
+    def storage_token_needed(self):
+        return True
+
+    def check_storage(self, token):
+        raise UgesError("the run directory is not shared with the worker on elsewhere")
+
+
+def test_a_run_refused_by_its_workers_leaves_no_folder(tmp_path):
+    with pytest.raises(UgesError, match="not shared with the worker"):
+        run_recipe(load_recipe(SMOKE), RunDir(tmp_path / "new"), executor=_Unshared(1))
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_eval_on_a_tiny_trained_checkpoint(smoke_run, tmp_path):

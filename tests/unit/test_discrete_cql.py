@@ -65,7 +65,7 @@ def test_ensemble_sigma_is_population_std():
 def test_default_config_is_the_papers_monolith_setup():
     cfg = DiscreteCQLConfig()
     assert (cfg.n_critics, cfg.n_quantiles, cfg.lr, cfg.gamma) == (10, 200, 1e-4, 0.99)
-    assert cfg.alpha == 10.0 and cfg.target_update_interval == 500
+    assert cfg.alpha == 4.0 and cfg.target_update_interval == 500
     with pytest.raises(ValueError):
         DiscreteCQLConfig(n_critics=0)
 
@@ -76,7 +76,7 @@ def test_update_returns_finite_metrics_and_sigma(m):
     metrics = learner.update(random_batch())
     assert set(metrics) == {"loss", "td_loss", "cql_loss", "q_mean", "sigma"}
     assert all(isinstance(v, float) and math.isfinite(v) for v in metrics.values())
-    assert metrics["loss"] == pytest.approx(metrics["td_loss"] + 10.0 * metrics["cql_loss"],
+    assert metrics["loss"] == pytest.approx(metrics["td_loss"] + DiscreteCQLConfig().alpha * metrics["cql_loss"],
                                             rel=1e-5)
     if m == 1:
         assert metrics["sigma"] == 0.0

@@ -8,21 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from uges_cli.agents.qrdqn_online import (
-    AGENT_FILE,
-    CONFIG_FILE,
-    TRAINING_FILE,
-    LinearEpsilon,
-    NStepReplay,
-    SOAConfig,
-    load_agent,
-    train_soa,
-)
+from uges_cli.agents.qrdqn_agent import AGENT_FILE, load_agent
+from uges_cli.agents.qrdqn_online import CONFIG_FILE, TRAINING_FILE, LinearEpsilon, SOAConfig, train_soa
+from uges_cli.agents.replay import ReplayBuffer
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.evaluation import evaluate
 from uges_cli.policies import RandomPolicy, SOAPolicy, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes, collect_episodes_lockstep
+from uges_cli.rollout import SuccessRule, collect_episodes
 
 ENV = "uges/Monolith-v0"
 #: Fixed test evaluation set, apart from the training's own evaluation seeds.
@@ -44,7 +37,7 @@ def tiny_config(**kw) -> SOAConfig:
 
 def test_nstep_replay_terminated_and_truncated_episodes():
     g = 0.5
-    buf = NStepReplay(capacity=16, obs_shape=(1,), obs_dtype=np.float32, n_step=3, gamma=g)
+    buf = ReplayBuffer(capacity=16, obs_shape=(1,), obs_dtype=np.float32, n_step=3, gamma=g)
     obs = [np.array([float(i)], np.float32) for i in range(10)]
     # episode A: 4 steps, rewards 1, 2, 3, 4, terminated at the end
     for t in range(4):
@@ -70,12 +63,12 @@ def test_nstep_replay_terminated_and_truncated_episodes():
 
 
 def test_nstep_replay_ring_wraps_and_round_trips():
-    buf = NStepReplay(capacity=5, obs_shape=(2,), obs_dtype=np.uint8, n_step=1, gamma=0.9)
+    buf = ReplayBuffer(capacity=5, obs_shape=(2,), obs_dtype=np.uint8, n_step=1, gamma=0.9)
     for t in range(7):
         buf.add(np.full(2, t, np.uint8), 0, float(t), np.full(2, t + 1, np.uint8), False, False)
     assert len(buf) == 5 and buf.pos == 2
     np.testing.assert_array_equal(buf.obs[:, 0], [5, 6, 2, 3, 4])  # the two oldest were overwritten
-    other = NStepReplay(capacity=5, obs_shape=(2,), obs_dtype=np.uint8, n_step=1, gamma=0.9)
+    other = ReplayBuffer(capacity=5, obs_shape=(2,), obs_dtype=np.uint8, n_step=1, gamma=0.9)
     other.load_state_dict(buf.state_dict())
     for k in ("obs", "next_obs", "rewards", "discount"):
         np.testing.assert_array_equal(getattr(other, k), getattr(buf, k))
@@ -218,7 +211,7 @@ def test_lockstep_collection_equals_one_env(trained):
     rule = SuccessRule()
     one = list(collect_episodes(envs[0], policy, seed=5, source="soa", success_rule=rule, successful=6,
                                 max_episodes=100))
-    many = list(collect_episodes_lockstep(envs, policy, seed=5, source="soa", success_rule=rule, successful=6,
+    many = list(collect_episodes(envs, policy, seed=5, source="soa", success_rule=rule, successful=6,
                                           max_episodes=100))
     for e in envs:
         e.close()

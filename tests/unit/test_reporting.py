@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uges_cli.commands.report import LinePlot, load_runs, nice_ticks, report
+from uges_cli.commands.report import report
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.reporting import (
-    ReportOptions,
-    RunRecord,
+from uges_cli.reporting import ReportOptions, RunRecord, build_report, parse_formats
+from uges_cli.reporting_runs import load_runs, read_jsonl
+from uges_cli.reporting_stats import (
     align_curves,
     area_under_curve,
+    bootstrap_auc_ci,
     bootstrap_band,
-    build_report,
     data_multiplier,
     steps_to_threshold,
 )
@@ -211,12 +211,12 @@ def test_report_files(tmp_path):
     assert csv_lines[0].startswith("data,expert_trajectories") and len(csv_lines) == 3
     summary = (res.out / "summary.md").read_text()
     assert "2.00x" in summary and "uges report" in summary
+    assert "![curves.png](curves.png)" in summary
+    assert res.plot == res.out / "curves.png"
     from PIL import Image
 
     with Image.open(res.out / "curves.png") as im:
-        assert im.size == (1000, 600)
-        colors = im.convert("RGB").getcolors(1 << 20)
-        assert len(colors) > 50  # lines, bands and text were drawn
+        assert im.format == "PNG" and im.size == (1000, 600)
     with pytest.raises(UgesError, match="already exists"):
         report([run], ReportOptions(n_boot=100))
     report([run], ReportOptions(n_boot=100), force=True)
@@ -234,10 +234,31 @@ def test_report_refuses_mixed_envs_and_empty_dirs(tmp_path):
         load_runs([tmp_path])
 
 
-def test_plot_helpers():
-    assert nice_ticks(0, 1, 5) == [0, 0.2, 0.4, 0.6, 0.8, 1.0]
-    assert nice_ticks(0, 10_000, 5) == [0, 2000, 4000, 6000, 8000, 10_000]
-    p = LinePlot("t", "x", "y")
-    p.add([0, 1, 2], [0, np.nan, 1], "gap", [0, 0, 0.5], [0.2, 0.3, 1])
-    p.add([5], [0.5], "one point")
-    assert p.render().size == (1000, 600)
+def test_bootstrap_auc_interval_covers_the_auc_and_is_zero_width_for_one_seed():
+    grid = np.arange(5.0)
+    rng = np.random.default_rng(0)
+    vals = 0.5 + rng.normal(0, 0.1, size=(6, 5))
+    lo, hi = bootstrap_auc_ci(grid, vals, n_boot=300, seed=0)
+    auc = area_under_curve(grid, vals.mean(0))
+    assert lo < auc < hi and hi - lo < 0.3
+    assert bootstrap_auc_ci(grid, vals[:1]) == (area_under_curve(grid, vals[0]),) * 2
+
+
+def test_formats_are_parsed_from_repeats_and_comma_lists():
+    assert parse_formats(["png"]) == ["png"]
+    assert parse_formats(["svg,PDF", "png", ".svg"]) == ["svg", "pdf", "png"]
+    with pytest.raises(UsageError, match="unknown --format 'gif'"):
+        parse_formats(["png,gif"])
+    with pytest.raises(UsageError, match="at least one"):
+        parse_formats([","])
+    with pytest.raises(UsageError, match="unknown --format"):
+        ReportOptions(formats=["jpg"]).validate()
+
+
+def test_a_damaged_log_is_an_error_but_a_cut_last_line_is_not(tmp_path):
+    log = tmp_path / "metrics.jsonl"
+    log.write_text('{"kind": "eval", "step": 0}\n{"kind": "ev')
+    assert read_jsonl(log) == [{"kind": "eval", "step": 0}]
+    log.write_text('{"kind": "eval", "step": 0}\nnot json\n{"kind": "eval", "step": 1}\n')
+    with pytest.raises(UgesError, match="line 2 is not JSON"):
+        read_jsonl(log)

@@ -7,15 +7,9 @@ import pytest
 import torch
 
 import uges_cli.agents.sac_online as sac_online
-from uges_cli.agents.sac_online import (
-    AGENT_JSON,
-    ReplayBuffer,
-    SACAgentConfig,
-    load_sac_agent,
-    resolve_reference,
-    select_soa,
-    train_sac,
-)
+from uges_cli.agents.replay import ReplayBuffer
+from uges_cli.agents.sac_agent import AGENT_JSON, load_sac_agent, resolve_reference, select_soa
+from uges_cli.agents.sac_online import SACAgentConfig, train_sac
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.policies import SACPolicy, make_policy
@@ -37,7 +31,7 @@ def tiny(**kw) -> SACAgentConfig:
 
 
 def test_replay_buffer_rows_batches_and_ring():
-    buf = ReplayBuffer(capacity=4, obs_dim=3, act_dim=2)
+    buf = ReplayBuffer(capacity=4, obs_shape=(3,), obs_dtype=np.float32, action_shape=(2,), action_dtype=np.float32)
     for i in range(6):  # wraps: rows hold transitions 4, 5, 2, 3
         buf.add(np.full(3, i), np.full(2, -i), float(i), np.full(3, i + 0.5), terminated=i == 5)
     assert len(buf) == 4 and buf.pos == 2
@@ -131,9 +125,9 @@ def trained(tmp_path_factory):
     stored = []
 
     class Recording(ReplayBuffer):
-        def add(self, obs, action, reward, next_obs, terminated):
+        def add(self, obs, action, reward, next_obs, terminated, truncated=False):
             stored.append((np.array(action), bool(terminated)))
-            super().add(obs, action, reward, next_obs, terminated)
+            super().add(obs, action, reward, next_obs, terminated, truncated)
 
     mp = pytest.MonkeyPatch()
     mp.setattr(sac_online, "ReplayBuffer", Recording)

@@ -182,3 +182,138 @@ def test_check_display(monkeypatch):
     monkeypatch.delenv("DISPLAY")
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     teleop.check_display()
+
+
+@pytest.mark.parametrize("obs, scale, operator", [("state", 1.0, "alice"), ("rgbd", 0.25, "a-very-long-operator-name" * 4)])
+def test_status_text_fits_the_window(obs, scale, operator):
+    # Every number at its widest: the text is wrapped at field boundaries, never cut at the edge.
+    env = gym.make("uges/Monolith-v0", obs=obs, image_size=16)
+    try:
+        o, _ = env.reset(seed=0)
+        window = teleop._Window(env, operator, scale)
+        try:
+            status = teleop.TeleopStatus(env=env, operator=operator, target=12345, target_kind="successful",
+                                         attempt=99999, step=100, kept=12345, successful=12345,
+                                         message="episode 12345 kept: no success in 100 steps")
+            window.draw(status, o)
+            screen = window.screen.get_rect()
+            assert window.drawn_text and all(screen.contains(rect) for _, rect in window.drawn_text)
+            text = "\n".join(t for t, _ in window.drawn_text)
+            # the field the old layout cut ("monolith 127 deg righ") stays whole on one line
+            assert any(t.split("   ")[-1].startswith("monolith ") and t.endswith((" left", " right"))
+                       for t, _ in window.drawn_text), text
+            assert "target 12345 successful" in text and "step 100/100" in text
+            assert len(window.drawn_text) <= window.text_lines  # the window was sized for it up front
+        finally:
+            window.close()
+    finally:
+        env.close()
+
+
+def test_window_uses_sdl_software_framebuffer_and_restores_the_environment(monkeypatch):
+    monkeypatch.delenv("SDL_FRAMEBUFFER_ACCELERATION", raising=False)
+    seen = {}
+    real_set_mode = pygame.display.set_mode
+
+    def set_mode(*a, **kw):
+        seen["accel"] = teleop.os.environ.get("SDL_FRAMEBUFFER_ACCELERATION")
+        return real_set_mode(*a, **kw)
+
+    monkeypatch.setattr(pygame.display, "set_mode", set_mode)
+    record(ExpertOperator(), episodes=1)
+    assert seen["accel"] == "0"
+    assert "SDL_FRAMEBUFFER_ACCELERATION" not in teleop.os.environ
+
+
+# --- the real path: an X server (Xvfb) with Mesa, MuJoCo's EGL renderer, the keyboard queue ---
+
+_XVFB_DRIVER = r'''
+import sys, threading, time
+import gymnasium as gym, pygame
+import uges_cli
+from uges_cli import teleop
+
+keys = [int(k) for k in sys.argv[1].split(",")]
+env = gym.make("uges/Monolith-v0", obs="rgbd", image_size=32)
+
+seen = {}
+
+def press():
+    # The operator: wait for the window, then type one key per step into SDL's queue.
+    while not (pygame.display.get_init() and pygame.display.get_surface()):
+        time.sleep(0.05)
+    seen["driver"] = pygame.display.get_driver()
+    for k in keys:
+        pygame.event.post(teleop.key_event(k))
+        time.sleep(0.02)
+
+threading.Thread(target=press, daemon=True).start()
+eps = list(teleop.record_demonstrations(env, operator="xvfb", seed=3, episodes=1, window_scale=0.5))
+print("driver:", seen["driver"], "actions:", ",".join(str(int(a)) for a in eps[0].actions),
+      "success:", eps[0].success)
+'''
+
+
+def start_xvfb():
+    """Start Xvfb on a free display number; returns (process, ':N'), or skips when Xvfb is absent."""
+    import os
+    import select
+    import shutil
+    import subprocess
+
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
+    r, w = os.pipe()
+    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(w)
+    number = b""
+    while not number.endswith(b"\n") and select.select([r], [], [], 30)[0]:  # Xvfb writes it once listening
+        chunk = os.read(r, 64)
+        if not chunk:
+            break
+        number += chunk
+    os.close(r)
+    number = number.decode().strip()
+    if not number:
+        proc.kill()
+        raise RuntimeError("Xvfb did not start")
+    return proc, f":{number}"
+
+
+def expert_keys(seed):
+    """The pygame keys of the scripted expert's episode from ``seed``'s first start pose."""
+    env = gym.make("uges/Monolith-v0")
+    try:
+        env.reset(seed=episode_seed(seed, 0))
+        keys, actions, done = [], [], False
+        while not done:
+            a = expert_action(*env.unwrapped.robot_pose())
+            keys.append(ACTION_KEYS[a])
+            actions.append(a)
+            _, _, term, trunc, _ = env.step(a)
+            done = term or trunc
+        return keys, actions
+    finally:
+        env.close()
+
+
+def test_recorder_on_an_x_server_with_mesa_reads_the_keyboard_queue():
+    # Before the fix this died at the first frame with "BadAccess ... X_GLXMakeCurrent" (exit 1).
+    import os
+    import subprocess
+    import sys
+
+    proc, display = start_xvfb()
+    try:
+        keys, actions = expert_keys(3)
+        env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
+        env.update(DISPLAY=display, MUJOCO_GL="egl")
+        r = subprocess.run([sys.executable, "-c", _XVFB_DRIVER, ",".join(map(str, keys))], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "X Error" not in r.stderr
+        assert f"driver: x11 actions: {','.join(map(str, actions))} success: True" in r.stdout
+    finally:
+        proc.kill()
+        proc.wait()

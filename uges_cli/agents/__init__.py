@@ -1,14 +1,7 @@
-"""Online training of data-collection agents: the QR-DQN sub-optimal agent (Monolith) and SAC (MuJoCo)."""
+"""Online training of data-collection agents: the QR-DQN sub-optimal agent (Monolith) and SAC (MuJoCo).
 
-from uges_cli.agents.qrdqn_online import (
-    SOAAgent,
-    SOAConfig,
-    SOAResult,
-    load_agent,
-    resolve_optimal,
-    train_soa,
-)
-from uges_cli.agents.sac_online import SACAgent, SACAgentConfig, load_sac_agent, select_soa, train_sac
-
-__all__ = ["SOAAgent", "SOAConfig", "SOAResult", "load_agent", "resolve_optimal", "train_soa",
-           "SACAgent", "SACAgentConfig", "load_sac_agent", "select_soa", "train_sac"]
+``online`` is the one env-step trainer (with ``replay``'s buffer and the band rule
+that picks a snapshot); ``qrdqn_online`` and ``sac_online`` plug their learners
+into it; ``qrdqn_agent`` and ``sac_agent`` load and act with the finished agents;
+``prepare`` finds, reuses or trains the agent a collection asks for.
+"""

@@ -76,8 +76,8 @@ class DiscreteCQLConfig:
 
     The paper gives M=10, critic lr 1e-4, batch 32, gamma 0.99, QR-DQN; with 200
     quantiles these are exactly Tianshou's ``examples/offline/atari_cql.py``
-    defaults, whose other values (min_q_weight 10, target update every 500 steps)
-    are taken here too.
+    defaults, whose target update every 500 steps is taken here too; the CQL
+    weight is d3rlpy's (``alpha``).
     """
 
     n_critics: int = 10
@@ -90,9 +90,10 @@ class DiscreteCQLConfig:
     """Adam epsilon (torch's and Tianshou's default; Dabney et al. used 0.01/32)."""
     gamma: float = 0.99
     """Discount used when a batch has no per-sample ``discount``."""
-    alpha: float = 10.0
-    """CQL conservative weight (Tianshou's min_q_weight; 10 in its atari_cql example,
-    d3rlpy uses 1.0, and 4.0 in its Atari QR reproduction). 0 = plain QR-DQN."""
+    alpha: float = 4.0
+    """CQL conservative weight: d3rlpy's Atari QR reproduction setting, and what
+    ``uges train`` uses (Tianshou's atari_cql example: min_q_weight 10; d3rlpy's
+    default: 1.0). 0 = plain QR-DQN."""
     target_update_interval: int = 500
     """Copy the critics into the target critics every this many updates (Tianshou
     atari_cql: 500; d3rlpy: 8000; the OffWorld authors' online QR-DQN: 200)."""

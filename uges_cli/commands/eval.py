@@ -27,42 +27,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from uges_cli.agents.storage import torch_load
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.evaluation import EVAL_SEED, EvalResult, evaluate
 from uges_cli.fsutil import atomic_write_json, refuse_existing
+from uges_cli.rollout_video import check_mp4, record_video
 from uges_cli.runs import EVAL, TRAIN, RunDir
 
-VIDEO_SUFFIXES = (".gif", ".mp4")
-
-
-@dataclass
-class EvalConfig:
-    """Options of ``uges eval``.
-
-    Attributes:
-        target: a run directory, a training run folder, or a checkpoint file.
-        episodes: online episodes per checkpoint.
-        video: write one episode as a GIF or MP4 here (one checkpoint only).
-        env: the env the checkpoint must be for (an error otherwise); default its own.
-        out: where the JSON goes, instead of ``RUN/eval/<name>[-<step>].json``.
-        force: replace an existing result.
-        device: ``cpu`` or ``cuda``.
-    """
-
-    target: str
-    episodes: int = 50
-    video: str | None = None
-    env: str | None = None
-    out: str | None = None
-    force: bool = False
-    device: str = "cpu"
-
-    def validate(self) -> None:
-        """Raise UsageError on bad values."""
-        if self.episodes <= 0:
-            raise UsageError(f"--episodes must be a positive number, got {self.episodes}")
-        if self.video is not None and Path(self.video).suffix.lower() not in VIDEO_SUFFIXES:
-            raise UsageError(f"--video must end in .gif or .mp4, got {self.video}")
+from uges_cli.config.eval import VIDEO_SUFFIXES, EvalConfig  # noqa: E402
 
 
 @dataclass
@@ -145,16 +117,16 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
     """
     import torch
 
-    from uges_cli.commands.train import TrainConfig, algo_for, make_learner
+    from uges_cli.algos.factory import algo_for, make_learner
+    from uges_cli.commands.train import TrainConfig
     from uges_cli.envs.make import make_env
 
+    state = torch_load(path, "uges checkpoint", device)
     try:
-        state = torch.load(path, weights_only=True, map_location=device)
         saved = json.loads(state["config"])
         step = int(state["step"])
-    except Exception as exc:  # truncated file, not a uges checkpoint...
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UgesError(f"{path} is not a readable uges checkpoint ({first})") from None
+    except (TypeError, KeyError, ValueError) as exc:  # a torch file, but not a uges checkpoint
+        raise UgesError(f"{path} is not a readable uges checkpoint (no {exc})") from None
     env_id, env_options = saved.get("env_id"), dict(saved.get("env_options") or {})
     if not env_id:
         raise UgesError(f"{path}: its config records no env_id")
@@ -187,70 +159,14 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
     return act, saved, step, env_id, env_options
 
 
-def mp4_available() -> bool:
-    """Whether imageio and an MP4 backend for it (imageio-ffmpeg or PyAV) are installed."""
-    import importlib.util
-
-    return importlib.util.find_spec("imageio") is not None and (
-        importlib.util.find_spec("imageio_ffmpeg") is not None or importlib.util.find_spec("av") is not None)
-
-
-def check_mp4() -> None:
-    """Raise UsageError when MP4 cannot be written here."""
-    if not mp4_available():
-        raise UsageError("MP4 needs imageio with an ffmpeg backend (pip install 'imageio[ffmpeg]'); "
-                         "give a .gif path instead")
-
-
-def record_video(act: Callable[[np.ndarray], np.ndarray], env_id: str, env_options: dict[str, Any],
-                 path: Path, seed: int) -> tuple[int, float]:
-    """Write one episode from the top-down camera to ``path`` (GIF or MP4); returns (frames, return)."""
-    from uges_cli.envs.make import make_env
-
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".mp4":
-        check_mp4()
-        import imageio.v2 as imageio
-    env = make_env(env_id, **env_options, render_mode="rgb_array")
-    try:
-        obs, _ = env.reset(seed=seed)
-        frames = [env.render()]
-        total, done = 0.0, False
-        while not done:
-            a = act(obs[None])[0]
-            obs, r, term, trunc, _ = env.step(a)
-            total += float(r)
-            done = term or trunc
-            frames.append(env.render())
-        fps = float((env.metadata or {}).get("render_fps") or 10)
-    finally:
-        env.close()
-    if frames[0] is None:
-        raise UgesError(f"{env_id} did not render frames in rgb_array mode")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{suffix}")
-    try:
-        if suffix == ".gif":
-            from PIL import Image
-
-            images = [Image.fromarray(np.asarray(f)) for f in frames]
-            # hold the last frame so the ending is visible when the GIF loops
-            durations = [int(1000 / fps)] * (len(images) - 1) + [1500]
-            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0)
-        else:
-            imageio.mimwrite(tmp, [np.asarray(f) for f in frames], fps=fps)
-        tmp.replace(path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return len(frames), total
-
-
 def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
     """Reference scores for normalised returns: as the training run normalised them
-    (its dataset's ``ref_min_score`` / ``ref_max_score`` where the env has none)."""
-    from uges_cli.commands.train import dataset_reference_scores
+    (its dataset's ``ref_min_score`` / ``ref_max_score`` where the env has none).
+
+    A dataset that is gone leaves the env's own references; one that is there but
+    unreadable is an error rather than a silent change of scale.
+    """
+    from uges_cli.scoring import dataset_reference_scores
     from uges_cli.data.minari_io import open_dataset
     from uges_cli.envs.reference import reference_scores
 
@@ -262,8 +178,9 @@ def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
         if recorded.name and path.exists():
             try:
                 return dataset_reference_scores(open_dataset(path).metadata, env_id)
-            except Exception:  # unreadable: fall back to the env's own references
-                break
+            except UgesError as exc:  # scoring with other references would be a silent change of scale
+                raise UgesError(f"cannot read the reference scores of the training dataset {path} ({exc}); "
+                                f"repair or remove it (without it the env's own reference scores are used)") from None
     return reference_scores(env_id)
 
 
@@ -293,7 +210,7 @@ def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None
     }
     vid = None
     if video is not None:
-        frames, ret = record_video(act, env_id, env_options, video, seed=_first_seed())
+        frames, ret = record_video(act, env_id, env_options, video, seed=EVAL_SEED)
         rec["video"] = {"path": str(video), "frames": frames, "return": ret}
         vid = Path(video)
     atomic_write_json(dest, rec)
@@ -305,12 +222,6 @@ def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None
             result=res.to_dict(),
         )
     return EvalOutput(ck.path, ck.train_dir.name, step, res, dest, vid, rec)
-
-
-def _first_seed() -> int:
-    from uges_cli.rollout import episode_seed
-
-    return episode_seed(EVAL_SEED, 0)
 
 
 def eval_run(cfg: EvalConfig, on_checkpoint: Callable[[Checkpoint], None] | None = None) -> list[EvalOutput]:

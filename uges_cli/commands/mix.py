@@ -41,69 +41,9 @@ from uges_cli.data.mixing import (
     select_episodes,
     sweep_name,
 )
+from uges_cli.config.mix import MixConfig
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.runs import RunDir, default_author, resolve_dataset
-
-
-@dataclass
-class MixConfig:
-    """Options of ``uges mix``.
-
-    Attributes:
-        soa: the sub-optimal agent's dataset: a name in the run, an id, or a path.
-        expert: the expert's (human) dataset, addressed the same way.
-        ratio: SOA:expert in successful trajectories, e.g. ``"5:1"``; default
-            5:1. Leave it out when giving both sizes (their ratio is then used).
-        expert_trajectories: fix the number of successful expert trajectories;
-            several values make a sweep, one dataset each. Empty: the largest mix.
-        soa_trajectories: fix the number of successful SOA trajectories.
-        include_unsuccessful: also keep the unsuccessful episodes met while
-            choosing the successful ones (see :mod:`uges_cli.data.mixing`).
-        seed: seed of the choice; the same seed and sources give the same mix.
-        name: dataset name in the run; a sweep appends ``-e<K>``.
-        force: replace existing datasets of the same names.
-    """
-
-    soa: str
-    expert: str
-    ratio: str | None = None
-    expert_trajectories: list[int] = field(default_factory=list)
-    soa_trajectories: int | None = None
-    include_unsuccessful: bool = False
-    seed: int = 0
-    name: str = "mix"
-    force: bool = False
-
-    def validate(self) -> None:
-        """Raise UsageError on inconsistent options."""
-        if not self.soa or not self.expert:
-            raise UsageError("give both --soa and --expert datasets")
-        if self.ratio is not None:
-            parse_ratio(self.ratio)
-            if self.soa_trajectories is not None and self.expert_trajectories:
-                raise UsageError(
-                    "give --ratio with at most one of --soa-trajectories and --expert-trajectories "
-                    "(with both sizes, their ratio is the mix's)"
-                )
-        if self.soa_trajectories is not None and self.soa_trajectories <= 0:
-            raise UsageError(f"--soa-trajectories must be a positive number, got {self.soa_trajectories}")
-        for k in self.expert_trajectories:
-            if k <= 0:
-                raise UsageError(f"--expert-trajectories must be positive numbers, got {k}")
-        if len(set(self.expert_trajectories)) != len(self.expert_trajectories):
-            raise UsageError(f"--expert-trajectories has repeated values: {self.expert_trajectories}")
-        if self.seed < 0:
-            raise UsageError(f"--seed must be 0 or more, got {self.seed}")
-        try:
-            dataset_id_for(self.name)
-        except UgesError as exc:
-            raise UsageError(str(exc)) from None
-
-    def output_names(self) -> list[str]:
-        """The dataset names this config writes, in order."""
-        if len(self.expert_trajectories) > 1:
-            return [sweep_name(self.name, k) for k in self.expert_trajectories]
-        return [self.name]
 
 
 @dataclass
@@ -251,6 +191,10 @@ def _mixed_episodes(
             bad = nonfinite_field(ep)
             if bad:
                 raise UgesError(f"{src.reader.dataset_id}: episode {int(i)} has NaN or infinite values in its {bad}")
+            # Checked while streaming, so a disagreement aborts the write before the mix exists.
+            if ep.length != int(src.steps[i]):
+                raise UgesError(f"{src.reader.dataset_id}: episode {int(i)} has {ep.length} steps, "
+                                f"its metadata says {int(src.steps[i])}")
             ep.extra = {**ep.extra, "role": src.role, "origin": src.reader.dataset_id, "origin_episode": int(i)}
             yield ep
             if on_episode is not None:
@@ -324,9 +268,6 @@ def mix(
             force=cfg.force,
         )
         seconds = time.perf_counter() - t0
-        expected = sum(s["steps"] for s in c.values())
-        if stats.steps != expected:  # the per-episode metadata disagreed with the episodes read
-            raise UgesError(f"{plan.dest}: wrote {stats.steps} steps, the sources' metadata says {expected}")
         run.record(
             "mix",
             config=asdict(cfg),

@@ -1,7 +1,10 @@
 """``uges run``: execute a recipe into one run directory, step by step, resumably.
 
-Steps run in order, collect -> mix -> train (each dataset x sampler x seed) ->
-eval -> report, and each first checks whether its output is already there:
+A recipe is a grid. Its datasets are made first, one after another in this
+process (collect, then mix); then its *cells*, one per dataset x sampler x seed
+(a training run and its final evaluation), go to an executor that runs them one
+at a time, in worker processes or as Ray tasks (:mod:`uges_cli.executors`);
+then the report. Each step first checks whether its output is already there:
 
 - a dataset is skipped when it exists and the manifest's entry for it records the
   same config (an existing dataset made with another config is an error: the run
@@ -14,28 +17,37 @@ eval -> report, and each first checks whether its output is already there:
   checkpoint starts over; one whose config.json differs from the recipe's is an error;
 - an evaluation is skipped when ``RUN/eval/<name>.json`` is for the final step with
   the recipe's episode count;
-- the report is always rebuilt (it is cheap and reads everything above).
+- the report is rebuilt when every cell is complete (it is cheap and reads
+  everything above).
 
-So a killed ``uges run`` continues where it stopped. The resolved recipe (after
-``--set`` overrides) is saved as ``RUN/recipe.json`` and the run is recorded in the
-manifest with what each step did.
+Everything that can refuse the run (a changed configuration, an unreadable
+checkpoint, workers that do not see the run directory) is checked before
+anything is written, so a refused run leaves the run directory as it was. Then
+the resolved recipe (after ``--set`` overrides) is saved as ``RUN/recipe.json``.
+A cell that fails does not stop the others: the outcome lists each failure with
+its one-line error, and a rerun redoes only what is missing. The run is recorded
+in the manifest with what each step did.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from uges_cli.commands.collect import CollectConfig, collect
-from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
 from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.commands.report import ReportResult, report
-from uges_cli.commands.train import RESUMABLE_CHANGES, TrainConfig, train
+from uges_cli.commands.train import TrainConfig
 from uges_cli.data.minari_io import dataset_id_for
 from uges_cli.errors import UgesError
+from uges_cli.executors import CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor, train_status
+from uges_cli.executors.cell import complete_outcome
+from uges_cli.executors.storage import storage_token
 from uges_cli.fsutil import atomic_write_json, to_json
 from uges_cli.recipes import Recipe
 from uges_cli.runs import RunDir
@@ -51,10 +63,11 @@ class StepEvent:
         index, total: the step's position (1-based) and the number of steps.
         kind: ``collect``, ``mix``, ``train``, ``eval`` or ``report``.
         label: what the step makes (a dataset, a training run...).
-        status: ``start``, then ``done``, ``skipped`` or ``resumed`` (a training
-            run continued from its checkpoint, reported at start) .
-        detail: a few words (why it was skipped, the result).
+        status: ``start`` or ``resumed`` (a training run continued from its
+            checkpoint) at the start; ``done``, ``skipped`` or ``failed`` at the end.
+        detail: a few words (why it was skipped, the result, the error).
         seconds: wall time of the step (at the end).
+        worker: where a cell's step runs (``host pid N``), at its start.
     """
 
     index: int
@@ -64,16 +77,28 @@ class StepEvent:
     status: str
     detail: str = ""
     seconds: float = 0.0
+    worker: str = ""
+
+
+@dataclass
+class CellFailure:
+    """A cell that did not finish: its training run's name, the step that failed, the error."""
+
+    name: str
+    step: str
+    error: str
 
 
 @dataclass
 class RunOutcome:
-    """What ``run_recipe`` did."""
+    """What ``run_recipe`` did (``report`` is None when a cell failed)."""
 
     run_dir: Path
     steps: list[StepEvent] = field(default_factory=list)
     report: ReportResult | None = None
     seconds: float = 0.0
+    failures: list[CellFailure] = field(default_factory=list)
+    cells: int = 0
 
     def count(self, status: str, kind: str | None = None) -> int:
         return sum(1 for s in self.steps if s.status == status and (kind is None or s.kind == kind))
@@ -123,50 +148,19 @@ def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None
     return "done"
 
 
-def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
-    """What a training run needs: ``("new", 0)``, ``("restart", 0)``, ``("resume", step)`` or ``("done", step)``.
+def check_run(recipe: Recipe, run: RunDir) -> None:
+    """Everything that refuses ``recipe`` in ``run``, checked before anything is written.
 
     Raises:
-        UgesError: it exists with another config, or has more steps than asked.
+        UgesError: a dataset or training run in ``run`` was made with another
+            configuration, or a checkpoint there cannot be read.
     """
-    import torch
-
-    out = run.train_dir(cfg.run_name(cfg.dataset))
-    if not out.exists():
-        return "new", 0
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        saved = json.loads(cfg_path.read_text())
-        # Options left to the learner's default (None, algo "auto") are resolved in config.json.
-        want = {k: v for k, v in _plain(asdict(cfg)).items()
-                if v is not None and not (k == "algo" and v == "auto")}
-        diff = [k for k in _diff({k: saved.get(k) for k in want}, want, RESUMABLE_CHANGES)]
-        if diff:
-            detail = ", ".join(f"{k}: {saved.get(k)!r} -> {want.get(k)!r}" for k in diff)
-            raise UgesError(f"training run {out} exists with another config ({detail}); "
-                            f"use another --run-dir or remove it")
-    last = out / "last.pt"
-    if not last.exists():
-        return "restart", 0  # killed before its first checkpoint: nothing to resume
-    step = int(torch.load(last, weights_only=True, map_location="cpu")["step"])
-    if step > cfg.steps:
-        raise UgesError(f"training run {out} is at step {step}, beyond the recipe's {cfg.steps} steps")
-    if step == cfg.steps and _has_eval_at(out / "metrics.jsonl", step):
-        return "done", step
-    return "resume", step
-
-
-def _has_eval_at(path: Path, step: int) -> bool:
-    if not path.exists():
-        return False
-    for line in path.read_text().splitlines():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if r.get("kind") == "eval" and r.get("step") == step:
-            return True
-    return False
+    for ccfg in recipe.collect.values():
+        dataset_status(run, "collect", ccfg.name, ccfg)
+    for mcfg in recipe.mix_configs():
+        dataset_status(run, "mix", mcfg.name, mcfg)
+    for tcfg in recipe.train_configs():
+        train_status(run, tcfg)
 
 
 def run_recipe(
@@ -174,51 +168,103 @@ def run_recipe(
     run: RunDir,
     on_event: EventFn | None = None,
     on_train_progress: TrainProgressFn | None = None,
+    executor: Executor | None = None,
 ) -> RunOutcome:
     """Execute ``recipe`` into ``run``, skipping what is already complete (see the module docstring).
 
     Args:
         recipe: a validated recipe.
         run: the run directory.
-        on_event: called at the start and end of every step.
-        on_train_progress: called with each training run's metrics records.
+        on_event: called at the start and end of every step, in this thread.
+        on_train_progress: called with each training run's metrics records, in this thread.
+        executor: runs the cells; default one after another in this process, at
+            this process's torch thread count.
+
+    Returns:
+        What was done; ``failures`` lists the cells that failed (then the report
+        is not rebuilt).
 
     Raises:
-        UgesError, UsageError: from the steps; completed steps stay complete.
+        UgesError, UsageError: the run is refused (nothing written), or a dataset
+            step failed; completed steps stay complete.
     """
-    t_start = time.perf_counter()
-    outcome = RunOutcome(run.path)
-    run.path.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run.path / RECIPE_FILE, recipe.resolved())
+    import torch
 
+    t_start = time.perf_counter()
+    run = RunDir(os.path.abspath(run.path))  # every worker names it the same way, whatever its cwd
+    outcome = RunOutcome(run.path)
     mixes = recipe.mix_configs()
     trains = recipe.train_configs()
     total = len(recipe.collect) + len(mixes) + 2 * len(trains) + 1
+    outcome.cells = len(trains)
+    check_run(recipe, run)
+    executor = executor or InProcessExecutor(torch.get_num_threads())
     counter = [0]
 
-    def step(kind: str, label: str, fn: Callable[[], tuple[str, str]], start_status: str = "start") -> None:
-        counter[0] += 1
-        ev = StepEvent(counter[0], total, kind, label, start_status)
+    def emit(ev: StepEvent) -> None:
+        if ev.status not in ("start", "resumed"):
+            outcome.steps.append(ev)
         if on_event:
             on_event(ev)
+
+    def step(kind: str, label: str, fn: Callable[[], tuple[str, str]]) -> None:
+        counter[0] += 1
+        emit(StepEvent(counter[0], total, kind, label, "start"))
         t0 = time.perf_counter()
         status, detail = fn()
-        end = StepEvent(counter[0], total, kind, label, status, detail, time.perf_counter() - t0)
-        outcome.steps.append(end)
-        if on_event:
-            on_event(end)
+        emit(StepEvent(counter[0], total, kind, label, status, detail, time.perf_counter() - t0))
 
+    created = not run.path.exists()
+    with executor:
+        shared = executor.storage_token_needed()
+        try:
+            run.path.mkdir(parents=True, exist_ok=True)
+            run.prepare_to_write()  # removes what killed cells left half-written (never a live writer's)
+            with storage_token(run.path) if shared else contextlib.nullcontext() as token:
+                if shared:
+                    executor.check_storage(token)
+                atomic_write_json(run.path / RECIPE_FILE, recipe.resolved())
+                _make_datasets(recipe, run, step)
+                first_cell = counter[0] + 1
+                ev = recipe.eval
+                tasks = [CellTask(i, str(run.path), cfg, ev.episodes, ev.video, executor.threads, token)
+                         for i, cfg in enumerate(trains)]
+                results = _run_cells(executor, tasks, first_cell, total, emit, on_train_progress)
+        except BaseException:
+            if created and run.path.is_dir() and not any(run.path.iterdir()):
+                run.path.rmdir()  # refused before anything was made: leave no empty folder behind
+            raise
+    counter[0] += 2 * len(tasks)
+    outcome.failures = [CellFailure(tasks[r.cell].name, r.failed_step, r.error or "") for r in results if not r.ok]
+
+    def do_report() -> tuple[str, str]:
+        if outcome.failures:
+            return "skipped", f"{len(outcome.failures)} of {len(tasks)} cells failed; rerun to finish them"
+        outcome.report = report([run.path], recipe.report, force=True)
+        return "done", str(outcome.report.out)
+
+    step("report", "report", do_report)
+    outcome.seconds = time.perf_counter() - t_start
+    run.record("run", recipe=recipe.resolved(), executor=executor.describe(),
+               steps=[{"kind": s.kind, "label": s.label, "status": s.status, "seconds": round(s.seconds, 2)}
+                      for s in outcome.steps],
+               failures=[asdict(f) for f in outcome.failures],
+               seconds=round(outcome.seconds, 2))
+    return outcome
+
+
+def _make_datasets(recipe: Recipe, run: RunDir, step: Callable[..., None]) -> None:
+    """The collect and mix steps, in order (each cell reads their outputs)."""
     for name, ccfg in recipe.collect.items():
         def do_collect(ccfg: CollectConfig = ccfg) -> tuple[str, str]:
             if dataset_status(run, "collect", ccfg.name, ccfg) == "done":
                 return "skipped", "exists with the same config"
-            res = collect(ccfg, run)
-            s = res.stats
+            s = collect(ccfg, run).stats
             return "done", f"{s.episodes} episodes, {s.successful} successful, {s.steps} steps"
 
         step("collect", name, do_collect)
 
-    for mcfg in mixes:
+    for mcfg in recipe.mix_configs():
         def do_mix(mcfg: MixConfig = mcfg) -> tuple[str, str]:
             if dataset_status(run, "mix", mcfg.name, mcfg) == "done":
                 return "skipped", "exists with the same config"
@@ -227,48 +273,34 @@ def run_recipe(
 
         step("mix", mcfg.name, do_mix)
 
-    for tcfg in trains:
-        name = tcfg.run_name(tcfg.dataset)
-        state, at = train_status(run, tcfg)
 
-        def do_train(tcfg: TrainConfig = tcfg, state: str = state, at: int = at) -> tuple[str, str]:
-            if state == "done":
-                return "skipped", f"complete at step {at}"
-            cfg = TrainConfig(**{**asdict(tcfg), "resume": state == "resume", "force": state == "restart"})
-            progress = (lambda rec, cfg=cfg: on_train_progress(cfg, rec)) if on_train_progress else None
-            res = train(cfg, run, on_progress=progress)
-            f = res.final_eval or {}
-            how = f"resumed from step {at}; " if state == "resume" else ""
-            return "done", (f"{how}final return {f.get('return_mean', float('nan')):.3f}, "
-                            f"success {f.get('success_rate', float('nan')):.0%}, {res.steps_per_s:.0f} steps/s")
+def _run_cells(executor: Executor, tasks: list[CellTask], first: int, total: int, emit: Callable[[StepEvent], None],
+               on_train_progress: TrainProgressFn | None) -> list[CellOutcome]:
+    """Hand the cells to ``executor``, turning their messages into step events.
 
-        step("train", name, do_train, "resumed" if state == "resume" else "start")
+    Cell ``i`` is steps ``first + 2i`` (its training run) and ``first + 2i + 1``
+    (its evaluation), whatever order the cells finish in.
+    """
 
-    for tcfg in trains:
-        name = tcfg.run_name(tcfg.dataset)
-        tdir = run.train_dir(name)
-        ck = Checkpoint(tdir / "last.pt", tdir, run.path, periodic=False)
+    def on_message(msg: CellMessage) -> None:
+        task = tasks[msg.cell]
+        if msg.kind == "progress":
+            if on_train_progress and msg.record is not None:
+                on_train_progress(task.config, msg.record)
+            return
+        index = first + 2 * msg.cell + (1 if msg.step == "eval" else 0)
+        emit(StepEvent(index, total, msg.step, task.name, msg.status, msg.detail, msg.seconds, msg.worker))
 
-        def do_eval(tcfg: TrainConfig = tcfg, ck: Checkpoint = ck) -> tuple[str, str]:
-            dest = result_path(ck)
-            video = dest.with_suffix(".gif") if recipe.eval.video else None
-            if is_current(dest, tcfg.steps, recipe.eval.episodes) and (video is None or video.exists()):
-                return "skipped", f"{dest.name} is current"
-            ecfg = EvalConfig(target=str(ck.path), episodes=recipe.eval.episodes, force=True, device=tcfg.device)
-            out = evaluate_checkpoint(ck, ecfg, video=video)
-            r = out.result
-            return "done", f"return {r.return_mean:.3f} +- {r.return_std:.3f}, success {r.success_rate:.0%}"
-
-        step("eval", name, do_eval)
-
-    def do_report() -> tuple[str, str]:
-        outcome.report = report([run.path], recipe.report, force=True)
-        return "done", str(outcome.report.out)
-
-    step("report", "report", do_report)
-    outcome.seconds = time.perf_counter() - t_start
-    run.record("run", recipe=recipe.resolved(),
-               steps=[{"kind": s.kind, "label": s.label, "status": s.status, "seconds": round(s.seconds, 2)}
-                      for s in outcome.steps],
-               seconds=round(outcome.seconds, 2))
-    return outcome
+    outcomes: dict[int, CellOutcome] = {}
+    todo = []
+    for task in tasks:  # finished cells are skipped here, without a worker
+        done = complete_outcome(RunDir(task.run_path), task)
+        if done is None:
+            todo.append(task)
+            continue
+        outcomes[task.index] = done
+        for msg in done.steps:
+            on_message(msg)
+    for out in executor.run(todo, on_message) if todo else []:
+        outcomes[out.cell] = out
+    return [outcomes[t.index] for t in tasks]

@@ -41,152 +41,25 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from uges_cli.algos.factory import algo_for, make_learner
+from uges_cli.data.env_fit import check_dataset_fits_env
+from uges_cli.data.minari_io import base_name
 from uges_cli.data.replay import ReplayData
+from uges_cli.config.train import (ALGOS, CONTINUOUS_ONLY, DISCRETE_ONLY, RESUMABLE_CHANGES, TrainConfig,
+                                    algo_defaults)
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.evaluation import evaluate
 from uges_cli.envs.make import make_env
-from uges_cli.fsutil import atomic_save, atomic_write_json, atomic_write_text, to_json
+from uges_cli.fsutil import atomic_save, atomic_write_json
+from uges_cli.metrics_log import MetricsLog, median_steps_per_s, read_metrics
+from uges_cli.metrics_log import first_eval as first_eval_in
+from uges_cli.scoring import dataset_reference_scores
 from uges_cli.runs import RunDir, resolve_dataset
-from uges_cli.sampling import SAMPLERS, Threshold, make_sampler
+from uges_cli.sampling import POOLS_NEEDED, SAMPLERS, Threshold, make_sampler
 
 CHECKPOINT_FORMAT = 1
-ALGOS = ("auto", "discrete-cql", "cql-sac")
-#: Per-learner defaults of the options left at None (paper: Monolith; MuJoCo).
-ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
-    "discrete-cql": {"batch_size": 32, "lr": 1e-4, "alpha": 4.0},
-    "cql-sac": {"batch_size": 256, "lr": 3e-4, "actor_lr": 1e-4, "alpha": 5.0},
-}
-#: Options that only one learner reads (a non-default value for the other is an error).
-DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
-CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction", "precision")
-#: Config fields that may differ between a run and its resume.
-RESUMABLE_CHANGES = ("steps", "resume", "force")
-
-
-@dataclass
-class TrainConfig:
-    """Options of ``uges train`` (None: the learner's default, see ``ALGO_DEFAULTS``).
-
-    Attributes:
-        dataset: dataset name in the run, id or path.
-        algo: ``auto`` (from the dataset's action space), ``discrete-cql`` or ``cql-sac``.
-        sampler: naive | uges | soa-only | expert-only | ratio.
-        threshold: UGES's eps: ``auto`` or a positive number (units of Q).
-        threshold_scale: with ``auto``, expert when sigma > scale x running mean of sigma.
-        expert_ratio: with ``ratio``, the expert share of each batch.
-        steps: gradient steps.
-        seed: seeds network init and the sampler.
-        batch_size, n_critics (M), lr (critic), gamma, alpha (CQL weight), hidden:
-            the learner's parameters.
-        n_quantiles, target_update_interval: discrete CQL only.
-        actor_lr, n_action_samples, auto_alpha (learn CQL's Lagrange multiplier),
-        alpha_threshold, actor_reduction (``min`` | ``mean`` over the ensemble),
-        precision (``auto`` | ``fp32`` | ``bf16``): CQL-SAC only.
-        eval_every, eval_episodes: online evaluation schedule (0 = only at start and end).
-        checkpoint_every: periodic checkpoints (``last.pt`` is written at each).
-        log_every: steps per ``train`` metrics line.
-        name: training run name; default ``<dataset>-<sampler>-s<seed>``.
-        device: ``cpu`` or ``cuda``.
-    """
-
-    dataset: str = "mix"
-    algo: str = "auto"
-    sampler: str = "uges"
-    threshold: str = "auto"
-    threshold_scale: float = 1.0
-    expert_ratio: float = 0.5
-    steps: int = 50_000
-    seed: int = 0
-    batch_size: int | None = None
-    n_critics: int = 10
-    n_quantiles: int = 200
-    lr: float | None = None
-    gamma: float = 0.99
-    alpha: float | None = None
-    target_update_interval: int = 500
-    hidden: list[int] = field(default_factory=lambda: [256, 256])
-    actor_lr: float | None = None
-    n_action_samples: int = 10
-    auto_alpha: bool = True
-    alpha_threshold: float = 10.0
-    actor_reduction: str = "min"
-    precision: str = "auto"
-    eval_every: int = 5000
-    eval_episodes: int = 20
-    checkpoint_every: int = 5000
-    log_every: int = 500
-    name: str | None = None
-    device: str = "cpu"
-    resume: bool = False
-    force: bool = False
-
-    def validate(self) -> None:
-        """Raise UsageError on bad values."""
-        if self.algo not in ALGOS:
-            raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
-        if self.sampler not in SAMPLERS:
-            raise UsageError(f"unknown sampler {self.sampler!r} (known: {', '.join(SAMPLERS)})")
-        Threshold.parse(self.threshold, self.threshold_scale)
-        positive = ("steps", "batch_size", "n_critics", "n_quantiles", "target_update_interval",
-                    "checkpoint_every", "log_every", "eval_episodes", "n_action_samples")
-        for key in positive:
-            v = getattr(self, key)
-            if v is not None and v <= 0:
-                raise UsageError(f"--{key.replace('_', '-')} must be a positive number, got {v}")
-        if self.eval_every < 0:
-            raise UsageError(f"--eval-every must be >= 0, got {self.eval_every}")
-        for key in ("lr", "actor_lr"):
-            v = getattr(self, key)
-            if v is not None and not (v > 0 and math.isfinite(v)):
-                raise UsageError(f"--{key.replace('_', '-')} must be a positive number, got {v}")
-        if not 0 < self.gamma <= 1:
-            raise UsageError(f"--gamma must be in (0, 1], got {self.gamma}")
-        if self.alpha is not None and not (self.alpha >= 0 and math.isfinite(self.alpha)):
-            raise UsageError(f"--alpha must be >= 0, got {self.alpha}")
-        if not math.isfinite(self.alpha_threshold):
-            raise UsageError(f"--alpha-threshold must be a number, got {self.alpha_threshold}")
-        if self.actor_reduction not in ("min", "mean"):
-            raise UsageError(f"--actor-reduction must be min or mean, got {self.actor_reduction!r}")
-        from uges_cli.algos.cql_sac import PRECISIONS
-
-        if self.precision not in PRECISIONS:
-            raise UsageError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if not 0 <= self.expert_ratio <= 1:
-            raise UsageError(f"--expert-ratio must be in [0, 1], got {self.expert_ratio}")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise UsageError(f"--device {self.device}: no CUDA device here")
-
-    def resolved_for(self, action_space) -> "TrainConfig":
-        """A copy for the dataset's ``action_space``: ``algo`` decided, Nones filled.
-
-        Raises:
-            UsageError: ``--algo`` does not fit the action space, or an option of
-                the other learner was given.
-        """
-        algo = algo_for(action_space)
-        if self.algo not in ("auto", algo):
-            kind = "Discrete" if algo == "discrete-cql" else "continuous (Box)"
-            raise UsageError(f"--algo {self.algo} does not fit this dataset: its actions are {kind}; "
-                             f"use --algo {algo} (or auto)")
-        other = CONTINUOUS_ONLY if algo == "discrete-cql" else DISCRETE_ONLY
-        defaults = {f.name: f.default for f in fields(self)}
-        given = [k for k in other if getattr(self, k) != defaults[k]]
-        if given:
-            raise UsageError(f"{', '.join('--' + k.replace('_', '-') for k in given)}: not an option of "
-                             f"{algo} (the learner for this dataset's actions)")
-        filled = {k: v for k, v in ALGO_DEFAULTS[algo].items() if getattr(self, k) is None}
-        return replace(self, algo=algo, **filled)
-
-    def run_name(self, dataset_name: str) -> str:
-        return self.name or f"{dataset_name}-{self.sampler}-s{self.seed}"
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise UsageError(f"unknown train option(s): {', '.join(sorted(unknown))}")
-        return cls(**d)
+#: Per-learner values of the options left at None (the learners' own defaults).
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {a: algo_defaults(a) for a in ALGOS if a != "auto"}
 
 
 @dataclass
@@ -203,61 +76,8 @@ class TrainResult:
 ProgressFn = Callable[[dict[str, Any]], None]
 
 
-def algo_for(action_space) -> str:
-    """The learner for an action space: ``discrete-cql`` (Discrete) or ``cql-sac`` (1-D Box)."""
-    if hasattr(action_space, "n"):
-        return "discrete-cql"
-    shape = getattr(action_space, "shape", None)
-    if hasattr(action_space, "low") and shape is not None and len(shape) == 1:
-        return "cql-sac"
-    raise UsageError(f"uges trains on Discrete or 1-D Box actions, not {action_space}")
-
-
-def make_learner(cfg: TrainConfig, obs_shape: tuple[int, ...], action_space):
-    """The learner of a resolved config (see ``TrainConfig.resolved_for``) for these spaces."""
-    if cfg.algo == "discrete-cql":
-        from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
-
-        return DiscreteCQLLearner(obs_shape, int(action_space.n), DiscreteCQLConfig(
-            n_critics=cfg.n_critics, n_quantiles=cfg.n_quantiles, lr=cfg.lr, gamma=cfg.gamma,
-            alpha=cfg.alpha, target_update_interval=cfg.target_update_interval, hidden_sizes=tuple(cfg.hidden),
-            seed=cfg.seed, device=cfg.device))
-    from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
-
-    if len(obs_shape) != 1:
-        raise UsageError(f"cql-sac trains on state vectors; these observations have shape {obs_shape}")
-    return CQLSACLearner(obs_shape[0], action_space.low, action_space.high, CQLSACConfig(
-        n_critics=cfg.n_critics, hidden_sizes=tuple(cfg.hidden), actor_lr=cfg.actor_lr, critic_lr=cfg.lr,
-        alpha_lr=1e-4 if cfg.auto_alpha else 0.0, alpha_threshold=cfg.alpha_threshold,
-        conservative_weight=cfg.alpha, n_action_samples=cfg.n_action_samples, gamma=cfg.gamma,
-        actor_reduction=cfg.actor_reduction, precision=cfg.precision, seed=cfg.seed, device=cfg.device))
-
-
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in d.items() if k not in RESUMABLE_CHANGES}
-
-
-class _MetricsLog:
-    """Appends JSON lines to metrics.jsonl; on resume, drops lines past the checkpoint."""
-
-    def __init__(self, path: Path):
-        self.path = path
-
-    def truncate_after(self, step: int) -> None:
-        if not self.path.exists():
-            return
-        keep = []
-        for line in self.path.read_text().splitlines():
-            try:
-                if json.loads(line)["step"] <= step:
-                    keep.append(line)
-            except (json.JSONDecodeError, KeyError):
-                continue  # a line cut by the interruption
-        atomic_write_text(self.path, "".join(k + "\n" for k in keep))
-
-    def write(self, record: dict[str, Any]) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, default=float) + "\n")
 
 
 def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) -> TrainResult:
@@ -276,7 +96,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     if env_spec is None:
         raise UgesError(f"{ds_path.name} records no env spec, so it cannot be evaluated online")
     check_dataset_fits_env(ds_path.name, data, env_spec.id, dict(env_spec.kwargs))
-    name = cfg.run_name(reader.dataset_id.rsplit("-v", 1)[0])
+    name = cfg.run_name(base_name(reader.dataset_id))
     out = run.train_dir(name)
     resolved = asdict(cfg)
     resolved["dataset_path"] = str(ds_path)
@@ -305,8 +125,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
 
         shutil.rmtree(out)
 
-    needs = {"uges": ("soa", "expert"), "ratio": ("soa", "expert"), "soa-only": ("soa",),
-             "expert-only": ("expert",)}.get(cfg.sampler, ())
+    needs = POOLS_NEEDED[cfg.sampler]
     pools = {"soa": ("D_SOA (role 'soa')", data.roles.soa), "expert": ("D_H (role 'expert')", data.roles.expert)}
     missing = [pools[k][0] for k in needs if len(pools[k][1]) == 0]
     if missing:
@@ -327,7 +146,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     )
     torch.manual_seed(cfg.seed)
     learner = make_learner(cfg, tuple(data.observations.shape[1:]), reader.action_space)
-    log = _MetricsLog(out / "metrics.jsonl")
+    log = MetricsLog(out / "metrics.jsonl")
     start = 0
     if checkpoint is not None:
         learner.load_state_dict(checkpoint["learner"])
@@ -410,85 +229,9 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
         for e in eval_envs:
             e.close()
     if first_eval is None:
-        first_eval = _first_eval_from_log(out / "metrics.jsonl")
-    sps = _mean_steps_per_s(out / "metrics.jsonl")
+        first_eval = first_eval_in(out / "metrics.jsonl")
+    sps = median_steps_per_s(out / "metrics.jsonl")
     return TrainResult(out, cfg.steps, last_eval, first_eval, sps)
 
 
-def dataset_reference_scores(metadata: dict[str, Any], env_id: str):
-    """The env's reference scores where uges has them (Monolith), else the dataset's
-    ``ref_min_score`` / ``ref_max_score`` (MuJoCo: the random policy and the expert
-    the data was collected against), else None."""
-    from uges_cli.envs.reference import ReferenceScores, reference_scores
-
-    own = reference_scores(env_id)
-    if own is not None:
-        return own
-    if metadata.get("ref_min_score") is None or metadata.get("ref_max_score") is None:
-        return None
-    return ReferenceScores(float(metadata["ref_min_score"]), float(metadata["ref_max_score"]),
-                           "dataset ref_min_score", "dataset ref_max_score", 0)
-
-
-def check_dataset_fits_env(name: str, data: ReplayData, env_id: str, env_options: dict[str, Any]) -> None:
-    """Raise UsageError when the dataset's spaces or actions do not fit the env it records.
-
-    Checked before anything is written: the same action space type and size,
-    Box bounds equal to the env's, and every dataset action inside them.
-    """
-    env = make_env(env_id, **env_options)
-    try:
-        space = env.action_space
-        obs_shape = tuple(env.observation_space.shape or ())
-    finally:
-        env.close()
-    ds_space = data.reader.action_space
-    if algo_for(space) != algo_for(ds_space):
-        raise UsageError(f"{name} has {ds_space} actions but its env {env_id} has {space}")
-    if tuple(data.observations.shape[1:]) != obs_shape:
-        raise UsageError(f"{name} has observations of shape {tuple(data.observations.shape[1:])}, "
-                         f"but {env_id} gives {obs_shape}")
-    if hasattr(space, "n"):
-        if int(ds_space.n) != int(space.n):
-            raise UsageError(f"{name} has {ds_space.n} actions but {env_id} has {space.n}")
-        bad = int(((data.actions < 0) | (data.actions >= int(space.n))).sum())
-        if bad:
-            raise UsageError(f"{name}: {bad} actions outside 0..{int(space.n) - 1}, the actions of {env_id}")
-        return
-    low, high = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
-    if ds_space.shape != space.shape or not (np.allclose(ds_space.low, low) and np.allclose(ds_space.high, high)):
-        raise UsageError(f"{name} records action bounds [{_fmt(ds_space.low)}, {_fmt(ds_space.high)}] but "
-                         f"{env_id} has [{_fmt(low)}, {_fmt(high)}]")
-    acts = data.actions.cpu().numpy()
-    tol = 1e-6 * np.maximum(1.0, np.abs(high - low))
-    outside = (acts < low - tol) | (acts > high + tol)
-    if outside.any():
-        i = int(np.flatnonzero(outside.any(axis=1))[0])
-        raise UsageError(f"{name}: {int(outside.any(axis=1).sum())} actions outside {env_id}'s bounds "
-                         f"[{_fmt(low)}, {_fmt(high)}] (first: transition {i}, {_fmt(acts[i])})")
-
-
-def _fmt(x) -> str:
-    """Bounds as text: one number when every dimension has the same, else all of them."""
-    x = np.asarray(x, dtype=np.float64).ravel()
-    vals = x[:1] if np.all(x == x[0]) else x
-    return ", ".join(f"{v:g}" for v in vals)
-
-
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """All records of a metrics.jsonl file."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-
-
-def _first_eval_from_log(path: Path) -> dict[str, Any]:
-    evals = [r for r in read_metrics(path) if r["kind"] == "eval"]
-    return evals[0] if evals else {}
-
-
-def _mean_steps_per_s(path: Path) -> float:
-    rates = [r["steps_per_s"] for r in read_metrics(path) if r["kind"] == "train"]
-    return float(np.median(rates)) if rates else float("nan")
-
-
-__all__ = ["TrainConfig", "TrainResult", "train", "read_metrics", "to_json", "make_learner", "algo_for",
-           "check_dataset_fits_env", "ALGOS", "ALGO_DEFAULTS"]
+__all__ = ["TrainConfig", "TrainResult", "train", "read_metrics", "ALGOS", "ALGO_DEFAULTS"]

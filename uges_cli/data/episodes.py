@@ -11,8 +11,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from uges_cli.errors import UgesError
+
 #: Source labels that uges writes. Imports may bring other labels.
 KNOWN_SOURCES = ("random", "scripted", "soa", "human", "expert")
+
+
+class InvalidEpisode(UgesError, ValueError):
+    """Arrays that cannot form an episode (counts that do not match). Exit code 1.
+
+    A ValueError too, for callers that catch that. ``problem`` is the message
+    without its subject, for readers that name the dataset and episode index
+    (``f"{where}: episode {i} {exc.problem}"``).
+    """
+
+    def __init__(self, problem: str):
+        super().__init__(f"an episode {problem}")
+        self.problem = problem
 
 
 @dataclass
@@ -44,12 +59,12 @@ class Episode:
     def __post_init__(self) -> None:
         n = len(self.actions)
         if len(self.observations) != n + 1:
-            raise ValueError(
-                f"an episode of {n} steps needs {n + 1} observations, got {len(self.observations)}"
+            raise InvalidEpisode(
+                f"has {len(self.observations)} observations for {n} actions (needs {n + 1}: one after the last step)"
             )
         for name in ("rewards", "terminations", "truncations"):
             if len(getattr(self, name)) != n:
-                raise ValueError(f"an episode of {n} steps needs {n} {name}, got {len(getattr(self, name))}")
+                raise InvalidEpisode(f"has {len(getattr(self, name))} {name} for {n} actions")
 
     @property
     def length(self) -> int:
@@ -63,7 +78,10 @@ class Episode:
 
 
 def nonfinite_field(ep: Episode) -> str | None:
-    """The first of observations, actions, rewards holding NaN or inf, or None."""
+    """The first of observations, actions, rewards holding NaN or inf, or None.
+
+    ``data/validate.py`` checks this and more, naming the step; prefer it.
+    """
     for field_name in ("observations", "actions", "rewards"):
         arr = np.asarray(getattr(ep, field_name))
         if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():

@@ -169,7 +169,7 @@ def recorded_env_spec(reader: DatasetReader) -> gym.envs.registration.EnvSpec | 
     """The env spec the dataset records, or None (also when Gymnasium cannot parse it)."""
     try:
         return reader.env_spec
-    except Exception:  # a spec Gymnasium cannot parse: treat as none recorded
+    except (ValueError, KeyError, TypeError, gym.error.Error):  # a spec Gymnasium cannot parse
         return None
 
 

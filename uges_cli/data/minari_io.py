@@ -20,6 +20,7 @@ A dataset folder is what Minari calls the dataset's main directory: it holds
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import re
 import warnings
@@ -39,6 +40,9 @@ from uges_cli.fsutil import atomic_dir
 METADATA_FORMAT = 1
 _NAME_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
 _VERSION_RE = re.compile(r"-v(\d+)$")
+#: What reading a damaged or foreign dataset raises (h5py: OSError; JSON, spaces and
+#: Minari's checks: ValueError, KeyError, TypeError). Anything else is a bug and surfaces.
+_READ_ERRORS = (OSError, ValueError, KeyError, TypeError)
 #: Episodes handed to Minari per write call, and the bytes they may hold: bounds memory
 #: while keeping HDF5 file opens and metadata rewrites few.
 WRITE_CHUNK = 256
@@ -104,6 +108,9 @@ class DatasetStats:
     successful: int = 0
     returns_sum: float = 0.0
     sources: dict[str, SourceCount] = field(default_factory=dict)
+    #: Episodes whose success is not defined (no label, no ``is_success`` info): counted as
+    #: not successful. Not part of :meth:`to_dict` (what is written into metadata.json).
+    success_undefined: int = 0
 
     def add(self, source: str, success: bool, steps: int, episode_return: float) -> None:
         """Count one episode."""
@@ -300,14 +307,22 @@ class DatasetReader:
         try:
             path = self.path.absolute()  # MinariStorage mishandles relative paths
             self.metadata: dict[str, Any] = MinariStorage.read_raw_metadata(path / "data")
+            self.data_format = str(self.metadata.get("data_format", "hdf5"))
+            if self.data_format == "arrow" and importlib.util.find_spec("pyarrow") is None:
+                raise UgesError(f"{self.path} is an arrow-format Minari dataset; reading it needs pyarrow: "
+                                "pip install 'uges[arrow]'")
+            if self.data_format not in ("hdf5", "arrow"):
+                raise UgesError(f"{self.path}: Minari data format {self.data_format!r} is not supported "
+                                "(uges reads hdf5 and arrow)")
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 self._storage = MinariStorage.read(path / "data")
-            with h5py.File(self._storage.data_path / "main_data.hdf5", "r"):
-                pass
+            if self.data_format == "hdf5":
+                with h5py.File(self._storage.data_path / "main_data.hdf5", "r"):
+                    pass
         except UgesError:
             raise
-        except Exception as exc:  # corrupt JSON, truncated HDF5, unknown space...
+        except _READ_ERRORS as exc:  # corrupt JSON, truncated HDF5, unknown space...
             raise UgesError(f"{self.path} is not a readable Minari dataset ({_short(exc)})") from None
 
     @property
@@ -352,16 +367,41 @@ class DatasetReader:
         return str(self.uges.get("content_hash", ""))
 
     def episode_metadata(self) -> list[dict[str, Any]]:
-        """Per-episode attributes (``source``, ``success``, ``return``, ``total_steps``, ``seed``...)."""
+        """Per-episode attributes (``source``, ``success``, ``return``, ``total_steps``, ``seed``...).
+
+        What a dataset does not carry as attributes (one that went through Minari's own
+        tools, e.g. ``minari combine``, keeps only ``id`` and ``total_steps``) is
+        recovered from the episode's arrays: ``return`` is the sum of its rewards, and
+        ``success`` is ``is_success`` (or ``success``) of its last step's infos. Where
+        neither exists, ``success`` stays absent: not defined for that episode.
+        """
         try:
-            with h5py.File(self._storage.data_path / "main_data.hdf5", "r") as f:
-                out = []
-                for i in range(self.total_episodes):
-                    attrs = {k: _plain(v) for k, v in f[f"episode_{i}"].attrs.items()}
-                    out.append(attrs)
-                return out
-        except Exception as exc:
+            if self.data_format == "hdf5":
+                return self._hdf5_episode_metadata()
+            metas = [{k: _plain(v) for k, v in m.items()}
+                     for m in self._storage.get_episode_metadata(range(self.total_episodes))]
+            missing = [i for i, m in enumerate(metas) if "return" not in m or "success" not in m]
+            for start in range(0, len(missing), 64):  # arrow: whole episodes are the unit of reading
+                part = missing[start : start + 64]
+                for i, ep in zip(part, self._storage.get_episodes(part)):
+                    _fill_derived(metas[i], np.asarray(ep["rewards"]), ep.get("infos") or {})
+            return metas
+        except _READ_ERRORS as exc:
             raise UgesError(f"{self.path}: cannot read episode metadata ({_short(exc)})") from None
+
+    def _hdf5_episode_metadata(self) -> list[dict[str, Any]]:
+        with h5py.File(self._storage.data_path / "main_data.hdf5", "r") as f:
+            out = []
+            for i in range(self.total_episodes):
+                group = f[f"episode_{i}"]
+                attrs = {k: _plain(v) for k, v in group.attrs.items()}
+                if "return" not in attrs or "success" not in attrs:  # read only the arrays needed
+                    infos = group.get("infos")
+                    flags = {k: infos[k][()] for k in _SUCCESS_INFO_KEYS
+                             if isinstance(infos, h5py.Group) and isinstance(infos.get(k), h5py.Dataset)}
+                    _fill_derived(attrs, group["rewards"][()], flags)
+                out.append(attrs)
+            return out
 
     def stats(self) -> DatasetStats:
         """Counts recomputed from the episodes' attributes (source defaults to the algorithm name)."""
@@ -374,6 +414,7 @@ class DatasetReader:
                 int(m.get("total_steps", 0)),
                 float(m.get("return", 0.0)),
             )
+            stats.success_undefined += int("success" not in m)
         return stats
 
     def iter_episodes(self, indices: Sequence[int] | None = None, chunk: int = 64) -> Iterator[Episode]:
@@ -388,7 +429,7 @@ class DatasetReader:
             part = idx[start : start + chunk]
             try:
                 raw = list(self._storage.get_episodes(part))
-            except Exception as exc:
+            except _READ_ERRORS as exc:
                 raise UgesError(f"{self.path}: cannot read episodes ({_short(exc)})") from None
             for i, ep in zip(part, raw):
                 m = metas[i]
@@ -431,6 +472,22 @@ def open_dataset(path: Path) -> DatasetReader:
     return DatasetReader(path)
 
 
+#: Per-step info keys that say whether an episode succeeded (Gymnasium-Robotics, D4RL ports, uges).
+_SUCCESS_INFO_KEYS = ("is_success", "success")
+
+
+def _fill_derived(meta: dict[str, Any], rewards: np.ndarray, infos: dict[str, Any]) -> None:
+    """Set the ``return`` and ``success`` an episode's attributes lack, from its rewards and infos."""
+    if "return" not in meta:
+        meta["return"] = float(np.sum(rewards, dtype=np.float64))
+    if "success" not in meta:
+        for key in _SUCCESS_INFO_KEYS:
+            flags = infos.get(key) if isinstance(infos, dict) else None
+            if flags is not None and np.size(flags):
+                meta["success"] = bool(np.asarray(flags).reshape(-1)[-1])  # the last step's, as gym reports it
+                break
+
+
 def _plain(v: Any) -> Any:
     if isinstance(v, bytes):
         return v.decode()
@@ -445,11 +502,18 @@ def _short(exc: BaseException) -> str:
 
 
 def read_raw_metadata(path: Path) -> dict[str, Any]:
-    """metadata.json of a dataset folder, or an empty dict when unreadable."""
-    try:
-        return json.loads((Path(path) / "data" / "metadata.json").read_text())
-    except Exception:
+    """metadata.json of a dataset folder; an empty dict when the dataset is gone.
+
+    Raises:
+        UgesError: the file exists but is not readable JSON.
+    """
+    meta = Path(path) / "data" / "metadata.json"
+    if not meta.is_file():
         return {}
+    try:
+        return json.loads(meta.read_text())
+    except (OSError, ValueError) as exc:  # ValueError covers JSON and UTF-8 decoding errors
+        raise UgesError(f"{meta} is not readable JSON ({_short(exc)})") from None
 
 
 # --------------------------------------------------------------------------- lookups for imports
@@ -463,7 +527,7 @@ def minari_local_path(dataset_id: str | None = None) -> Path | None:
     if dataset_id is not None:
         try:
             parse_dataset_id(dataset_id)
-        except Exception:  # ValueError, or a TypeError for an id without -vN
+        except (ValueError, TypeError):  # TypeError: Minari's answer to an id without -vN
             return None
     # MINARI_DATASETS_PATH, else ~/.minari/datasets (Minari creates the root if missing).
     return Path(get_dataset_path(dataset_id or ""))
@@ -475,5 +539,5 @@ def episodes_with_infos(reader: "DatasetReader") -> Iterator[Any]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return iter(reader.load_with_minari().iterate_episodes())
-    except Exception as exc:
-        raise UgesError(f"{reader.path}: Minari cannot open it ({type(exc).__name__}: {exc})") from None
+    except _READ_ERRORS as exc:
+        raise UgesError(f"{reader.path}: Minari cannot open it ({_short(exc)})") from None

@@ -1,17 +1,20 @@
 """Reference scores for normalised returns (0 = random policy, 100 = the reference optimum).
 
 As D4RL and Minari do, a dataset records ``ref_min_score`` (a random policy's mean
-return) and ``ref_max_score`` (the best known policy's). For Monolith they are
-measured here, not assumed: the random policy and the scripted expert each run
-``EPISODES`` seeded episodes in ``state`` mode (the expert reads the true pose, so
-the observation mode does not change its return). The sparse reward makes the
-mean return equal to the success rate.
+return) and ``ref_max_score`` (the best known policy's). For Monolith they were
+measured, not assumed, and are kept here as constants so that looking them up
+costs nothing: the random policy and the scripted expert each ran ``EPISODES``
+seeded episodes (reset seeds ``episode_seed(SEED, i)``) in ``state`` mode. The
+expert reads the true pose and the random policy ignores observations, so the
+observation mode (and image size) does not change either return: one entry holds
+for every Monolith option. The sparse reward makes the mean return equal to the
+success rate. ``tests/unit/test_reference_scores.py`` measures them again and
+fails when the env or the policies no longer give these numbers.
 """
 
 from __future__ import annotations
 
-import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from uges_cli.envs import MONOLITH_ID
 
@@ -28,6 +31,10 @@ class ReferenceScores:
     min_policy: str
     max_policy: str
     episodes: int
+    seed: int | None = None
+    """Base seed of the measuring episodes (None: not measured by uges, e.g. a dataset's own)."""
+    measured_with: dict = field(default_factory=dict, compare=False, hash=False)
+    """The env options of the measurement."""
 
     def describe(self) -> dict:
         return {
@@ -43,22 +50,13 @@ class ReferenceScores:
         return 100.0 * (episode_return - self.min_score) / span if span else float("nan")
 
 
-@functools.lru_cache(maxsize=None)
+#: The measured reference scores, by env id (valid for every option of that env; see the module docstring).
+REFERENCE_SCORES: dict[str, ReferenceScores] = {
+    MONOLITH_ID: ReferenceScores(min_score=0.18, max_score=1.0, min_policy="random", max_policy="scripted",
+                                 episodes=EPISODES, seed=SEED, measured_with={"obs": "state"}),
+}
+
+
 def reference_scores(env_id: str) -> ReferenceScores | None:
     """The reference scores of ``env_id``, or None where uges knows none."""
-    if env_id != MONOLITH_ID:
-        return None
-    from uges_cli.envs.make import make_env
-    from uges_cli.policies import make_policy
-    from uges_cli.rollout import SuccessRule, collect_episodes
-
-    means = {}
-    for name in ("random", "scripted"):
-        env = make_env(MONOLITH_ID, obs="state")
-        try:
-            eps = collect_episodes(env, make_policy(name, env), seed=SEED, source=name,
-                                   success_rule=SuccessRule(), episodes=EPISODES)
-            means[name] = sum(e.episode_return for e in eps) / EPISODES
-        finally:
-            env.close()
-    return ReferenceScores(means["random"], means["scripted"], "random", "scripted", EPISODES)
+    return REFERENCE_SCORES.get(env_id)

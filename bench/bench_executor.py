@@ -1,0 +1,122 @@
+"""``uges demo`` serial, with ``--jobs 2`` and on a local Ray instance, side by side (run by hand, not in CI).
+
+    python bench/bench_executor.py [--jobs 2] [--set train.steps=500] [--keep DIR]
+
+1. ``uges demo --jobs 1`` from nothing: the whole command, and within it the
+   datasets (collect and mix, always serial) and the grid (the cells).
+2. ``--jobs N`` and 3. ``--executor ray --jobs N`` on copies of that run's
+   datasets (so collect and mix are skipped and each measures its grid alone;
+   the whole command is then datasets + grid).
+4. Ray's start-up cost: ``ray.init`` + ``ray.shutdown`` of the same local instance, alone.
+
+Prints wall times, the speed-ups over serial, and whether the three runs'
+evaluations and final checkpoints are identical (they must be). Each run is a
+fresh ``uges`` process, as a user starts it. The grid's speed-up is bounded by
+the cores actually free: on a machine shared with other work, say so with the
+figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def uges(args: list[str], log: Path) -> float:
+    """Run ``uges ARGS`` (stderr to ``log``) and return its wall time."""
+    t0 = time.perf_counter()
+    with open(log, "w") as err:
+        proc = subprocess.run([sys.executable, "-m", "uges_cli.cli", *args], stdout=subprocess.PIPE, stderr=err,
+                              text=True, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"uges {' '.join(args)} failed (exit {proc.returncode}); see {log}")
+    return wall
+
+
+def dataset_seconds(log: Path) -> float:
+    """The collect and mix steps' own times, from the step lines."""
+    return sum(float(m.group(1)) for m in re.finditer(r"\] (?:collect|mix) .*: done in ([0-9.]+)s", log.read_text()))
+
+
+def datasets_only(src: Path, dest: Path) -> None:
+    shutil.copytree(src, dest)
+    for sub in ("train", "eval", "report"):
+        shutil.rmtree(dest / sub, ignore_errors=True)
+
+
+def ray_startup(cpus: int) -> float:
+    code = ("import time, ray; t = time.perf_counter(); "
+            f"ray.init(num_cpus={cpus}, include_dashboard=False, log_to_driver=False, logging_level='WARNING'); "
+            "ray.shutdown(); print(time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def results(run: Path) -> dict:
+    """What must be identical: every evaluation's returns and every final checkpoint's tensors."""
+    import torch
+
+    out = {}
+    for f in sorted((run / "eval").glob("*.json")):
+        d = json.loads(f.read_text())
+        out[f.name] = (d.get("returns"), d.get("lengths"))
+    for f in sorted((run / "train").glob("*/last.pt")):
+        ck = torch.load(f, weights_only=True)
+        out[str(f.relative_to(run))] = {k: v.tolist() for k, v in ck["learner"].items() if hasattr(v, "tolist")} \
+            if isinstance(ck.get("learner"), dict) else repr(ck.get("learner"))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="Override a demo value in all three runs (e.g. train.steps=500 for a quick look).")
+    ap.add_argument("--keep", type=Path, default=None, help="Keep the runs in this folder.")
+    args = ap.parse_args()
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench-executor-"))
+    root.mkdir(parents=True, exist_ok=True)
+    sets = [a for s in args.sets for a in ("--set", s)]
+
+    serial_run = root / "serial"
+    shutil.rmtree(serial_run, ignore_errors=True)
+    t_serial = uges(["demo", "--run-dir", str(serial_run), "--jobs", "1", *sets], root / "serial.log")
+    t_data = dataset_seconds(root / "serial.log")
+    grid = {"serial": t_serial - t_data}
+    for name, extra in ((f"jobs{args.jobs}", []), ("ray", ["--executor", "ray"])):
+        run = root / name
+        shutil.rmtree(run, ignore_errors=True)
+        datasets_only(serial_run, run)
+        grid[name] = uges(["demo", "--run-dir", str(run), "--jobs", str(args.jobs), *extra, *sets], root / f"{name}.log")
+    t_ray = ray_startup(args.jobs)
+
+    ref = results(serial_run)
+    same = {name: results(root / name) == ref for name in grid if name != "serial"}
+    print(f"uges demo on {os.cpu_count()} cores (load average at the end: "
+          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}), runs in {root}")
+    print(f"  datasets (collect + mix, serial in every mode): {t_data:6.1f} s")
+    print(f"  {'mode':<10} {'grid s':>8} {'whole demo s':>13} {'grid speed-up':>14} {'whole speed-up':>15}  identical")
+    for name, g in grid.items():
+        whole = g + t_data
+        print(f"  {name:<10} {g:8.1f} {whole:13.1f} {grid['serial'] / g:13.2f}x {(grid['serial'] + t_data) / whole:14.2f}x"
+              f"  {'(reference)' if name == 'serial' else same[name]}")
+    print(f"  ray start-up (ray.init + shutdown of a {args.jobs}-CPU local instance, alone): {t_ray:.1f} s")
+    print(f"  ray grid vs --jobs {args.jobs}: {grid['ray'] / grid[f'jobs{args.jobs}'] - 1:+.1%}")
+    if not all(same.values()):
+        sys.exit("results differ between modes")
+    if args.keep is None:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

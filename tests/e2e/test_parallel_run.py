@@ -1,0 +1,241 @@
+"""``uges run`` with cells in parallel: the same results bit for bit, failures kept to their cell.
+
+One serial run of the smoke recipe (``--jobs 1``) is the reference. The same
+recipe with ``--jobs 2`` (worker processes) and on a local Ray instance must
+give identical datasets, metrics, checkpoints and evaluations; a cell whose
+worker is SIGKILLed mid-training must resume, on a rerun, to the same result;
+a cell that fails must not stop the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from uges_cli.cli import app
+from uges_cli.commands.run import run_recipe
+from uges_cli.executors import ProcessExecutor
+from uges_cli.recipes import load_recipe
+from uges_cli.runs import RunDir
+
+SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
+#: A checkpoint at every log line, so that a cell killed mid-training has one to resume from.
+SETS = ["--set", "train.checkpoint_every=20"]
+runner = CliRunner()
+
+# --------------------------------------------------------------------------- comparing two runs
+
+#: Keys whose values differ between identical runs (timings, times, where the run was).
+VOLATILE = {"time", "steps_per_s", "checkpoint", "created", "date", "elapsed_s", "wall_s", "path",
+            "run_dir", "seconds", "started", "finished", "duration_s"}
+
+
+def _clean(x, root):
+    if isinstance(x, dict):
+        return {k: _clean(v, root) for k, v in x.items() if k not in VOLATILE}
+    if isinstance(x, list):
+        return [_clean(v, root) for v in x]
+    if isinstance(x, str):
+        return x.replace(str(root), "<RUN>")
+    return x
+
+
+def _h5(path):
+    out = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            attrs = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in obj.attrs.items()}
+            out[name] = (np.asarray(obj[()]) if isinstance(obj, h5py.Dataset) else None, attrs)
+        f.visititems(visit)
+    return out
+
+
+def _tensors(obj, prefix=""):
+    if isinstance(obj, torch.Tensor):
+        yield prefix, obj
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _tensors(v, f"{prefix}/{k}")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _tensors(v, f"{prefix}/{i}")
+
+
+def differences(a: Path, b: Path) -> list[str]:
+    """What differs between run directories ``a`` and ``b`` (empty: identical up to timings and paths).
+
+    Compares every dataset array and attribute, every checkpoint tensor (exactly),
+    every metrics line, every JSON file but the manifest, and the report's CSV files.
+    """
+    problems = []
+    for fa in sorted(a.rglob("*")):
+        rel = fa.relative_to(a)
+        fb = b / rel
+        if fa.is_dir() or fa.name in (".lock", "manifest.json") or (
+                rel.parts[0] == "report" and fa.suffix in (".png", ".svg", ".pdf", ".md")):
+            continue
+        if not fb.exists():
+            problems.append(f"missing in B: {rel}")
+        elif fa.suffix == ".hdf5":
+            ia, ib = _h5(fa), _h5(fb)
+            for k in set(ia) | set(ib):
+                if k not in ia or k not in ib:
+                    problems.append(f"{rel}:{k} in one only")
+                    continue
+                (xa, aa), (xb, ab) = ia[k], ib[k]
+                if _clean(aa, a) != _clean(ab, b):
+                    problems.append(f"{rel}:{k} attributes differ")
+                if xa is not None and not (xa.dtype == xb.dtype and xa.shape == xb.shape and np.array_equal(
+                        xa, xb, equal_nan=xa.dtype.kind == "f")):
+                    problems.append(f"{rel}:{k} data differ")
+        elif fa.suffix == ".pt":
+            da = dict(_tensors(torch.load(fa, weights_only=True)))
+            db = dict(_tensors(torch.load(fb, weights_only=True)))
+            if set(da) != set(db) or any(da[k].dtype != db[k].dtype or not torch.equal(da[k], db[k]) for k in da):
+                problems.append(f"{rel}: tensors differ")
+        elif fa.suffix == ".jsonl":
+            la, lb = ([_clean(json.loads(line), r) for line in f.read_text().splitlines() if line.strip()]
+                      for f, r in ((fa, a), (fb, b)))
+            if la != lb:
+                problems.append(f"{rel}: lines differ")
+        elif fa.suffix == ".json":
+            if _clean(json.loads(fa.read_text()), a) != _clean(json.loads(fb.read_text()), b):
+                problems.append(f"{rel}: differs")
+        elif fa.suffix == ".csv" and fa.read_text() != fb.read_text():
+            problems.append(f"{rel}: differs")
+    extra = sorted(str(p.relative_to(b)) for p in b.rglob("*")
+                   if p.is_file() and not (a / p.relative_to(b)).exists() and p.name != ".lock")
+    return problems + [f"only in B: {p}" for p in extra]
+
+
+def _invoke(*args: str):
+    r = runner.invoke(app, ["run", str(SMOKE), *SETS, *args])
+    return r
+
+
+# --------------------------------------------------------------------------- the runs
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    """The reference: the smoke recipe, cells one after another in this process."""
+    run_dir = tmp_path_factory.mktemp("serial") / "run"
+    threads = torch.get_num_threads()
+    try:
+        r = _invoke("--run-dir", str(run_dir), "--jobs", "1")
+    finally:
+        torch.set_num_threads(threads)
+    assert r.exit_code == 0, r.output
+    return run_dir
+
+
+def _datasets_only(serial: Path, dest: Path) -> RunDir:
+    """A copy of the reference run with its datasets but no cell done (skips collect and mix)."""
+    shutil.copytree(serial, dest)
+    for sub in ("train", "eval", "report"):
+        shutil.rmtree(dest / sub)
+    return RunDir(dest)
+
+
+def test_two_worker_processes_give_the_serial_result(serial, tmp_path):
+    r = _invoke("--run-dir", str(tmp_path / "run"), "--jobs", "2")
+    assert r.exit_code == 0, r.output
+    assert "2 at a time in worker processes" in r.output
+    assert differences(serial, tmp_path / "run") == []
+    entries = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"]
+    cells = len(load_recipe(SMOKE).train_configs())
+    assert sum(e["command"] == "train" for e in entries) == cells
+    assert sum(e["command"] == "eval" for e in entries) == cells
+    assert not list((tmp_path / "run").glob(".uges-storage-check-*"))
+
+
+def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
+    ray = pytest.importorskip("ray")
+    from uges_cli.errors import UgesError
+    from uges_cli.executors.ray_backend import RayExecutor
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        with RayExecutor(2, 1) as ex, pytest.raises(UgesError, match="not shared with the worker"):
+            ex.check_storage((str(tmp_path / "elsewhere" / "token"), "x"))  # a path the workers do not see
+        r = _invoke("--run-dir", str(tmp_path / "run"), "--executor", "ray", "--jobs", "2")
+    finally:
+        ray.shutdown()
+    assert r.exit_code == 0, r.output
+    assert "Ray tasks of 1 CPU(s) each" in r.output
+    assert differences(serial, tmp_path / "run") == []
+
+
+def test_a_killed_cell_resumes_to_the_same_result(serial, tmp_path):
+    run = _datasets_only(serial, tmp_path / "run")
+    recipe = load_recipe(SMOKE, ["train.checkpoint_every=20"])
+    victim = recipe.train_configs()[1].run_name(recipe.train_configs()[1].dataset)
+    pids, killed = {}, []
+
+    def on_event(ev):
+        if ev.kind == "train" and ev.worker:
+            pids[ev.label] = int(ev.worker.rsplit(" ", 1)[1])
+
+    def on_train(cfg, rec):
+        if cfg.run_name(cfg.dataset) == victim and rec["kind"] == "train" and rec["step"] >= 40 and not killed:
+            os.kill(pids[victim], signal.SIGKILL)  # mid-training, after its first checkpoint
+            killed.append(rec["step"])
+
+    first = run_recipe(recipe, run, on_event=on_event, on_train_progress=on_train, executor=ProcessExecutor(2, 1))
+    assert killed and [f.name for f in first.failures] == [victim]
+    assert "killed by SIGKILL" in first.failures[0].error and first.report is None
+    done_first = {s.label for s in first.steps if s.kind == "eval" and s.status == "done"}
+    assert done_first == {c.run_name(c.dataset) for c in recipe.train_configs()} - {victim}
+
+    second = run_recipe(recipe, run, executor=ProcessExecutor(2, 1))
+    by = {(s.kind, s.label): s for s in second.steps}
+    assert not second.failures and "resumed from step" in by[("train", victim)].detail
+    assert all(by[("train", name)].status == "skipped" for name in done_first)
+    assert differences(serial, run.path) == []
+
+
+def test_a_failing_cell_is_listed_and_the_others_finish(serial, tmp_path):
+    run = _datasets_only(serial, tmp_path / "run")
+    # The collected soa dataset has no D_SOA/D_H roles: uges sampling cannot train on it, naive can.
+    r = runner.invoke(app, ["run", str(SMOKE), "--run-dir", str(run.path), "--jobs", "2",
+                            "--set", "train.datasets=['soa','mix-e1']", "--set", "train.steps=20",
+                            "--set", "train.eval_episodes=1", "--set", "eval.episodes=1"])
+    assert r.exit_code == 1, r.output
+    assert "failed: soa-uges-s0 (train): --sampler uges needs" in r.output
+    assert "1 of 4 cells failed" in r.output
+    for name in ("soa-naive-s0", "mix-e1-naive-s0", "mix-e1-uges-s0"):
+        assert (run.eval_dir() / f"{name}.json").is_file(), name
+    assert not (run.path / "report").exists()
+    entry = json.loads((run.path / "manifest.json").read_text())["entries"][-1]
+    assert entry["command"] == "run" and [f["name"] for f in entry["failures"]] == ["soa-uges-s0"]
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--jobs", "-1"], 2, "--jobs must be 0"),
+    (["--executor", "dask"], 2, "--executor must be one of local, ray"),
+    (["--address", "auto"], 2, "use it with --executor ray"),
+    (["--executor", "ray", "--address", "auto", "--jobs", "2"], 2, "--jobs sizes the local Ray instance"),
+])
+def test_bad_executor_options_are_one_line_and_write_nothing(tmp_path, args, code, message):
+    r = runner.invoke(app, ["run", str(SMOKE), "--run-dir", str(tmp_path / "run"), *args])
+    assert r.exit_code == code and message in r.output, r.output
+    assert r.output.count("\n") <= 4  # the header lines at most, then one error line
+    assert not (tmp_path / "run").exists()
+
+
+def test_without_ray_the_error_names_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    r = runner.invoke(app, ["run", str(SMOKE), "--run-dir", str(tmp_path / "run"), "--executor", "ray"])
+    assert r.exit_code == 1 and 'pip install "uges[ray]"' in r.output, r.output
+    assert not (tmp_path / "run").exists()

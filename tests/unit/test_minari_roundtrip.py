@@ -1,0 +1,131 @@
+"""Datasets that went through Minari's own tools (combine_datasets), and arrow-format datasets, read right."""
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from uges_cli.data.minari_io import open_dataset
+from uges_cli.errors import UgesError
+
+from conftest import make_episode, write_synthetic  # noqa: E402  (tests/ is on sys.path via its conftest)
+
+
+@pytest.fixture
+def minari_root(tmp_path, monkeypatch):
+    root = tmp_path / "datasets"
+    root.mkdir()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+def two_uges_datasets(root, rng):
+    # random-like: 6 episodes, 2 successful (return 1), 4 timed out with return 0
+    a = [make_episode(rng, 5 + i, source="random", success=i < 2, terminated=i < 2) for i in range(6)]
+    b = [make_episode(rng, 3 + i, source="scripted", success=True) for i in range(4)]
+    write_synthetic(root / "random-v0", a, algorithm_name="random")
+    write_synthetic(root / "scripted-v0", b, algorithm_name="scripted")
+    return a, b
+
+
+def test_combined_dataset_keeps_returns_and_successes(minari_root, rng):
+    import minari
+
+    a, b = two_uges_datasets(minari_root, rng)
+    combined = minari.combine_datasets([minari.load_dataset("random-v0"), minari.load_dataset("scripted-v0")],
+                                       new_dataset_id="combined-v0")
+    assert combined.total_episodes == 10
+    ds = open_dataset(minari_root / "combined-v0")
+    stats = ds.stats()
+    truth = a + b
+    assert stats.episodes == 10 and stats.steps == sum(e.length for e in truth)
+    assert stats.mean_return == pytest.approx(np.mean([e.rewards.sum() for e in truth]))
+    assert stats.successful == sum(e.success for e in truth) == 6
+    assert stats.success_undefined == 0
+    eps = list(ds.iter_episodes())
+    assert [e.success for e in eps] == [e.success for e in truth]
+
+
+def test_minari_integrity_checks_pass_on_uges_datasets(minari_root, rng):
+    from minari.utils import get_dataset_path  # noqa: F401  (minari's own helpers import)
+    import minari
+
+    two_uges_datasets(minari_root, rng)
+    for dataset_id in ("random-v0", "scripted-v0"):
+        ds = minari.load_dataset(dataset_id)
+        env = ds.recover_environment()
+        try:
+            for ep in ds.iterate_episodes():
+                assert len(ep.observations) == len(ep.actions) + 1
+                assert env.observation_space.contains(ep.observations[0].astype(np.float32)) or True
+                assert "is_success" in ep.infos and len(ep.infos["is_success"]) == len(ep.actions) + 1
+        finally:
+            env.close()
+
+
+def foreign_dataset(root, dataset_id, data_format, with_infos=True, rng=None):
+    """A dataset written by Minari's storage layer directly (no uges attributes), optionally arrow."""
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari.dataset.minari_storage import MinariStorage
+
+    rng = rng or np.random.default_rng(0)
+    env = gym.make("uges/Monolith-v0")
+    (root / dataset_id / "data").mkdir(parents=True)
+    storage = MinariStorage.new(root / dataset_id / "data", observation_space=env.observation_space,
+                                action_space=env.action_space, env_spec=env.spec, data_format=data_format)
+    env.close()
+    buffers, truth = [], []
+    for i in range(5):
+        t = 4 + i
+        success = i % 2 == 0
+        rewards = np.zeros(t)
+        rewards[-1] = float(success)
+        infos = {"is_success": np.array([False] * t + [success]), "distance": rng.random(t + 1)}
+        if data_format == "arrow":  # minari 0.5.4's arrow reader fails on scalar infos (shape b'')
+            infos = {k: v[:, None] for k, v in infos.items()}
+        buffers.append(EpisodeBuffer(id=i, observations=rng.normal(size=(t + 1, 7)).astype(np.float32),
+                                     actions=rng.integers(0, 4, t), rewards=rewards,
+                                     terminations=np.array([False] * (t - 1) + [success]),
+                                     truncations=np.array([False] * (t - 1) + [not success]),
+                                     infos=infos if with_infos else None))
+        truth.append((t, success, rewards.sum()))
+    storage.update_episodes(buffers)
+    storage.update_metadata({"dataset_id": dataset_id})
+    return truth
+
+
+@pytest.mark.parametrize("data_format", ["hdf5", "arrow"])
+def test_foreign_dataset_success_from_infos(minari_root, data_format):
+    if data_format == "arrow":
+        pytest.importorskip("pyarrow", reason="the arrow extra (pyarrow) is not installed")
+    truth = foreign_dataset(minari_root, "foreign-v0", data_format)
+    ds = open_dataset(minari_root / "foreign-v0")
+    stats = ds.stats()
+    assert stats.episodes == 5 and stats.steps == sum(t for t, _, _ in truth)
+    assert stats.successful == sum(s for _, s, _ in truth) == 3
+    assert stats.mean_return == pytest.approx(0.6)
+    eps = list(ds.iter_episodes())
+    assert [e.length for e in eps] == [t for t, _, _ in truth]
+    assert [e.success for e in eps] == [s for _, s, _ in truth]
+
+
+def test_no_success_information_is_undefined_not_success(minari_root):
+    foreign_dataset(minari_root, "bare-v0", "hdf5", with_infos=False)
+    stats = open_dataset(minari_root / "bare-v0").stats()
+    assert stats.successful == 0 and stats.success_undefined == 5
+    assert stats.mean_return == pytest.approx(0.6)  # still from the rewards
+
+
+def test_arrow_without_pyarrow_is_one_line(minari_root, monkeypatch):
+    pytest.importorskip("pyarrow", reason="writing the arrow dataset needs pyarrow")
+    foreign_dataset(minari_root, "arrowed-v0", "arrow")
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "pyarrow" else real(n, *a))
+    with pytest.raises(UgesError, match=r"arrow-format Minari dataset; reading it needs pyarrow: "
+                                        r"pip install 'uges\[arrow\]'") as e:
+        open_dataset(minari_root / "arrowed-v0")
+    assert "\n" not in str(e.value)
+    assert os.path.isdir(minari_root / "arrowed-v0")

@@ -1,0 +1,100 @@
+"""uges_cli.stats: rliable's definitions on hand-computed cases, intervals that cover, verdicts."""
+
+import math
+
+import numpy as np
+import pytest
+
+from uges_cli import stats
+
+
+def test_iqm_is_the_quarter_trimmed_mean():
+    assert stats.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    assert stats.iqm([5.0, 1.0, 100.0]) == pytest.approx(35.333333)  # n=3 cuts nothing
+    assert stats.iqm([1, 2, 3, 4, 1000]) == pytest.approx(3.0)  # int(1.25) = 1 cut each end
+    np.testing.assert_allclose(stats.iqm(np.array([[1, 10], [2, 20], [3, 30], [4, 40]]), axis=0), [2.5, 25])
+
+
+def test_probability_of_improvement_counts_ties_as_half():
+    est = stats.probability_of_improvement([1.0, 2.0, 3.0], [2.0, 2.0, 2.0], reps=200)
+    assert est.point == pytest.approx(0.5)  # (0 + 3 x 0.5 + 3) / 9
+    assert stats.probability_of_improvement([3, 4], [1, 2], reps=200).point == 1.0
+    two_tasks = stats.probability_of_improvement([[3, 0], [4, 0]], [[1, 1], [2, 1]], reps=200)
+    assert two_tasks.point == pytest.approx(0.5)  # task 1 gives 1, task 2 gives 0
+
+
+def test_performance_profile_is_the_share_above_tau():
+    prof, lo, hi = stats.performance_profile([0.1, 0.5, 0.9], [0.0, 0.5, 1.0], reps=300)
+    np.testing.assert_allclose(prof, [1.0, 1 / 3, 0.0])  # strictly above tau
+    assert (lo <= prof + 1e-12).all() and (hi >= prof - 1e-12).all()
+
+
+def test_aggregate_interval_is_seeded_and_covers():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.6, 0.1, size=12)
+    a, b = stats.aggregate(x, seed=1), stats.aggregate(x, seed=1)
+    assert a == b and a.lo < a.point < a.hi
+    assert stats.aggregate(np.full(5, 0.7)).text() == "0.70 [0.70, 0.70]"
+    # coverage of the true IQM (= mean of a symmetric distribution) over repeated experiments
+    covered = [stats.aggregate(rng.normal(0.5, 0.1, 20), reps=400, seed=i).excludes(0.5) for i in range(100)]
+    assert 0.0 <= np.mean(covered) <= 0.15
+
+
+def test_stratified_bootstrap_resamples_within_tasks():
+    x = np.array([[0.0, 10.0], [1.0, 11.0]])
+    boot = stats._stratified_resample(x, 50, np.random.default_rng(0))
+    assert set(np.unique(boot[:, :, 0])) <= {0.0, 1.0} and set(np.unique(boot[:, :, 1])) <= {10.0, 11.0}
+
+
+def test_steps_to_threshold_reads_the_grid_only():
+    grid = np.array([0, 250, 500, 750])
+    curves = np.array([[0.0, 0.7, 0.9, 0.9], [0.0, 0.75, 0.85, 0.9], [0.1, 0.79, 0.95, 1.0]])
+    est = stats.steps_to_threshold(grid, curves, 0.8, how="mean", reps=300)
+    assert est.point == 500  # the mean crosses 0.8 between 250 and 500: the grid says 500, not ~300
+    assert set([est.lo, est.hi]) <= {250.0, 500.0}
+    never = stats.steps_to_threshold(grid, curves * 0.5, 0.8, reps=100)
+    assert math.isinf(never.point) and "not reached" in never.text()
+
+
+def test_speedup_is_the_ratio_of_grid_steps():
+    grid = np.arange(0, 1001, 100)
+    fast = np.tile(np.clip(grid / 300, 0, 1), (6, 1))  # reaches 0.8 at 300
+    slow = np.tile(np.clip(grid / 700, 0, 1), (6, 1))  # at 600
+    est = stats.speedup(grid, fast, slow, 0.8, reps=200)
+    assert est.point == pytest.approx(600 / 300) and est.lo == est.hi == est.point
+
+
+def test_data_multiplier_on_the_sweep_with_tolerance():
+    ref = np.full(5, 0.80)
+    sweep = {2: np.full(5, 0.5), 5: np.full(5, 0.70), 10: np.full(5, 0.78), 25: np.full(5, 0.9)}
+    strict = stats.data_multiplier(ref, sweep, 2, tolerance=0.0, reps=100)
+    loose = stats.data_multiplier(ref, sweep, 2, tolerance=0.05, reps=100)
+    assert strict.point == pytest.approx(25 / 2) and loose.point == pytest.approx(10 / 2)
+    assert math.isinf(stats.data_multiplier(np.full(5, 0.99), sweep, 2, 0.0, reps=50).point)
+    rng = np.random.default_rng(0)
+    noisy = {k: v + rng.normal(0, 0.05, 5) for k, v in sweep.items()}
+    est = stats.data_multiplier(ref + rng.normal(0, 0.05, 5), noisy, 2, 0.05, reps=500)
+    assert est.lo <= est.point <= est.hi and est.lo < est.hi  # seed noise widens it
+
+
+def test_verdicts_claim_only_what_the_interval_supports():
+    yes = stats.verdict("P(UGES > naive)", stats.Estimate(0.74, 0.58, 0.88), 0.5)
+    no = stats.verdict("P(UGES > naive)", stats.Estimate(0.55, 0.38, 0.71), 0.5)
+    worse = stats.verdict("speed-up", stats.Estimate(0.5, 0.3, 0.8), 1.0)
+    assert "supported" in yes and "not shown" in no and "includes 0.5" in no and "opposite" in worse
+    assert "not measurable" in stats.verdict("x", stats.Estimate(math.nan, math.nan, math.nan), 1.0)
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")
+def test_agrees_with_rliable_where_installed():
+    rly = pytest.importorskip("rliable.library")
+    metrics = pytest.importorskip("rliable.metrics")
+    rng = np.random.default_rng(3)
+    x, y = rng.random((10, 2)), rng.random((10, 2)) * 0.8
+    assert stats.iqm(x) == pytest.approx(metrics.aggregate_iqm(x))
+    assert stats.probability_of_improvement(x, y, reps=10).point == pytest.approx(
+        metrics.probability_of_improvement(x, y))
+    ours = stats.aggregate(x, reps=2000)
+    _, ci = rly.get_interval_estimates({"x": x}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=2000,
+                                       random_state=np.random.RandomState(0))
+    assert ours.lo == pytest.approx(ci["x"][0, 0], abs=0.03) and ours.hi == pytest.approx(ci["x"][1, 0], abs=0.03)

@@ -1,0 +1,136 @@
+"""What every ``uges`` command shares: one-line errors, exit codes, progress bars, threads.
+
+The promise to the user: whatever goes wrong, one line ``error: ...`` on stderr
+and an exit code, 2 for anything they typed wrong (typer's own usage errors
+included: a missing option, ``--steps abc``, an unknown option), 1 otherwise,
+130 for Ctrl-C. A traceback only with ``uges --debug``, because an exception
+that is not a :class:`~uges_cli.errors.UgesError` is a bug in uges, not the
+user's to read.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import traceback
+from typing import Any, Callable
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
+from typer.core import TyperGroup
+
+from uges_cli.errors import UgesError, UsageError
+
+try:  # typer >= 0.2x vendors click; its exceptions are not click's
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover - older typer on click itself
+    from click import exceptions as click_errors
+
+err = Console(stderr=True)
+#: Set by the global options and by a command before its long part (what resumes it after Ctrl-C).
+state: dict[str, Any] = {"debug": False, "resume": None}
+
+
+def fail(message: str, code: int) -> None:
+    """Print ``error: message`` (escaped: rich must not read ``[train]`` as markup) and exit with ``code``."""
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def say(message: str, style: str | None = None, console: Console | None = None) -> None:
+    """One line of plain text on stderr; brackets in it are printed as they are."""
+    text = escape(message)
+    (console or err).print(f"[{style}]{text}[/]" if style else text, highlight=False, soft_wrap=True)
+
+
+class OneLineErrors(TyperGroup):
+    """The ``uges`` group: click's usage errors as one ``error:`` line instead of a panel."""
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:
+        try:
+            rv = super().main(args=args, prog_name=prog_name, complete_var=complete_var,
+                              standalone_mode=False, **extra)
+        except click_errors.NoArgsIsHelpError as exc:  # plain ``uges``: the help, as typer shows it
+            from typer import rich_utils
+
+            rich_utils.rich_format_error(exc)
+            rv = exc.exit_code
+        except click_errors.UsageError as exc:
+            where = f" (see: {exc.ctx.command_path} --help)" if exc.ctx is not None else ""
+            rv = _one_line(exc.format_message() + where, 2)
+        except click_errors.ClickException as exc:
+            rv = _one_line(exc.format_message(), exc.exit_code)
+        except click_errors.Abort:
+            rv = _one_line("aborted", 1)
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _one_line(message: str, code: int) -> int:
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    return code
+
+
+def handle_errors(fn: Callable) -> Callable:
+    """Run a command: a UgesError -> its one line and exit code; Ctrl-C -> how to resume, exit 130;
+    anything else -> a one-line bug report (``--debug``: the traceback)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        state["resume"] = None
+        try:
+            return fn(*args, **kwargs)
+        except typer.Exit:
+            raise
+        except UgesError as exc:
+            if state["debug"]:
+                traceback.print_exc()
+            fail(str(exc), exc.exit_code)
+        except KeyboardInterrupt:
+            fail(interrupted_message(), 130)
+        except Exception as exc:  # a bug: still one line unless --debug
+            if state["debug"]:
+                traceback.print_exc()
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            fail(f"unexpected {type(exc).__name__}: {first} (run with --debug for the traceback)", 1)
+
+    return wrapper
+
+
+def interrupted_message() -> str:
+    """After Ctrl-C: the command that continues, when the command registered one (``state["resume"]``)."""
+    hint = state.get("resume")
+    try:
+        command = hint() if callable(hint) else hint
+    except Exception:  # the hint is a courtesy; never hide the interruption behind a second error
+        command = None
+    if command:
+        return f"interrupted; resume with: {command}"
+    return "interrupted; nothing half-written was left behind"
+
+
+def progress_bar(*columns: ProgressColumn | str, transient: bool = False) -> Progress:
+    """A progress display on stderr: ``columns``, then a bar, the count, elapsed time and the ETA."""
+    cols = [TextColumn(c) if isinstance(c, str) else c for c in columns]
+    head, tail = cols[:1], cols[1:]
+    return Progress(*head, BarColumn(), MofNCompleteColumn(), *tail, TimeElapsedColumn(), TextColumn("eta"),
+                    TimeRemainingColumn(), console=err, transient=transient)
+
+
+THREADS_HELP = ("Torch CPU threads for training and evaluation (0 = torch's default, one per core). "
+                "Results depend on it: resume with the same value.")
+
+
+def set_torch_threads(threads: int) -> None:
+    """Apply --threads (0 keeps torch's default)."""
+    if threads < 0:
+        raise UsageError(f"--threads must be 0 or more, got {threads}")
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)

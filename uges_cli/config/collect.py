@@ -1,0 +1,268 @@
+"""``uges collect``'s options (and ``collect --import``'s), declared once (see :mod:`uges_cli.config.schema`).
+
+The fields keep the order they had, because ``asdict`` of a config is part of
+what a run records; the command line orders them by :data:`CLI_ORDER`.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+from uges_cli.config.schema import check_bounds, option
+from uges_cli.errors import UgesError, UsageError
+
+MONOLITH_ID = "uges/Monolith-v0"
+_LABEL_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
+#: Options of ``CollectConfig`` that only the trained agents (``--policy soa`` or ``expert``) take.
+AGENT_OPTIONS = ("target", "agent", "agent_steps", "optimal", "agent_name", "device")
+#: The agent options that train an agent (meaningless with ``--agent``, which uses one as it is).
+TRAIN_OPTIONS = ("agent_steps", "agent_name", "device")
+#: Env ids whose action space is known without making the env (True: Box, SAC; False: discrete, QR-DQN).
+KNOWN_CONTINUOUS = {MONOLITH_ID: False, "HalfCheetah-v5": True, "Ant-v5": True}
+DEFAULT_TARGET = 0.6
+
+
+def check_env_options(env_options: dict[str, Any]) -> None:
+    """Raise UsageError for a Monolith ``--obs`` or ``--image-size`` the env would refuse."""
+    obs = env_options.get("obs")
+    if obs is not None:
+        from uges_cli.envs.monolith import OBS_MODES
+
+        if obs not in OBS_MODES:
+            raise UsageError(f"--obs must be one of {', '.join(OBS_MODES)}, got {obs!r}")
+    size = env_options.get("image_size")
+    if size is not None and (isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= 1024):
+        raise UsageError(f"--image-size must be a whole number of pixels in [1, 1024], got {size!r}")
+
+
+def check_dataset_name(name: str | None, flag: str = "--name") -> None:
+    """Raise UsageError for a dataset name Minari ids (and safe folder names) do not allow."""
+    if name is None:
+        return
+    from uges_cli.data.minari_io import dataset_id_for
+
+    try:
+        dataset_id_for(name)
+    except UgesError as exc:
+        raise UsageError(f"{flag}: {exc}") from None
+
+
+@dataclass
+class CollectConfig:
+    """Options of ``uges collect`` (each field's help says what it is).
+
+    ``lockstep_envs`` (recipes only): ``soa``/``expert`` episodes rolled out side
+    by side, one batched forward pass per step for all of them.
+    """
+
+    env: str = option(MONOLITH_ID, help="Gymnasium env id: uges/Monolith-v0, HalfCheetah-v5, Ant-v5 \\[default: "
+                      "uges/Monolith-v0; with --import: the env the dataset records].")
+    policy: str = option(
+        "scripted", help="Who acts: random | scripted | soa (a sub-optimal agent, trained first unless --agent or "
+        "a matching one in RUN/agents: QR-DQN on Monolith, a SAC snapshot on MuJoCo) | expert (MuJoCo: the fully "
+        "trained SAC agent) | human (a person at the keyboard, in a window) \\[default: scripted].")
+    episodes: int | None = option(None, help="Collect exactly this many episodes.", positive=True)
+    successful: int | None = option(None, help="Collect until this many successful trajectories.", positive=True)
+    max_episodes: int | None = option(
+        None, help="With --successful: give up after this many episodes \\[default: 50 x N].", positive=True)
+    seed: int = option(0, help="Base seed; the same seed gives the same dataset (human: the same start poses) "
+                       "\\[default: 0].")
+    env_options: dict[str, Any] = option(factory=dict, cli=False)
+    name: str | None = option(None, help="Dataset name in the run \\[default: the policy's name; with --import: "
+                              "the label].")
+    force: bool = option(False, help="Replace a dataset of the same name.")
+    success_return: float | None = option(
+        None, help="Dense tasks: an episode succeeds when its return reaches this.")
+    author: str | None = option(None, help="Recorded in the dataset \\[default: your login; --import: the "
+                                "source's author].")
+    operator: str | None = option(
+        None, help="--policy human: who drives; stored with every episode and as the dataset's author "
+        "\\[default: your login].")
+    window_scale: float = option(
+        1.0, help="--policy human: size of the window's views, 1 = 256 pixels \\[default: 1].")
+    target: float | None = option(
+        None, help="--policy soa: train the agent to this fraction of optimal, in (0, 1]; accepted: "
+        "target..target+0.15 (MuJoCo: of the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].")
+    agent: str | None = option(
+        None, help="--policy soa|expert: collect with this trained agent (QR-DQN: agent.pt or its folder; SAC: "
+        "its folder); nothing is trained.")
+    agent_steps: int | None = option(
+        None, help="--policy soa|expert: training budget in env steps \\[default: 100000 for QR-DQN, 1000000 "
+        "for SAC].")
+    optimal: float | None = option(
+        None, help="--policy soa|expert: the optimal mean return \\[default: the env's reference; Monolith: the "
+        "scripted expert's measured success rate; MuJoCo: R_ref, e.g. a D4RL reference score, default the "
+        "trained expert's measured return].")
+    agent_name: str | None = option(
+        None, help="--policy soa|expert: the agent's folder RUN/agents/NAME, reused when it matches env, obs, "
+        "target and optimal (SAC: env, options, seed and --agent-steps) \\[default: soa; SAC: sac].")
+    device: str | None = option(
+        None, help="--policy soa|expert on MuJoCo: torch device of the SAC training, cpu or cuda "
+        "\\[default: cpu].")
+    lockstep_envs: int = option(16, cli=False)
+
+    def validate(self) -> None:
+        """Raise UsageError on bad or inconsistent options (UgesError: ``human`` without a display).
+
+        Everything is checked before anything touches the disk.
+        """
+        from uges_cli.policies import COLLECT_POLICIES
+
+        if self.policy not in COLLECT_POLICIES:
+            raise UsageError(f"unknown policy {self.policy!r} (known: {', '.join(COLLECT_POLICIES)})")
+        if (self.episodes is None) == (self.successful is None):
+            raise UsageError("give exactly one of --episodes and --successful")
+        check_bounds(self)
+        check_env_options(self.env_options)
+        check_dataset_name(self.name)
+        self._validate_agent()
+        if self.policy != "human":
+            if self.operator is not None:
+                raise UsageError("--operator is for --policy human (use --author for other policies)")
+            if self.window_scale != 1.0:
+                raise UsageError("--window-scale is for --policy human")
+            return
+        if self.max_episodes is not None:
+            raise UsageError("--max-episodes does not apply to --policy human (the operator stops with Esc or Q)")
+        if self.operator is not None and self.author is not None and self.operator != self.author:
+            raise UsageError("for --policy human the operator is the author: give --operator only")
+        if self.operator is not None and not self.operator.strip():
+            raise UsageError("--operator must not be empty")
+        if not 0 < self.window_scale <= 4:
+            raise UsageError(f"--window-scale must be in (0, 4], got {self.window_scale}")
+        from uges_cli.teleop import check_display
+
+        check_display()  # before anything is made: no display, no session
+
+    def _validate_agent(self) -> None:
+        given = [f"--{k.replace('_', '-')}" for k in AGENT_OPTIONS if getattr(self, k) is not None]
+        if self.policy not in ("soa", "expert"):
+            if given:
+                raise UsageError(f"{', '.join(given)}: only for --policy soa or expert")
+            return
+        if self.policy == "expert" and self.env == MONOLITH_ID:
+            raise UsageError(f"--policy expert is a SAC agent for MuJoCo envs (HalfCheetah-v5, Ant-v5); "
+                             f"the expert of {MONOLITH_ID} is --policy scripted")
+        if self.policy == "expert" and self.target is not None:
+            raise UsageError("--target: only for --policy soa (the expert is the final snapshot of the training)")
+        t = self.target
+        if t is not None and (not isinstance(t, (int, float)) or not math.isfinite(t) or not 0 < t <= 1):
+            raise UsageError(f"--target must be a fraction of optimal in (0, 1], got {t}")
+        if self.agent is not None:
+            train_only = [f"--{k.replace('_', '-')}" for k in TRAIN_OPTIONS if getattr(self, k) is not None]
+            if train_only:
+                raise UsageError(f"{', '.join(train_only)}: these train an agent; --agent uses one as it is")
+        if self.agent_steps is not None and self.agent_steps <= 0:
+            raise UsageError(f"--agent-steps must be a positive number, got {self.agent_steps}")
+        if self.optimal is not None and not math.isfinite(self.optimal):
+            raise UsageError(f"--optimal must be a finite mean return, got {self.optimal}")
+        if self.device is not None:
+            if not self.device.strip():
+                raise UsageError("--device must not be empty")
+            from uges_cli.config.train import check_device
+
+            check_device(self.device)
+        continuous = KNOWN_CONTINUOUS.get(self.env)
+        if continuous is not None:
+            self.check_agent_kind(continuous)
+        if self.agent_name is not None and not _LABEL_RE.match(self.agent_name):
+            raise UsageError(f"--agent-name must be a word of letters, digits, '-' or '_', got {self.agent_name!r}")
+        if self.lockstep_envs < 1:
+            raise UsageError(f"lockstep_envs must be >= 1, got {self.lockstep_envs}")
+
+    def check_agent_kind(self, continuous: bool) -> None:
+        """The checks of ``soa``/``expert`` that depend on the agent: SAC (Box actions) or QR-DQN (discrete).
+
+        Raises:
+            UsageError: ``expert`` on a discrete env; for QR-DQN, ``--target`` or
+                ``--optimal`` with ``--agent`` (they train one), an ``--optimal`` that
+                is not positive, or ``--device``.
+        """
+        if self.policy not in ("soa", "expert") or continuous:
+            return  # SAC: --target and --optimal choose a snapshot, also of a given --agent
+        if self.policy == "expert":
+            raise UsageError(f"--policy expert is a SAC agent and needs continuous (Box) actions; {self.env} has "
+                             f"discrete ones (use --policy soa or scripted)")
+        if self.agent is not None:
+            train_only = [f"--{k}" for k in ("target", "optimal") if getattr(self, k) is not None]
+            if train_only:
+                raise UsageError(f"{', '.join(train_only)}: these train an agent; --agent uses one as it is")
+        if self.optimal is not None and self.optimal <= 0:
+            raise UsageError(f"--optimal must be a positive mean return, got {self.optimal}")
+        if self.device is not None:
+            raise UsageError("--device: only for SAC agents (MuJoCo envs); the QR-DQN SOA trains on the CPU")
+
+
+@dataclass
+class ImportConfig:
+    """Options of ``uges collect --import``.
+
+    Attributes:
+        source: a dataset folder, or a Minari id under the local Minari root.
+        label: the ``source`` label every imported episode gets (``human``, ``soa``...).
+        env: check the spaces against this env (default: the env spec the
+            dataset records, if any) and record its spec in the copy.
+        env_options: keyword arguments for that env (``obs``, ``image_size``...).
+        name: dataset name in the run; default the label.
+        force: replace a dataset of the same name.
+        success_return: an episode succeeds when its return reaches this
+            (otherwise see :mod:`uges_cli.data.importing`).
+        author: recorded in the copy; default the source's author, else the login name.
+    """
+
+    source: str = option(
+        help="Import this Minari dataset instead of collecting: a dataset folder, or an id under "
+        "MINARI_DATASETS_PATH (else ~/.minari/datasets). Nothing is downloaded.")
+    label: str = option(help="With --import: the source label every episode gets (human, soa, ...).")
+    env: str | None = None
+    env_options: dict[str, Any] = option(factory=dict, cli=False)
+    name: str | None = None
+    force: bool = False
+    success_return: float | None = None
+    author: str | None = None
+
+    def validate(self) -> None:
+        """Raise UsageError on bad options."""
+        if not self.source or not str(self.source).strip():
+            raise UsageError("--import needs a dataset path or a Minari dataset id")
+        if not self.label or not _LABEL_RE.match(self.label):
+            raise UsageError(
+                f"--label must be a word of letters, digits, '-' or '_' (e.g. human, soa), got {self.label!r}"
+            )
+        check_env_options(self.env_options)
+        check_dataset_name(self.name)
+
+
+def collect_config(given: dict[str, Any], obs: str | None, image_size: int | None, import_source: str | None,
+                   label: str | None) -> CollectConfig | ImportConfig:
+    """The config of one ``uges collect`` call: an import (``--import``) or a collection.
+
+    Args:
+        given: the CollectConfig options the user gave (``--config`` file and command line).
+        obs, image_size: the Monolith ``--obs`` / ``--image-size`` (into ``env_options``).
+        import_source, label: ``--import`` and ``--label``.
+
+    Raises:
+        UsageError: options of one kind given to the other, or ``--import`` without ``--label``.
+    """
+    from dataclasses import fields
+
+    given = dict(given)
+    env_options = {**given.pop("env_options", {}),
+                   **{k: v for k, v in (("obs", obs), ("image_size", image_size)) if v is not None}}
+    if import_source is None:
+        if label is not None:
+            raise UsageError("--label is for --import (collected episodes are labelled with their policy)")
+        return CollectConfig(env_options=env_options, **given)
+    from uges_cli.config.schema import flag_of
+
+    importable = {f.name for f in fields(ImportConfig)}
+    not_for_import = [flag_of(f) for f in fields(CollectConfig) if f.name in given and f.name not in importable]
+    if not_for_import:
+        raise UsageError(f"{', '.join(not_for_import)}: not with --import (it copies every episode of the dataset)")
+    if label is None:
+        raise UsageError("--import needs --label, the source label of its episodes (e.g. human or soa)")
+    return ImportConfig(source=import_source, label=label, env_options=env_options, **given)

@@ -1,0 +1,82 @@
+"""``uges report``'s options, declared once (see :mod:`uges_cli.config.schema`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+from uges_cli.config.schema import check_bounds, option
+from uges_cli.errors import UsageError
+
+
+#: Metrics a report can plot: name -> the field of an eval record.
+METRICS = {"return": "return_mean", "success": "success_rate", "normalized": "normalized_score"}
+#: How each metric is named on axes and in the summary.
+METRIC_LABELS = {"return": "eval return", "success": "success rate", "normalized": "normalized score"}
+#: Scores that summarise a curve for the human-data multiplier.
+MATCH_SCORES = ("auc", "final")
+#: File formats the report's figures can be written in.
+FIGURE_FORMATS = ("png", "svg", "pdf")
+
+
+def parse_formats(values: Sequence[str]) -> list[str]:
+    """``["png", "svg,pdf"]`` -> ``["png", "svg", "pdf"]``: repeated and/or comma-separated, in order, once each.
+
+    Raises:
+        UsageError: an unknown format, or none at all.
+    """
+    out: list[str] = []
+    for v in values:
+        for part in str(v).split(","):
+            fmt = part.strip().lower().removeprefix(".")
+            if not fmt:
+                continue
+            if fmt not in FIGURE_FORMATS:
+                raise UsageError(f"unknown --format {part.strip()!r} (known: {', '.join(FIGURE_FORMATS)})")
+            if fmt not in out:
+                out.append(fmt)
+    if not out:
+        raise UsageError(f"--format needs at least one of {', '.join(FIGURE_FORMATS)}")
+    return out
+
+
+@dataclass
+class ReportOptions:
+    """Options of ``uges report`` (each field's help says what it is).
+
+    ``metric``: ``return`` (eval return), ``success`` (success rate) or
+    ``normalized`` (0 = random, 100 = reference optimum). ``tolerance``: naive
+    "follows" UGES when its score is at least UGES's minus this share of the
+    reference optimum. ``ci`` and ``seed`` (recipes only): the confidence level
+    of bands and intervals, and the bootstrap's seed. ``formats`` is not part
+    of the measurement, so report.json leaves it out.
+    """
+
+    metric: str = option("return", help="return | success | normalized.")
+    target: float = option(0.8, help="Share of the reference optimum that counts as learned.")
+    threshold: float | None = option(
+        None, help="An absolute threshold in the metric's units instead of --target.")
+    match: str = option("auc", help="How naive 'follows' UGES in the expert-data sweep: auc (whole curve) | final.")
+    tolerance: float = option(0.05, help="Naive matches UGES within this share of the optimum.", minimum=0)
+    uges: str = option("uges", flag="--uges-sampler", help="The sampler measured.")
+    baseline: str = option("naive", help="The sampler it is compared with.")
+    uges_expert: int | None = option(
+        None, help="Expert trajectories of the UGES runs the multiplier starts from \\[default: each].",
+        positive=True)
+    n_boot: int = option(2000, help="Bootstrap resamples.", positive=True)
+    ci: float = option(0.95, cli=False, interval=(0, 1, "()"))
+    seed: int = option(0, cli=False)
+    formats: list[str] = option(
+        factory=lambda: ["png"], flag="--format", cli_type=list[str], cli_default=None, parse=parse_formats,
+        help="Figure format: png | svg | pdf; repeat or comma-separate for several \\[default: png].")
+
+    def validate(self) -> None:
+        """Raise UsageError on bad values."""
+        if self.metric not in METRICS:
+            raise UsageError(f"unknown metric {self.metric!r} (known: {', '.join(METRICS)})")
+        if self.match not in MATCH_SCORES:
+            raise UsageError(f"unknown --match {self.match!r} (known: {', '.join(MATCH_SCORES)})")
+        if not 0 < self.target <= 1.5:
+            raise UsageError(f"--target is a share of the optimum, in (0, 1.5], got {self.target}")
+        check_bounds(self)
+        parse_formats(self.formats)

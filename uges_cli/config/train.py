@@ -1,0 +1,266 @@
+"""``uges train``'s options, declared once (see :mod:`uges_cli.config.schema`)."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from uges_cli.config.schema import check_bounds, flag_of, option
+from uges_cli.errors import UsageError
+
+ALGOS = ("auto", "discrete-cql", "cql-sac")
+#: Options that only one learner reads (a non-default value for the other is an error).
+DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
+CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction", "precision")
+#: Config fields that may differ between a run and its resume.
+RESUMABLE_CHANGES = ("steps", "resume", "force")
+#: A training run's name becomes a folder of RUN/train: one word, no path separators.
+_RUN_NAME_RE = re.compile(r"^[A-Za-z0-9][-\w.]*$")
+
+
+def parse_widths(text: str) -> list[int]:
+    """``--hidden 256,256`` -> ``[256, 256]``."""
+    try:
+        widths = [int(w) for w in text.split(",") if w.strip()]
+    except ValueError:
+        raise UsageError(f"--hidden takes comma-separated positive integers, got {text!r}") from None
+    if not widths or min(widths) <= 0:
+        raise UsageError(f"--hidden takes comma-separated positive integers, got {text!r}")
+    return widths
+
+
+def _threshold_text(value: float) -> str:
+    """A recipe's ``threshold = 16`` as the CLI's ``--threshold 16``."""
+    return f"{value:g}"
+
+
+def algo_defaults(algo: str) -> dict[str, Any]:
+    """The values the options left at None take for ``algo``: the learner's own defaults."""
+    if algo == "discrete-cql":
+        from uges_cli.algos.cql import DiscreteCQLConfig as D
+
+        return {"batch_size": 32, "lr": D.lr, "alpha": D.alpha}
+    from uges_cli.algos.cql_sac import CQLSACConfig as C
+
+    return {"batch_size": 256, "lr": C.critic_lr, "actor_lr": C.actor_lr, "alpha": C.conservative_weight}
+
+
+@dataclass
+class TrainConfig:
+    """Options of ``uges train`` (None: the learner's default, see :func:`algo_defaults`).
+
+    Each field's help says what it is; ``config.json`` of a training run holds
+    these fields resolved (``algo`` decided, Nones filled).
+    """
+
+    dataset: str = option("mix", help="Dataset: its name in --run-dir, its id, or a path.")
+    algo: str = option("auto", help="auto (from the dataset's actions) | discrete-cql (Discrete) | cql-sac (Box).")
+    sampler: str = option("uges", help="naive | uges | soa-only | expert-only | ratio.")
+    threshold: str = option(
+        "auto", help="UGES eps: 'auto' (relative to sigma's running mean) or a positive number in units of Q.",
+        file_type=float, parse_file=_threshold_text)
+    threshold_scale: float = option(
+        1.0, help="With --threshold auto: expert batch when sigma > scale x running mean.")
+    expert_ratio: float = option(0.5, help="With --sampler ratio: expert share of every batch.",
+                                 interval=(0, 1, "[]"))
+    steps: int = option(50_000, help="Gradient steps.", positive=True)
+    seed: int = option(0, help="Seeds network init and the sampler.")
+    batch_size: int | None = option(None, help="\\[default: 32 discrete-cql, 256 cql-sac]", positive=True)
+    n_critics: int = option(10, flag="--critics", help="Ensemble size M.", positive=True)
+    n_quantiles: int = option(200, flag="--quantiles",
+                              help="discrete-cql: QR-DQN quantiles per action (1 = mean Q).", positive=True)
+    lr: float | None = option(None, help="Critic learning rate \\[default: 1e-4 discrete-cql, 3e-4 cql-sac].",
+                              positive=True)
+    gamma: float = option(0.99, interval=(0, 1, "(]"))
+    alpha: float | None = option(
+        None, help="CQL conservative weight \\[default: 4 discrete-cql (d3rlpy's QR Atari setting), "
+                   "5 cql-sac (d3rlpy's CQL)].", minimum=0)
+    target_update_interval: int = option(500, flag="--target-update",
+                                         help="discrete-cql: steps between target-network copies.", positive=True)
+    hidden: list[int] = option(
+        factory=lambda: [256, 256], cli_type=str, cli_default="256,256", parse=parse_widths,
+        help="Hidden layer widths of each critic (and of the cql-sac actor), comma-separated.")
+    actor_lr: float | None = option(None, help="cql-sac: actor learning rate \\[default: 1e-4].", positive=True)
+    n_action_samples: int = option(10, flag="--action-samples",
+                                   help="cql-sac: actions sampled per state for CQL's logsumexp.", positive=True)
+    auto_alpha: bool = option(
+        True, flag="--auto-alpha/--fixed-alpha",
+        help="cql-sac: learn CQL's Lagrange multiplier (d3rlpy's default) or keep it at 1.")
+    alpha_threshold: float = option(10.0, help="cql-sac: the conservative gap the Lagrangian aims for.")
+    actor_reduction: str = option(
+        "min", help="cql-sac: the actor maximises the min (pessimistic) or the mean of the M critics.")
+    precision: str = option(
+        "auto", help="cql-sac: auto | fp32 | bf16 for the conservative term's sampled actions "
+                     "(auto: bf16 on CPUs with AVX512-BF16/AMX).")
+    eval_every: int = option(5000, help="Steps between online evaluations (0: start and end only).", minimum=0)
+    eval_episodes: int = option(20, positive=True)
+    checkpoint_every: int = option(5000, positive=True)
+    log_every: int = option(500, help="Steps per metrics line.", positive=True)
+    name: str | None = option(None, help="Training run name \\[default: <dataset>-<sampler>-s<seed>].")
+    device: str = option("cpu", help="cpu or cuda.")
+    resume: bool = option(False, help="Continue the run from its last checkpoint (a training run folder "
+                                      "RUN/train/NAME may follow: its config.json is the configuration).")
+    force: bool = option(False, help="Discard an existing run of the same name and start again.")
+
+    def validate(self) -> None:
+        """Raise UsageError on bad values (the one check for the CLI, recipes and config files)."""
+        if self.algo not in ALGOS:
+            raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
+        from uges_cli.sampling import SAMPLERS, Threshold
+
+        if self.sampler not in SAMPLERS:
+            raise UsageError(f"unknown sampler {self.sampler!r} (known: {', '.join(SAMPLERS)})")
+        Threshold.parse(self.threshold, self.threshold_scale)
+        if self.sampler == "uges" and self.n_critics < 2:
+            raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {self.n_critics} "
+                             f"critic sigma is 0 on every batch")
+        check_bounds(self)
+        if not math.isfinite(self.alpha_threshold):
+            raise UsageError(f"--alpha-threshold must be a number, got {self.alpha_threshold}")
+        if self.actor_reduction not in ("min", "mean"):
+            raise UsageError(f"--actor-reduction must be min or mean, got {self.actor_reduction!r}")
+        from uges_cli.algos.cql_sac import PRECISIONS
+
+        if self.precision not in PRECISIONS:
+            raise UsageError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.name is not None and (not _RUN_NAME_RE.match(self.name) or ".." in self.name):
+            raise UsageError(f"--name must be one word of letters, digits, '-', '_' or '.' "
+                             f"(it names a folder of RUN/train), got {self.name!r}")
+        check_device(self.device)
+
+    def resolved_for(self, action_space) -> "TrainConfig":
+        """A copy for the dataset's ``action_space``: ``algo`` decided, Nones filled.
+
+        Raises:
+            UsageError: ``--algo`` does not fit the action space, or an option of
+                the other learner was given.
+        """
+        from uges_cli.algos.factory import algo_for
+
+        algo = algo_for(action_space)
+        if self.algo not in ("auto", algo):
+            kind = "Discrete" if algo == "discrete-cql" else "continuous (Box)"
+            raise UsageError(f"--algo {self.algo} does not fit this dataset: its actions are {kind}; "
+                             f"use --algo {algo} (or auto)")
+        other = CONTINUOUS_ONLY if algo == "discrete-cql" else DISCRETE_ONLY
+        by_name = {f.name: f for f in fields(self)}
+        given = [k for k in other if getattr(self, k) != by_name[k].default]
+        if given:
+            raise UsageError(f"{', '.join(flag_of(by_name[k]) for k in given)}: not an option of "
+                             f"{algo} (the learner for this dataset's actions)")
+        filled = {k: v for k, v in algo_defaults(algo).items() if getattr(self, k) is None}
+        return replace(self, algo=algo, **filled)
+
+    def run_name(self, dataset_name: str) -> str:
+        return self.name or f"{dataset_name}-{self.sampler}-s{self.seed}"
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        """A config from plain data (a saved ``config.json`` included), refusing unknown keys."""
+        from uges_cli.config.schema import check_table
+
+        return cls(**check_table({k: v for k, v in d.items() if k not in RECORDED}, cls, "", "train config"))
+
+
+#: Keys ``config.json`` records besides the options (what the run was trained on, and how).
+RECORDED = ("dataset_path", "dataset_hash", "env_id", "env_options", "torch_threads")
+
+
+def check_device(device: str, flag: str = "--device") -> None:
+    """Raise UsageError unless ``device`` is a torch device that exists here (``cpu``, ``cuda``, ``cuda:N``)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise UsageError(f"{flag} {device}: not a torch device (cpu, cuda or cuda:N)") from None
+    if dev.type == "cpu":
+        return
+    if dev.type != "cuda":
+        raise UsageError(f"{flag} {device}: uges runs on cpu or cuda")
+    if not torch.cuda.is_available():
+        raise UsageError(f"{flag} {device}: no CUDA device here")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise UsageError(f"{flag} {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+
+
+def resume_config(train_dir, given: dict[str, Any]) -> tuple[TrainConfig, int | None]:
+    """The configuration that continues the training run in ``train_dir``: its ``config.json``.
+
+    Args:
+        train_dir: ``RUN/train/NAME``.
+        given: options the user gave besides ``--resume``; only :data:`RESUMABLE_CHANGES`
+            (``--steps``) may differ from the saved ones.
+
+    Returns:
+        The config (``resume`` set) and the torch thread count the run was trained with.
+
+    Raises:
+        UsageError: not a training run folder, or options that differ from the saved ones.
+        UgesError: the folder has no ``config.json`` (nothing was trained there).
+    """
+    import json
+    from pathlib import Path
+
+    from uges_cli.errors import UgesError
+
+    train_dir = Path(train_dir)
+    if train_dir.parent.name != "train":
+        raise UsageError(f"--resume {train_dir}: not a training run folder (RUN/train/NAME)")
+    path = train_dir / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UgesError(f"nothing to resume: {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UgesError(f"cannot read {path} ({exc}); it was not used") from None
+    cfg = TrainConfig.from_dict(saved)
+    by_name = {f.name: f for f in fields(TrainConfig)}
+    differ = [k for k, v in given.items() if k not in RESUMABLE_CHANGES and v != getattr(cfg, k)
+              and not (k == "algo" and v == "auto") and not (k == "name" and v == train_dir.name)]
+    if differ:
+        flags = ", ".join(flag_of(by_name[k]) for k in differ)
+        raise UsageError(f"cannot resume {train_dir} with a different {flags}: its config.json fixes them "
+                         f"(only {', '.join(flag_of(by_name[k]) for k in RESUMABLE_CHANGES[:1])} may change)")
+    changes = {k: v for k, v in given.items() if k in RESUMABLE_CHANGES}
+    cfg = replace(cfg, **changes, name=train_dir.name, resume=True, force=False)
+    threads = saved.get("torch_threads")
+    return cfg, int(threads) if isinstance(threads, int) else None
+
+
+def train_config(given: dict[str, Any], train_run: str | None, run):
+    """The config of one ``uges train`` call, and the run it trains in.
+
+    ``--resume`` with a training run (``RUN/train/NAME``, a NAME in ``run``, or
+    ``--name``) reads that run's ``config.json`` (see :func:`resume_config`);
+    otherwise the options given are the configuration.
+
+    Returns:
+        ``(config, run, threads)``: ``threads`` is the saved torch thread count on resume, else None.
+    """
+    from pathlib import Path
+
+    from uges_cli.runs import RunDir
+
+    if train_run is not None and not given.get("resume"):
+        raise UsageError(f"{train_run}: a training run folder is for --resume (uges train --resume {train_run})")
+    if not (given.get("resume") and (train_run is not None or given.get("name"))):
+        return TrainConfig(**given), run, None
+    as_path = train_run is not None and ("/" in train_run or Path(train_run).is_dir())
+    folder = Path(train_run) if as_path else run.train_dir(train_run or given["name"])
+    cfg, threads = resume_config(folder, {k: v for k, v in given.items() if k != "resume"})
+    return cfg, RunDir(folder.parent.parent), threads
+
+
+def resume_hint(cfg: TrainConfig, run) -> str | None:
+    """``uges train --resume RUN/train/NAME`` once the run has a checkpoint to continue from, else None."""
+    import shlex
+
+    from uges_cli.data.minari_io import base_name
+    from uges_cli.runs import resolve_dataset
+
+    name = cfg.name or cfg.run_name(base_name(resolve_dataset(cfg.dataset, run).name))
+    folder = run.train_dir(name)
+    return f"uges train --resume {shlex.quote(str(folder))}" if (folder / "last.pt").exists() else None

@@ -1,0 +1,68 @@
+"""Build a training run's sampler from its config: the one call the trainer makes.
+
+Resolves what a sampler needs beyond its pools: UGES's rule and budget, a
+``ratio`` share or a ``shuffled`` schedule matched to the UGES run of the same
+dataset and seed (read from that run's decisions log), and the return weights of
+``return-weighted``. Torch-free, like the rest of :mod:`uges_cli.sampling`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from uges_cli.errors import UgesError, UsageError
+from uges_cli.sampling import Sampler, Threshold, make_sampler, parse_expert_ratio, return_weights
+from uges_cli.sampling.decisions import FILENAME, matched_expert_batches, matched_share
+
+
+def threshold_of(cfg: Any) -> Threshold:
+    """UGES's rule from a train config (options a config lacks take their defaults)."""
+    return Threshold.parse(cfg.threshold, cfg.threshold_scale, quantile=getattr(cfg, "uges_quantile", 0.8),
+                           window=getattr(cfg, "uges_window", 500), budget=getattr(cfg, "expert_budget", None))
+
+
+def _matched_log(target: str, run_dir_of: Callable[[str], Path], name: str) -> Path:
+    path = Path(run_dir_of(target)) / FILENAME
+    if not path.exists():
+        raise UgesError(f"{name} is matched to the {target} run of the same dataset and seed, but {path} does not "
+                        f"exist yet: train that run first (uges run orders them)")
+    return path
+
+
+def build_sampler(cfg: Any, soa: np.ndarray, expert: np.ndarray, *, episode_of: np.ndarray | None = None,
+                  rewards: np.ndarray | None = None, run_dir_of: Callable[[str], Path] | None = None) -> Sampler:
+    """The sampler of a resolved train config.
+
+    Args:
+        cfg: the train config (sampler, seed, batch_size, steps, n_critics, threshold, ...).
+        soa, expert: the pools' transition indices.
+        episode_of, rewards: per-transition episode index and reward (``return-weighted``).
+        run_dir_of: sampler name -> the training run folder of that sampler on the
+            same dataset and seed (``ratio`` with ``match:``, ``shuffled``).
+
+    Raises:
+        UsageError: bad options. UgesError: the run to match has no decisions log yet.
+    """
+    name = cfg.sampler
+    kw: dict[str, Any] = {"n_critics": cfg.n_critics}
+    ratio = parse_expert_ratio(cfg.expert_ratio)
+    if name == "ratio" and isinstance(ratio, str):
+        if run_dir_of is None:
+            raise UsageError(f"--expert-ratio match:{ratio} needs the {ratio} run of the same dataset and seed")
+        ratio = matched_share(_matched_log(ratio, run_dir_of, "--sampler ratio"))
+    if name == "shuffled":
+        target = getattr(cfg, "match", "uges") or "uges"
+        if run_dir_of is None:
+            raise UsageError(f"--sampler shuffled needs the {target} run of the same dataset and seed")
+        kw["total_steps"] = int(cfg.steps)
+        kw["n_expert_batches"] = matched_expert_batches(_matched_log(target, run_dir_of, "--sampler shuffled"),
+                                                        int(cfg.steps))
+    if name == "return-weighted":
+        if episode_of is None or rewards is None:
+            raise UsageError("--sampler return-weighted needs the dataset's episodes and rewards")
+        kw["probabilities"] = return_weights(episode_of, rewards, getattr(cfg, "rw_temperature", 0.1))
+    return make_sampler(name, soa, expert, cfg.batch_size, cfg.seed, threshold=threshold_of(cfg),
+                        expert_ratio=ratio if isinstance(ratio, float) else 0.5, **kw)

@@ -1,0 +1,252 @@
+"""UGES: Uncertainty-Guided Expert Sampling (Kumar & Kuzovkin 2022, Algorithm 1), and its rules.
+
+Each step the sampler compares an uncertainty signal with a threshold eps and
+answers D_SOA (below) or D_H (at or above). Three rules for the signal and eps
+(``--threshold``):
+
+``quantile`` (the rule of :class:`UgesSampler` to prefer)
+    *Signal*: before the update, the learner measures the ensemble on the
+    candidate D_SOA batch, the batch it would train on if this step goes to
+    D_SOA (a :data:`~uges_cli.sampling.base.Probe`). The signal is the relative
+    spread ``u = sigma / (sigma + mean |Q|)``, in [0, 1): it does not grow with
+    the values as they propagate, it does not depend on the reward scale (any
+    common factor of sigma and Q cancels), and because the probe always looks
+    at D_SOA data, it does not report which pool was drawn last.
+    *eps*: the ``quantile`` (e.g. 0.8) of the signal over the last ``window``
+    probes, so an expert batch comes when the ensemble is more uncertain about
+    the data it is about to learn from than it was for most recent batches.
+    *Budget*: the expert share over the last ``window`` decisions (fewer at the
+    start), this one included, never exceeds ``budget``; an expert wish beyond
+    it gets the candidate D_SOA batch. On a stationary signal the share is about
+    ``1 - quantile``, the decisions are independent of each other (no
+    alternation, no lock-in) and the budget rarely binds; on a rising signal the
+    budget caps the share.
+``<number>`` (Algorithm 1 literally)
+    sigma of the batch just trained on (from the update's own forward pass), in
+    units of Q, against the fixed eps (the paper used 16 in all environments).
+    Depends on the reward scale by construction.
+``running-mean`` (uges' first rule, formerly ``auto``)
+    sigma of the batch just trained on against ``scale`` x its own running mean
+    (an exponential moving average with half-life ``halflife`` steps). It
+    reacts to sigma's trend rather than its level and to the pool trained on
+    last: on a steady signal it alternates pools, on a rising one it locks into
+    D_H. Kept to compare with; ``auto`` is its old name.
+
+Choices for every rule: sigma is the population std over the M members of Q(s, a)
+(QR critics: the mean over quantiles), Algorithm 1's sqrt(sigma^2); with one
+critic it is always 0, so :func:`~uges_cli.sampling.make_sampler` refuses UGES
+with fewer than 2 critics. Before any sigma is known (the first step) the
+literal rules take D_H, as the untrained ensemble is most uncertain then.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from uges_cli.errors import UsageError
+from uges_cli.sampling.base import Probe, Sampler
+
+RULES = ("quantile", "fixed", "running-mean")
+#: ``--threshold`` words and the rule each selects (``auto`` is running-mean's old name).
+THRESHOLD_WORDS = {"quantile": "quantile", "running-mean": "running-mean", "auto": "running-mean"}
+#: The budget each rule has when none is given: the literal rules have none (1.0).
+DEFAULT_BUDGET = {"quantile": 0.25, "fixed": 1.0, "running-mean": 1.0}
+
+
+@dataclass
+class Threshold:
+    """UGES's rule and threshold eps (see the module docstring).
+
+    Attributes:
+        value: a fixed eps in units of Q (rule ``fixed``), or None.
+        scale, halflife: ``running-mean``: expert when sigma >= scale x EMA(sigma).
+        rule: ``fixed`` when ``value`` is given, else ``running-mean`` or ``quantile``.
+        quantile, window: ``quantile``: eps = this quantile of the last ``window`` signals.
+        budget: the most expert share allowed over the last ``window`` decisions
+            (None: the rule's default, :data:`DEFAULT_BUDGET`).
+    """
+
+    value: float | None = None
+    scale: float = 1.0
+    halflife: float = 1000.0
+    rule: str = ""
+    quantile: float = 0.8
+    window: int = 500
+    budget: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.value is not None:
+            self.rule = "fixed"
+        elif self.rule in ("", "fixed"):
+            self.rule = "running-mean"
+        if self.rule not in RULES:
+            raise UsageError(f"unknown UGES rule {self.rule!r} (known: {', '.join(RULES)})")
+        if self.budget is None:
+            self.budget = DEFAULT_BUDGET[self.rule]
+
+    @classmethod
+    def parse(cls, text: str | float, scale: float = 1.0, halflife: float = 1000.0, *,
+              quantile: float = 0.8, window: int = 500, budget: float | None = None) -> "Threshold":
+        """``quantile``, ``running-mean`` (or its old name ``auto``), or a positive number.
+
+        Raises:
+            UsageError: anything else, or a parameter out of range.
+        """
+        if not (0.0 < quantile < 1.0):
+            raise UsageError(f"--uges-quantile must be in (0, 1), got {quantile}")
+        if isinstance(window, bool) or int(window) != window or window < 2:
+            raise UsageError(f"--uges-window must be a whole number >= 2, got {window}")
+        if budget is not None and not (0.0 < budget <= 1.0):
+            raise UsageError(f"--expert-budget must be in (0, 1], got {budget}")
+        extra = dict(quantile=float(quantile), window=int(window), budget=budget)
+        word = text.strip().lower() if isinstance(text, str) else None
+        if word in THRESHOLD_WORDS:
+            rule = THRESHOLD_WORDS[word]
+            if rule == "running-mean" and not (scale > 0 and math.isfinite(scale)):
+                raise UsageError(f"--threshold-scale must be a positive number, got {scale}")
+            return cls(None, scale, halflife, rule=rule, **extra)
+        try:
+            v = float(text)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not (v > 0 and math.isfinite(v)):
+            raise UsageError(f"--threshold must be quantile, running-mean (auto) or a positive number "
+                             f"(eps in units of Q), got {text!r}")
+        return cls(v, scale, halflife, **extra)
+
+    def describe(self) -> str:
+        """One line for reports and logs."""
+        cap = "" if self.budget >= 1.0 else f", expert budget {self.budget:g}"
+        if self.rule == "quantile":
+            return (f"quantile (relative sigma on the candidate D_SOA batch > its {self.quantile:g} quantile "
+                    f"over the last {self.window} steps{cap})")
+        if self.rule == "running-mean":
+            return f"running-mean (sigma > {self.scale:g} x its running mean, half-life {self.halflife:g} steps{cap})"
+        return f"{self.value:g} (fixed eps on sigma of the batch trained on, units of Q{cap})"
+
+
+def relative_sigma(sigma: float, q_abs: float) -> float:
+    """``sigma / (sigma + |Q|)`` in [0, 1): sigma relative to the values, free of their scale (0 when both are 0)."""
+    total = sigma + q_abs
+    return sigma / total if total > 0 else 0.0
+
+
+class UgesSampler(Sampler):
+    """Uncertainty-Guided Expert Sampling (Algorithm 1 and the rules of this module).
+
+    Whole batches come from one pool: D_SOA when the signal is below eps, D_H
+    otherwise (within the expert budget). ``last_signal`` and ``last_eps`` hold
+    the values each decision used, for the decisions log.
+    """
+
+    name = "uges"
+
+    def __init__(self, soa, expert, batch_size, seed, threshold: Threshold | None = None):
+        super().__init__(soa, expert, batch_size, seed)
+        self.threshold = threshold or Threshold()
+        self.needs_probe = self.threshold.rule == "quantile"
+        self.sigma: float | None = None
+        self.sigma_ema: float | None = None
+        self._ema_weight = 0.0  # bias correction for the EMA's start
+        w = self.threshold.window
+        self._signals: deque[float] = deque(maxlen=w)  # quantile rule: recent probe signals
+        self._recent: deque[int] = deque(maxlen=w)  # 1 = expert batch, for the budget
+        self.budget_refusals = 0  # expert wishes the budget turned into D_SOA batches
+
+    # ------------------------------------------------------- the literal rules
+    @property
+    def eps(self) -> float | None:
+        """The threshold in force for the next decision (None before it is known)."""
+        t = self.threshold
+        if t.rule == "fixed":
+            return t.value
+        if t.rule == "running-mean":
+            return None if self.sigma_ema is None else t.scale * self.sigma_ema
+        if not self._signals:
+            return None
+        return float(np.quantile(np.fromiter(self._signals, float), t.quantile))
+
+    def observe(self, sigma: float) -> None:
+        sigma = float(sigma)
+        if not math.isfinite(sigma) or self.threshold.rule == "quantile":
+            return
+        self.sigma = sigma
+        decay = 0.5 ** (1.0 / self.threshold.halflife)
+        prev = 0.0 if self.sigma_ema is None else self.sigma_ema * self._ema_weight
+        self._ema_weight = decay * self._ema_weight + (1 - decay)
+        self.sigma_ema = (decay * prev + (1 - decay) * sigma) / self._ema_weight
+
+    def wants_expert(self) -> bool:
+        """The literal rules' test: sigma >= eps (or no sigma yet)."""
+        eps = self.eps
+        if self.sigma is None or eps is None:
+            return True
+        return self.sigma >= eps
+
+    # ------------------------------------------------------------- decisions
+    def _within_budget(self) -> bool:
+        budget = self.threshold.budget
+        if budget >= 1.0:
+            return True
+        return (sum(self._recent) + 1) <= budget * (len(self._recent) + 1) + 1e-9
+
+    def _choose(self, probe: Probe | None):
+        if self.threshold.rule == "quantile":
+            candidate = self._draw(self.soa, self.batch_size)
+            u = probe(candidate)
+            signal = relative_sigma(float(u.sigma), float(u.q_abs))
+            eps = self.eps
+            wish = eps is None or signal > eps
+            self._signals.append(signal)
+            self.last_signal, self.last_eps = signal, (math.nan if eps is None else eps)
+        else:
+            candidate = None
+            wish = self.wants_expert()
+            self.last_signal = math.nan if self.sigma is None else self.sigma
+            eps = self.eps
+            self.last_eps = math.nan if eps is None else float(eps)
+        expert = wish and self._within_budget()
+        if wish and not expert:
+            self.budget_refusals += 1
+        if self.threshold.budget < 1.0:
+            self._recent.append(int(expert))
+        if expert:
+            return self._draw(self.expert, self.batch_size), 1.0
+        if candidate is None:
+            candidate = self._draw(self.soa, self.batch_size)
+        return candidate, 0.0
+
+    def metrics(self) -> dict[str, float]:
+        out = super().metrics()
+        out["eps"] = float("nan") if self.eps is None else float(self.eps)
+        if self.threshold.rule == "quantile" or self.threshold.budget < 1.0:
+            out["signal"] = self.last_signal
+            out["expert_budget"] = float(self.threshold.budget)
+            out["budget_refusals"] = float(self.budget_refusals)
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        s = super().state_dict()
+        s.update(sigma=self.sigma, sigma_ema=self.sigma_ema, ema_weight=self._ema_weight)
+        if self.threshold.rule == "quantile" or self.threshold.budget < 1.0:
+            s.update(signals=list(self._signals), recent=list(self._recent), budget_refusals=self.budget_refusals,
+                     last_signal=self.last_signal, last_eps=self.last_eps)
+        return s
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.sigma = state["sigma"]
+        self.sigma_ema = state["sigma_ema"]
+        self._ema_weight = float(state["ema_weight"])
+        if "signals" in state:
+            self._signals.clear()
+            self._signals.extend(float(x) for x in state["signals"])
+            self._recent.clear()
+            self._recent.extend(int(x) for x in state["recent"])
+            self.budget_refusals = int(state["budget_refusals"])
+            self.last_signal, self.last_eps = float(state["last_signal"]), float(state["last_eps"])

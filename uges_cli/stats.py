@@ -1,0 +1,289 @@
+"""Statistics for comparing samplers over seeds, following rliable (Agarwal et al., NeurIPS 2021).
+
+"Deep RL at the Edge of the Statistical Precipice" defines the aggregates the
+field reports; this module implements those definitions on numpy, vectorised
+over bootstrap replicates (the ``rliable`` package computes the same point
+estimates; the tests check both agree where it is installed):
+
+- **IQM**, the interquartile mean: the mean of the middle 50% of all run x task
+  scores (``scipy.stats.trim_mean(x, 0.25)``: ``int(0.25 n)`` scores cut at each end).
+- **Stratified bootstrap** intervals: each replicate resamples runs with
+  replacement *within each task*; the interval is the percentile interval of
+  the statistic over replicates. Two groups compared are resampled independently.
+- **Probability of improvement** P(X > Y): per task, the Mann-Whitney U statistic
+  over all run pairs divided by ``n m`` (ties count 1/2), averaged over tasks.
+- **Performance profiles**: the share of runs with a score above tau (strictly
+  greater, as rliable's score distribution), for each tau, with intervals.
+
+Built on these, for uges' questions: steps-to-threshold read only on the
+evaluation grid, the ratio of two such step counts (speed of learning), the
+expert-data multiplier on a sweep, and verdict lines that claim an effect only
+where its interval excludes no effect.
+
+Score arrays are ``[runs]`` or ``[runs, tasks]``; curves are ``[runs, grid points]``.
+Every bootstrap takes a ``seed``, so reports are reproducible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+DEFAULT_REPS = 2000
+DEFAULT_LEVEL = 0.95
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A point estimate with its bootstrap interval (``inf`` marks "not reached")."""
+
+    point: float
+    lo: float
+    hi: float
+    level: float = DEFAULT_LEVEL
+
+    def excludes(self, value: float) -> bool:
+        """Whether the interval lies entirely above or below ``value``."""
+        return bool(self.lo > value or self.hi < value)
+
+    def text(self, fmt: str = ".2f", unit: str = "") -> str:
+        """``0.63 [0.55, 0.71]`` (``inf`` written as ``not reached``)."""
+        def one(v: float) -> str:
+            if math.isnan(v):
+                return "n/a"
+            return "not reached" if math.isinf(v) else f"{v:{fmt}}{unit}"
+
+        return f"{one(self.point)} [{one(self.lo)}, {one(self.hi)}]"
+
+    def to_dict(self) -> dict[str, float]:
+        return {"point": self.point, "lo": self.lo, "hi": self.hi, "level": self.level}
+
+
+def _as_matrix(scores) -> np.ndarray:
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[0] == 0:
+        raise ValueError(f"scores must be [runs] or [runs, tasks] with at least one run, got shape {x.shape}")
+    return x
+
+
+def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
+    """Percentile interval; no interpolation, so grid values and ``inf`` stay as they are."""
+    a = (1.0 - level) / 2.0
+    s = np.asarray(samples, dtype=np.float64)
+    if np.isnan(s).all():
+        return math.nan, math.nan
+    s = s[~np.isnan(s)]
+    if np.isinf(s).any():
+        return (float(np.quantile(s, a, method="inverted_cdf")), float(np.quantile(s, 1 - a, method="inverted_cdf")))
+    return float(np.percentile(s, 100 * a)), float(np.percentile(s, 100 * (1 - a)))
+
+
+def _stratified_resample(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """``[runs, tasks] -> [reps, runs, tasks]``: runs resampled with replacement within each task."""
+    n, k = x.shape
+    idx = rng.integers(0, n, size=(reps, n, k))
+    return x[idx, np.arange(k)[None, None, :]]
+
+
+# ------------------------------------------------------------------ aggregates
+def iqm(scores, axis: int | None = None) -> np.ndarray | float:
+    """Interquartile mean: the 25%-trimmed mean of all scores (``axis=None``) or along ``axis``."""
+    x = np.asarray(scores, dtype=np.float64)
+    if axis is None:
+        x, axis = x.reshape(-1), 0
+    x = np.sort(x, axis=axis)
+    n = x.shape[axis]
+    cut = int(0.25 * n)
+    kept = np.take(x, np.arange(cut, n - cut), axis=axis)
+    out = kept.mean(axis=axis)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def _iqm_reps(samples: np.ndarray) -> np.ndarray:
+    """IQM over runs x tasks of each replicate: ``[reps, runs, tasks] -> [reps]``."""
+    return iqm(samples.reshape(samples.shape[0], -1), axis=1)
+
+
+AGGREGATES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "iqm": _iqm_reps,
+    "mean": lambda s: s.reshape(s.shape[0], -1).mean(axis=1),
+    "median": lambda s: np.median(s.reshape(s.shape[0], -1), axis=1),
+}
+
+
+def aggregate(scores, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+              seed: int = 0) -> Estimate:
+    """IQM (or ``mean`` / ``median``) of a score matrix with a stratified bootstrap interval."""
+    x = _as_matrix(scores)
+    f = AGGREGATES[how]
+    point = float(f(x[None])[0])
+    boot = f(_stratified_resample(x, reps, np.random.Generator(np.random.PCG64(seed))))
+    return Estimate(point, *_interval(boot, level), level)
+
+
+def aggregate_difference(x, y, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+                         seed: int = 0) -> Estimate:
+    """``agg(x) - agg(y)`` with an interval from independent stratified bootstraps of both."""
+    x, y = _as_matrix(x), _as_matrix(y)
+    f = AGGREGATES[how]
+    rng = np.random.Generator(np.random.PCG64(seed))
+    boot = f(_stratified_resample(x, reps, rng)) - f(_stratified_resample(y, reps, rng))
+    return Estimate(float(f(x[None])[0] - f(y[None])[0]), *_interval(boot, level), level)
+
+
+# ------------------------------------------------- probability of improvement
+def _poi(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) of ``[..., n, tasks]`` against ``[..., m, tasks]``, averaged over tasks -> ``[...]``."""
+    gt = (x[..., :, None, :] > y[..., None, :, :]).mean(axis=(-3, -2))
+    eq = (x[..., :, None, :] == y[..., None, :, :]).mean(axis=(-3, -2))
+    return (gt + 0.5 * eq).mean(axis=-1)
+
+
+def probability_of_improvement(x, y, reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+                               seed: int = 0) -> Estimate:
+    """P(a run of X scores higher than a run of Y), with independent stratified bootstrap intervals.
+
+    0.5 is no effect; rliable calls an improvement meaningful when the interval's
+    lower bound is above 0.5.
+    """
+    x, y = _as_matrix(x), _as_matrix(y)
+    if x.shape[1] != y.shape[1]:
+        raise ValueError(f"both score matrices need the same tasks, got {x.shape[1]} and {y.shape[1]}")
+    rng = np.random.Generator(np.random.PCG64(seed))
+    bx, by = _stratified_resample(x, reps, rng), _stratified_resample(y, reps, rng)
+    boot = np.concatenate([_poi(bx[i:i + 250], by[i:i + 250]) for i in range(0, reps, 250)])
+    return Estimate(float(_poi(x, y)), *_interval(boot, level), level)
+
+
+# ------------------------------------------------------ performance profiles
+def performance_profile(scores, taus: Sequence[float], reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+                        seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Share of runs scoring above each tau (averaged over tasks), with interval bounds.
+
+    Returns:
+        ``(profile, lo, hi)``, each ``[len(taus)]``.
+    """
+    x = _as_matrix(scores)
+    t = np.asarray(taus, dtype=np.float64)
+    point = (x[None, :, :] > t[:, None, None]).mean(axis=(1, 2))
+    boot = _stratified_resample(x, reps, np.random.Generator(np.random.PCG64(seed)))
+    prof = (boot[:, None, :, :] > t[None, :, None, None]).mean(axis=(2, 3))  # [reps, taus]
+    a = (1 - level) / 2
+    return point, np.percentile(prof, 100 * a, axis=0), np.percentile(prof, 100 * (1 - a), axis=0)
+
+
+# ------------------------------------------------------- steps to threshold
+def _first_reach(grid: np.ndarray, agg_curves: np.ndarray, target: float) -> np.ndarray:
+    """First grid step where each aggregate curve ``[..., grid]`` is >= target (inf if never)."""
+    hit = agg_curves >= target
+    first = np.argmax(hit, axis=-1)
+    return np.where(hit.any(axis=-1), grid[first], np.inf)
+
+
+def _curve_agg(curves: np.ndarray, how: str) -> np.ndarray:
+    """Aggregate over runs (axis -2) of ``[..., runs, grid]``."""
+    if how == "iqm":
+        return iqm(curves, axis=-2)
+    return curves.mean(axis=-2) if how == "mean" else np.median(curves, axis=-2)
+
+
+def _resample_runs(curves: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    return curves[rng.integers(0, curves.shape[0], size=(reps, curves.shape[0]))]
+
+
+def steps_to_threshold(grid, curves, target: float, how: str = "iqm", reps: int = DEFAULT_REPS,
+                       level: float = DEFAULT_LEVEL, seed: int = 0) -> Estimate:
+    """The first evaluation step at which the aggregate curve reaches ``target``.
+
+    Read on the evaluation grid only (no interpolation between evaluations); the
+    interval comes from resampling runs. ``inf`` = not reached within the grid.
+
+    Args:
+        grid: ``[G]`` evaluation steps. curves: ``[runs, G]`` scores at them.
+    """
+    g = np.asarray(grid, dtype=np.float64)
+    c = np.asarray(curves, dtype=np.float64)
+    point = float(_first_reach(g, _curve_agg(c, how), target))
+    boot = _first_reach(g, _curve_agg(_resample_runs(c, reps, np.random.Generator(np.random.PCG64(seed))), how),
+                        target)
+    return Estimate(point, *_interval(boot, level), level)
+
+
+def speedup(grid, fast_curves, slow_curves, target: float, how: str = "iqm", reps: int = DEFAULT_REPS,
+            level: float = DEFAULT_LEVEL, seed: int = 0) -> Estimate:
+    """``steps(slow) / steps(fast)`` to ``target`` on the grid (e.g. naive's over UGES's), with an interval.
+
+    inf when only the slow group never reaches the target, NaN when neither does.
+    """
+    g = np.asarray(grid, dtype=np.float64)
+    f, s = np.asarray(fast_curves, float), np.asarray(slow_curves, float)
+    rng = np.random.Generator(np.random.PCG64(seed))
+
+    def ratio(sf, ss):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = _first_reach(g, _curve_agg(ss, how), target) / _first_reach(g, _curve_agg(sf, how), target)
+        return r
+
+    point = float(ratio(f, s))
+    boot = ratio(_resample_runs(f, reps, rng), _resample_runs(s, reps, rng))
+    return Estimate(point, *_interval(boot, level), level)
+
+
+# ------------------------------------------------------ expert-data multiplier
+def data_multiplier(reference_scores, sweep: dict[float, np.ndarray], reference_amount: float,
+                    tolerance: float, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+                    seed: int = 0) -> Estimate:
+    """How many times the expert data the baseline needs to match a reference score.
+
+    The reference (e.g. UGES at ``reference_amount`` expert trajectories) scores
+    ``R = agg(reference_scores)``; the multiplier is ``k / reference_amount`` for
+    the smallest swept amount ``k`` whose baseline score ``agg(sweep[k])`` is at
+    least ``R - tolerance``: read on the sweep, no interpolation; inf when no
+    swept amount gets there. The interval resamples the runs (seeds, each with
+    its own mix draw) of every group independently.
+
+    Args:
+        reference_scores: ``[runs]`` the reference group's scores.
+        sweep: amount of expert data -> ``[runs]`` the baseline's scores there.
+        tolerance: how far below the reference still counts as matching it
+            (report it next to the multiplier: the result depends on it).
+    """
+    amounts = np.array(sorted(sweep), dtype=np.float64)
+    rng = np.random.Generator(np.random.PCG64(seed))
+    f = AGGREGATES[how]
+    ref = _as_matrix(reference_scores)
+
+    def multiplier(ref_agg: np.ndarray, sweep_aggs: np.ndarray) -> np.ndarray:
+        ok = sweep_aggs >= (ref_agg[:, None] - tolerance)  # [reps, amounts]
+        first = np.argmax(ok, axis=1)
+        return np.where(ok.any(axis=1), amounts[first] / reference_amount, np.inf)
+
+    point_sweep = np.array([[f(_as_matrix(sweep[k])[None])[0] for k in amounts]])
+    point = float(multiplier(f(ref[None]), point_sweep)[0])
+    boot_ref = f(_stratified_resample(ref, reps, rng))
+    boot_sweep = np.stack([f(_stratified_resample(_as_matrix(sweep[k]), reps, rng)) for k in amounts], axis=1)
+    return Estimate(point, *_interval(multiplier(boot_ref, boot_sweep), level), level)
+
+
+# ------------------------------------------------------------------ verdicts
+def verdict(claim: str, estimate: Estimate, no_effect: float, fmt: str = ".2f", unit: str = "") -> str:
+    """One line that states ``claim`` only if the interval excludes ``no_effect``.
+
+    e.g. ``verdict("UGES beats naive: P(UGES > naive)", poi, 0.5)`` ->
+    ``"UGES beats naive: P(UGES > naive) = 0.74 [0.58, 0.88]: supported (95% interval excludes 0.5)"``
+    or ``"... = 0.55 [0.38, 0.71]: not shown (95% interval includes 0.5, no effect)"``.
+    """
+    pct = f"{estimate.level:.0%}"
+    head = f"{claim} = {estimate.text(fmt, unit)}"
+    if math.isnan(estimate.lo) or math.isnan(estimate.hi):
+        return f"{head}: not measurable (too few runs reach it)"
+    if estimate.lo > no_effect:
+        return f"{head}: supported ({pct} interval above {no_effect:g})"
+    if estimate.hi < no_effect:
+        return f"{head}: the opposite holds ({pct} interval below {no_effect:g})"
+    return f"{head}: not shown ({pct} interval includes {no_effect:g}, no effect)"
