@@ -259,6 +259,30 @@ def report(ctx: typer.Context, given: dict, runs: list[Path], out: Optional[Path
     typer.echo(str(res.out))
 
 
+@app.command("export")
+@handle_errors
+def export_command(
+    target: Path = typer.Argument(..., help="A training run RUN/train/NAME (its last.pt), or a checkpoint .pt file."),
+    fmt: str = typer.Option("torchscript", "--format", help="torchscript | onnx (pip install \"uges\\[onnx]\")."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output file \\[default: RUN/train/NAME/policy.pt or "
+                                                           "policy.onnx; policy-STEP.* with --checkpoint]."),
+    checkpoint: Optional[int] = typer.Option(None, "--checkpoint", metavar="STEP",
+                                             help="Export the checkpoint of this step instead of last.pt."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
+) -> None:
+    """Export a trained policy as one file for a robot or another runtime (TorchScript or ONNX).
+
+    Discrete actions: the greedy policy on the ensemble's mean Q; continuous: the
+    deterministic actor. Observation preprocessing is inside, so the file takes
+    observations as the env returns them. Prints the file's path on stdout.
+    """
+    from uges_cli.export import export_policy
+
+    path = export_policy(target, fmt, out=out, step=checkpoint, force=force)
+    say(f"exported {target} as {fmt}")
+    typer.echo(str(path))
+
+
 # --------------------------------------------------------------------------- run, demo
 
 
@@ -267,15 +291,15 @@ def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[
     """Run a recipe with a line per step above one live view of the grid, then print the report.
 
     ``again``: the command line that continues the run after Ctrl-C, less ``--run-dir``.
-    ``jobs``, ``executor``, ``address``: where the cells run (:func:`uges_cli.executors.make_executor`).
+    ``jobs``, ``executor``, ``address``: where the cells run (:func:`uges_cli.commands.executors.make_executor`).
     A failed cell is listed with its error after the others finish, and the command exits 1.
     """
     import torch
 
     from uges_cli.commands.run import run_recipe
     from uges_cli.errors import UgesError
-    from uges_cli.executors import make_executor
-    from uges_cli.grid_progress import GridProgress
+    from uges_cli.commands.executors import make_executor
+    from uges_cli.cli_grid_progress import GridProgress
     from uges_cli.runs import RunDir
 
     set_torch_threads(threads)

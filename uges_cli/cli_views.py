@@ -28,6 +28,8 @@ def _composition_rows(c: dict) -> list[tuple[str, str]]:
         return []
     rows = []
     c = dict(c)
+    if "counted_in" in c:
+        rows.append(("mix counted in", str(c.pop("counted_in"))))
     if "ratio_requested" in c or "ratio_achieved" in c:
         asked, got = c.pop("ratio_requested", "?"), c.pop("ratio_achieved", None)
         counts = c.pop("ratio_achieved_counts", None)
@@ -67,8 +69,10 @@ def _dataset_table(d) -> Table:
         ("policy", d.algorithm_name),
         ("episodes", str(s.episodes)),
         ("steps", str(s.steps)),
-        ("successful trajectories", str(s.successful)),
-        ("success rate", f"{s.success_rate:.1%}"),
+        ("successful trajectories", str(s.successful) if not s.success_undefined else
+         f"{s.successful} (success not defined for {s.success_undefined} episodes: no success label or "
+         f"is_success info; `uges collect --import ... --success-return X` defines it)"),
+        ("success rate", s.success_text),
         ("mean return", f"{s.mean_return:.3f}"),
         ("mean length", f"{s.mean_length:.1f}"),
         ("observation space", d.observation_space),
@@ -120,6 +124,8 @@ def print_report(res) -> None:
     err.print(t)
     for line in headline(rep):
         say(line)
+    for line in getattr(res, "verdicts", []):
+        say(line)
     for note in rep.notes:
         say(f"note: {note}")
     say(f"plot: {res.plot}")
@@ -140,7 +146,7 @@ def print_info(summary, as_table_of_run: bool) -> None:
     for d in summary.datasets:
         s = d.stats
         t.add_row(d.dataset_id, d.algorithm_name, str(s.episodes), str(s.steps), str(s.successful),
-                  f"{s.success_rate:.1%}", f"{s.mean_return:.3f}")
+                  f"{s.success_rate:.1%}" if s.success_defined else "n/a", f"{s.mean_return:.3f}")
     out.print(t)
     if not summary.datasets:
         out.print("no datasets yet")
@@ -212,9 +218,11 @@ def print_collected(result, imported: bool) -> None:
     table = Table(title=f"{'imported' if imported else 'collected'} {result.path.name}", show_header=True)
     for col in ("episodes", "steps", "successful", "success rate", "mean return", "mean length", "steps/s"):
         table.add_column(col, justify="right")
-    table.add_row(str(s.episodes), str(s.steps), str(s.successful), f"{s.success_rate:.1%}",
-                  f"{s.mean_return:.3f}", f"{s.mean_length:.1f}", f"{result.steps_per_s:,.0f}")
+    table.add_row(str(s.episodes), str(s.steps), str(s.successful), f"{s.success_rate:.1%}" if s.success_defined
+                  else "n/a", f"{s.mean_return:.3f}", f"{s.mean_length:.1f}", f"{result.steps_per_s:,.0f}")
     err.print(table)
+    if not s.success_defined:
+        err.print(f"success rate: {s.success_text}")
     for note in result.notes:
         say(f"note: {note}")
 
@@ -255,6 +263,8 @@ def print_mixed(results) -> None:
         s = r.stats
         table.add_row("total", "", str(s.episodes), str(s.successful), str(s.episodes - s.successful), str(s.steps))
         err.print(table)
+        if "counted_in" in c:
+            err.print(f"counted in {c['counted_in']}: every episode was eligible")
 
 
 # --------------------------------------------------------------------------- train, eval

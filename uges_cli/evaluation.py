@@ -20,6 +20,12 @@ from uges_cli.rollout import BatchFunction, EpisodeRecorder, SuccessRule, run_ep
 
 #: Base seed of evaluation episodes (episode i resets with episode_seed(EVAL_SEED, i)).
 EVAL_SEED = 1_000_003
+#: Base seed of final evaluations (``uges eval``): starts that no training run saw,
+#: neither in its data (collection seeds) nor in its training-time evaluations
+#: (``EVAL_SEED``); SeedSequence makes the two bases' episode seeds unrelated.
+HELD_OUT_SEED = 2_000_029
+#: ``uges eval --starts``: which start states the final evaluation uses.
+EVAL_STARTS = {"held-out": HELD_OUT_SEED, "training": EVAL_SEED}
 
 
 @dataclass

@@ -67,7 +67,9 @@ def disk_error(exc: BaseException, what: str) -> DiskError | None:
         filename = getattr(exc, "filename", None)
         if filename:
             where = f" ({Path(filename).parent if Path(filename).name.startswith('.') else filename})"
-    return DiskError(f"{reason}{where} while writing {what}; nothing was kept")
+    err = DiskError(f"{reason}{where} while writing {what}; nothing was kept")
+    err.reason = reason  # type: ignore[attr-defined]  (callers that rephrase the message)
+    return err
 
 
 @contextlib.contextmanager
@@ -132,13 +134,14 @@ def reserve_space(file: Path, nbytes: int, what: str) -> None:
     except OSError as exc:
         raise disk_error(exc, what) or exc from None
     try:
-        # From offset 0: blocks of holes inside the file are allocated as well.
-        _fallocate(fd, _FALLOC_FL_KEEP_SIZE, 0, size + nbytes)
+        # From the end of the file: HDF5 appends, and any hole it leaves (ftruncate
+        # past its last write) lies in blocks an earlier reservation allocated.
+        _fallocate(fd, _FALLOC_FL_KEEP_SIZE, size, nbytes)
         return
     except (OSError, AttributeError) as exc:
         if isinstance(exc, OSError) and exc.errno in WRITE_FAILURES:
             release_reserve(file)  # some file systems keep the blocks of a failed fallocate
-            raise DiskError(
+            raise _no_space(
                 f"no space left on device while writing {what} (it needs about {_mib(nbytes)} more, "
                 f"{_mib(free_bytes(file))} free); nothing was kept"
             ) from None
@@ -146,10 +149,16 @@ def reserve_space(file: Path, nbytes: int, what: str) -> None:
         os.close(fd)
     # fallocate unsupported (not Linux, or a file system without it): check instead.
     if free_bytes(file) < nbytes:
-        raise DiskError(
+        raise _no_space(
             f"no space left on device while writing {what} (it needs about {_mib(nbytes)}, "
             f"{_mib(free_bytes(file))} free); nothing was kept"
         )
+
+
+def _no_space(message: str) -> DiskError:
+    err = DiskError(message)
+    err.reason = WRITE_FAILURES[errno.ENOSPC]  # type: ignore[attr-defined]
+    return err
 
 
 def release_reserve(file: Path) -> None:
@@ -171,7 +180,7 @@ def hdf5_room(raw_bytes: int, episodes: int) -> int:
     five datasets, attributes), more with chunked image datasets; the margins
     below keep a reservation above what HDF5 really appends.
     """
-    return int(raw_bytes * 1.25) + 64 * 2**10 * episodes + 2**20
+    return int(raw_bytes * 1.25) + 24 * 2**10 * episodes + 2**20
 
 
 def _mib(n: int) -> str:

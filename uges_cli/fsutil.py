@@ -75,6 +75,7 @@ def _explain(exc: BaseException, folder: Path, what: str) -> DiskError | None:
         with contextlib.suppress(OSError):
             if free_bytes(folder) < NEARLY_FULL:
                 err = DiskError(f"no space left on device while writing {what}; nothing was kept")
+                err.reason = WRITE_FAILURES[errno.ENOSPC]  # type: ignore[attr-defined]
     return err
 
 

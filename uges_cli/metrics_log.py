@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from uges_cli.fsutil import atomic_write_text
+from uges_cli.textfiles import read_jsonl
 
 
 class MetricsLog:
@@ -22,7 +23,8 @@ class MetricsLog:
         if not self.path.exists():
             return
         keep = []
-        for line in self.path.read_text().splitlines():
+        # Bytes decoded leniently: a damaged line is dropped like a cut one, never a UnicodeDecodeError.
+        for line in self.path.read_bytes().decode("utf-8", "replace").splitlines():
             try:
                 if json.loads(line)["step"] <= step:
                     keep.append(line)
@@ -38,7 +40,8 @@ class MetricsLog:
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """All records of a metrics.jsonl file."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    # A damaged line is a one-line error naming the file and line (a cut last line is dropped).
+    return read_jsonl(Path(path), "metrics log")
 
 
 def first_eval(path: Path) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Policies that collect data: ``random``, ``scripted``, ``soa``, ``expert`` and ``human``.
+"""Policies that collect data: ``random``, ``scripted``, ``human-model``, ``soa``, ``expert`` and ``human``.
 
 A collection policy is a callable ``policy(obs) -> action`` with ``reset(seed)``,
 called once before each episode so that a seeded episode is reproducible.
@@ -32,7 +32,9 @@ from uges_cli.errors import UsageError
 #: Policies ``uges collect --policy`` knows, with a line each for --help and errors.
 COLLECT_POLICIES = {
     "random": "uniformly random actions",
-    "scripted": "the scripted near-optimal expert (Monolith only), a stand-in for human demos",
+    "scripted": "the scripted near-optimal expert (Monolith only): privileged, noiseless, always succeeds",
+    "human-model": ("a human-like demonstrator (Monolith only): the expert's plan with reaction delay, "
+                    "hesitation, wrong turns, overshoot and lapses, about 90-95% success"),
     "human": "a person drives with the keyboard in a window (Monolith only; needs a display)",
     "soa": ("a sub-optimal agent trained online to a share of the reference return (--target): QR-DQN on "
             "Monolith, SAC on MuJoCo envs; or --agent PATH"),
@@ -40,7 +42,7 @@ COLLECT_POLICIES = {
                "(MuJoCo envs only; Monolith's expert is scripted), or --agent PATH"),
 }
 #: Policies that exist only for Monolith (they read its true pose or drive its four actions).
-MONOLITH_ONLY = ("scripted", "human")
+MONOLITH_ONLY = ("scripted", "human-model", "human")
 
 
 class Policy(Protocol):
@@ -125,6 +127,24 @@ class SOAPolicy:
             if rng.random() < self.epsilon:
                 actions[i] = rng.integers(self._n)
         return actions
+
+
+#: Episodes of the greedy measurement of a Monolith SOA (:func:`soa_greedy_scores`).
+GREEDY_EPISODES = 100
+
+
+def soa_greedy_scores(policy: SOAPolicy, env_id: str, env_options: dict[str, Any],
+                      episodes: int = GREEDY_EPISODES) -> dict[str, Any]:
+    """The SOA acting greedily (epsilon 0), as the offline agents are evaluated, on the evaluation starts.
+
+    Its data is collected epsilon-greedy (``rollout_epsilon``), so the two scores
+    differ; a report comparing an offline agent with "the SOA's level" needs the greedy one.
+    """
+    from uges_cli.evaluation import EVAL_SEED, evaluate
+
+    res = evaluate(policy._greedy, env_id, env_options, episodes, seed=EVAL_SEED)
+    return {"episodes": episodes, "return_mean": res.return_mean, "success_rate": res.success_rate,
+            "eval_seed": EVAL_SEED}
 
 
 class SACPolicy:
@@ -217,5 +237,10 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
         from uges_cli.envs.monolith_expert import ScriptedMonolithExpert
 
         return ScriptedMonolithExpert(env)
+    if name == "human-model":
+        check_policy_env(name, env)
+        from uges_cli.envs.monolith_human import HumanModelMonolith
+
+        return HumanModelMonolith(env)
     known = ", ".join(COLLECT_POLICIES)
     raise UsageError(f"unknown policy {name!r} (known: {known})")

@@ -13,7 +13,9 @@ the key (``recipes/x.toml: unknown key train.stpes``). Schema::
                              seed, success_return, author); env comes from [env]
     [mix]                    MixConfig (soa, expert: names of [collect] datasets; ratio,
                              expert_trajectories = [K, ...] for a sweep, soa_trajectories,
-                             include_unsuccessful, seed, name)
+                             include_unsuccessful, seed, name) plus per_seed = true: one
+                             mix per training seed s, drawn with seed mix.seed + s and named
+                             <name>-s<s>[-e<K>], trained on by that seed only
     [train]                  TrainConfig (steps, n_critics, n_quantiles, threshold, ...)
                              plus the matrix: samplers = [...], seeds = [...] and
                              optionally datasets = [...] (default: every [mix] output)
@@ -37,6 +39,7 @@ from uges_cli.config import CollectConfig, MixConfig, ReportOptions, TrainConfig
 from uges_cli.config.collect import MONOLITH_ID
 from uges_cli.config.schema import apply_overrides, check_table, parse_value
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.names import check_name
 
 #: The recipe ``uges demo`` runs, shipped inside the package.
 DEMO_RECIPE = "demo.toml"
@@ -124,6 +127,8 @@ class Recipe:
     report: ReportOptions
     source: str
     data: dict[str, Any]
+    #: ``mix.per_seed``: each training seed draws its own mix (see :meth:`mix_configs`).
+    mix_per_seed: bool = False
 
     @property
     def name(self) -> str:
@@ -138,13 +143,29 @@ class Recipe:
         """
         if self.mix is None:
             return []
+        return [cfg for _, by_seed in self._mix_grid() for cfg in by_seed.values()]
+
+    def _mix_grid(self) -> list[tuple[int | None, dict[int | None, MixConfig]]]:
+        """``[(K, {training seed or None: its mix config})]``, one entry per swept expert amount.
+
+        With ``per_seed`` the mix of training seed ``s`` is drawn with seed
+        ``mix.seed + s`` (so the seeds' intervals include the variance of the data),
+        named ``<name>-s<s>`` (a sweep appends ``-e<K>``); without, one mix serves every seed.
+        """
         m = self.mix
-        if len(m.expert_trajectories) <= 1:
-            return [m]
-        return [
-            MixConfig(**{**asdict(m), "expert_trajectories": [k], "name": name})
-            for k, name in zip(m.expert_trajectories, m.output_names())
-        ]
+        seeds = list(self.matrix.seeds) if self.mix_per_seed else [None]
+        sweep = len(m.expert_trajectories) > 1
+        grid = []
+        for k in (m.expert_trajectories if sweep else [None]):
+            by_seed = {}
+            for s in seeds:
+                base = m if s is None else MixConfig(**{**asdict(m), "seed": m.seed + s, "name": f"{m.name}-s{s}"})
+                if sweep:
+                    base = MixConfig(**{**asdict(base), "expert_trajectories": [k],
+                                        "name": base.output_names()[m.expert_trajectories.index(k)]})
+                by_seed[s] = base
+            grid.append((k, by_seed))
+        return grid
 
     def dataset_names(self) -> list[str]:
         """Datasets the recipe trains on, in order."""
@@ -153,11 +174,15 @@ class Recipe:
         return [m.name for m in self.mix_configs()]
 
     def train_configs(self) -> list[TrainConfig]:
-        """The train matrix: one config per dataset x sampler x seed."""
+        """The train matrix: one config per dataset x sampler x seed (per-seed mixes: that seed's only)."""
+        if self.mix_per_seed and not self.matrix.datasets:
+            pairs = [[(by_seed[s].name, s) for s in self.matrix.seeds] for _, by_seed in self._mix_grid()]
+        else:
+            pairs = [[(ds, s) for s in self.matrix.seeds] for ds in self.dataset_names()]
         out = []
-        for ds in self.dataset_names():
+        for group in pairs:
             for sampler in self.matrix.samplers:
-                for seed in self.matrix.seeds:
+                for ds, seed in group:
                     out.append(TrainConfig(**{**self.train, "dataset": ds, "sampler": sampler, "seed": seed}))
         return out
 
@@ -168,7 +193,7 @@ class Recipe:
             "source": self.source,
             "env": asdict(self.env),
             "collect": {k: asdict(v) for k, v in self.collect.items()},
-            "mix": asdict(self.mix) if self.mix else None,
+            "mix": {**asdict(self.mix), "per_seed": self.mix_per_seed} if self.mix else None,
             "train": {**asdict(TrainConfig(**self.train)), **asdict(self.matrix)},
             "eval": asdict(self.eval),
             "report": asdict(self.report),
@@ -193,6 +218,7 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
             raise UsageError(f"{source}: unknown section [{section}] (known: {', '.join(SECTIONS)})")
     info = RecipeInfo(**check_table(data.get("recipe", {}), RecipeInfo, "recipe", source))
     info.name = info.name or default_name
+    check_name(info.name, f"{source}: recipe name")  # it names the run folder, runs/<name>
     env = EnvSection(**check_table(data.get("env", {}), EnvSection, "env", source))
 
     collect_tables = data.get("collect", {})
@@ -207,8 +233,10 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         collect[name] = cfg
 
     mix = None
+    per_seed = False
     if "mix" in data:
-        kw = check_table(data["mix"], MixConfig, "mix", source, exclude=MIX_MANAGED)
+        kw = check_table(data["mix"], MixConfig, "mix", source, exclude=MIX_MANAGED, extra={"per_seed": bool})
+        per_seed = kw.pop("per_seed", False)
         for side in ("soa", "expert"):
             if side not in kw:
                 raise UsageError(f"{source}: mix.{side} is missing (the name of a [collect] dataset)")
@@ -229,7 +257,12 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         vals = getattr(matrix, key)
         if len(set(vals)) != len(vals):
             raise UsageError(f"{source}: train.{key} has repeated values: {vals}")
-    recipe = Recipe(info, env, collect, mix, kw, matrix, EvalSection(), ReportOptions(), source, data)
+    recipe = Recipe(info, env, collect, mix, kw, matrix, EvalSection(), ReportOptions(), source, data, per_seed)
+    if per_seed and matrix.datasets:
+        raise UsageError(f"{source}: mix.per_seed draws one mix per training seed; it cannot be combined "
+                         f"with train.datasets")
+    for mcfg in recipe.mix_configs():
+        _prefixed(source, "mix", mcfg.validate)
     made = [m.name for m in recipe.mix_configs()] + list(collect)
     for ds in matrix.datasets:
         if ds not in made:
@@ -238,6 +271,9 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         raise UsageError(f"{source}: nothing to train on: add a [mix] section or train.datasets")
     for cfg in recipe.train_configs():
         _prefixed(source, "train", cfg.validate)
+    from uges_cli.grid_order import waves
+
+    _prefixed(source, "train", lambda: waves(recipe.train_configs()))  # matched controls have their run
 
     recipe.eval = EvalSection(**check_table(data.get("eval", {}), EvalSection, "eval", source))
     if recipe.eval.episodes <= 0:
@@ -260,6 +296,8 @@ def load_recipe(path: Path | str, overrides: list[str] | None = None) -> Recipe:
         raise UsageError(f"no recipe at {path}") from None
     except OSError as exc:
         raise UsageError(f"cannot read recipe {path} ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"recipe {path} is not UTF-8 text (a binary file?)") from None
     return loads_recipe(text, str(path), path.stem, overrides)
 
 

@@ -30,6 +30,8 @@ from uges_cli import stats
 from uges_cli.sampling.decisions import FILENAME as DECISIONS, read_decisions, timing_stats
 
 HORIZONS = (0.25, 0.5, 1.0)
+#: The controls that hold UGES's expert share fixed and change only when the expert data comes.
+MATCHED_CONTROLS = ("ratio", "shuffled")
 FINAL_KEYS = {"return": "return_mean", "success": "success_rate", "normalized": "normalized_score"}
 
 
@@ -39,6 +41,8 @@ class StatsSection:
 
     lines: list[str] = field(default_factory=list)
     data: dict[str, Any] = field(default_factory=dict)
+    #: the lines a terminal shows: UGES against the baseline and the matched controls, and the multipliers
+    key_lines: list[str] = field(default_factory=list)
 
 
 def _final_score(run, metric: str) -> float:
@@ -85,9 +89,18 @@ def build_section(rep, runs: Sequence, reps: int = stats.DEFAULT_REPS) -> StatsS
             comp = _compare(g, og, u_final, o_final, rep.threshold, opts, reps)
             block["comparisons"].append(comp["data"])
             sec.lines.extend(comp["lines"])
+            if other in (opts.baseline, *MATCHED_CONTROLS):
+                sec.key_lines.extend(line for line in comp["lines"] if "IQM(" not in line)
         comparisons.append(block)
+        sec.lines.extend(_horizon_lines(g.data, opts.uges, block["comparisons"]))
+        timing_line = _timing_adds_line(g.data, opts.uges, block["comparisons"])
+        if timing_line:
+            sec.lines.append(timing_line)
+            sec.key_lines.append(timing_line)
     sec.data["by_data"] = comparisons
-    sec.lines.extend(_multiplier_lines(rep, groups, by_group, reps, sec))
+    multiplier_lines = _multiplier_lines(rep, groups, by_group, reps, sec)
+    sec.lines.extend(multiplier_lines)
+    sec.key_lines.extend(multiplier_lines)
     sec.data["timing"] = timing_summary(runs)
     for name, t in sec.data["timing"].items():
         sec.lines.append(f"expert batches of {name}: share {t['share']:.2f}, pool switches {t['switch_ratio']:.2f}x "
@@ -117,6 +130,32 @@ def _compare(g, og, u_final, o_final, threshold, opts, reps) -> dict[str, Any]:
         lines.append(stats.verdict(f"[{g.data}] steps to {threshold:g} (on the evaluation grid), {o} / {u}",
                                    sp, 1.0, ".2f", "x"))
     return {"data": data, "lines": lines}
+
+
+def _horizon_lines(data: str, u: str, comparisons: list[dict[str, Any]]) -> list[str]:
+    """P(UGES > other) at a quarter, half and all of training, one line per comparison."""
+    lines = []
+    for c in comparisons:
+        for h, v in (c.get("horizons") or {}).items():
+            est = stats.Estimate(**v["poi"])
+            lines.append(stats.verdict(f"[{data}] at step {v['step']:g} ({float(h):.0%} of training), "
+                                       f"P({u} > {c['other']})", est, 0.5))
+    return lines
+
+
+def _timing_adds_line(data: str, u: str, comparisons: list[dict[str, Any]]) -> str | None:
+    """Whether UGES's timing adds anything over its expert share, in words (None without the controls)."""
+    against = {c["other"]: c for c in comparisons if c["other"] in MATCHED_CONTROLS and "final_poi" in c}
+    if not against:
+        return None
+    better = [o for o, c in against.items() if stats.Estimate(**c["final_poi"]).lo > 0.5
+              or ("speedup" in c and stats.Estimate(**c["speedup"]).lo > 1.0)]
+    names = " and ".join(f"{o} ({'ratio at its share' if o == 'ratio' else 'its expert batches at random steps'})"
+                         for o in against)
+    if not better:
+        return (f"[{data}] {u}'s timing adds nothing measurable over its expert share: against {names} "
+                f"no interval excludes no effect")
+    return f"[{data}] {u}'s timing adds to its expert share: it beats {' and '.join(better)} with an interval excluding no effect"
 
 
 def _multiplier_lines(rep, groups, by_group, reps, sec) -> list[str]:
@@ -197,3 +236,52 @@ def timing_figure(runs: Sequence, bins: int = 40):
     bottom.set_ylabel("expert share")
     bottom.legend(fontsize=7)
     return fig
+
+
+def profiles_figure(rep, runs: Sequence, reps: int = 500):
+    """Performance profiles of the final scores (rliable): share of runs above each tau, per sampler.
+
+    One panel per amount of data that has UGES runs; returns a matplotlib Figure,
+    or None when there are none, and the profiles as plain data.
+    """
+    opts = rep.options
+    by_group: dict[tuple, list] = {}
+    for r in runs:
+        if r.evals:
+            by_group.setdefault(r.data_key, {}).setdefault(r.sampler, []).append(_final_score(r, opts.metric))
+    keys = [k for k, v in by_group.items() if opts.uges in v]
+    if not keys:
+        return None, {}
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from uges_cli.reporting import data_label
+
+    everything = np.array([x for k in keys for v in by_group[k].values() for x in v], dtype=float)
+    everything = everything[np.isfinite(everything)]
+    lo, hi = (float(everything.min()), float(everything.max())) if len(everything) else (0.0, 1.0)
+    taus = np.linspace(lo, hi if hi > lo else lo + 1.0, 41)
+    fig = Figure(figsize=(3.2 * min(len(keys), 4), 3.0 * math.ceil(len(keys) / 4)), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(math.ceil(len(keys) / 4), min(len(keys), 4), sharey=True, squeeze=False)).ravel()
+    data = {}
+    for ax, key in zip(axes, sorted(keys, key=str)):
+        label = data_label(key, [])
+        data[label] = {}
+        for i, (sampler, scores) in enumerate(sorted(by_group[key].items())):
+            x = np.asarray(scores, dtype=float)
+            x = x[np.isfinite(x)]
+            if not len(x):
+                continue
+            p, plo, phi = stats.performance_profile(x, taus, reps=reps, level=opts.ci, seed=opts.seed)
+            ax.plot(taus, p, label=sampler, color=f"C{i}")
+            ax.fill_between(taus, plo, phi, color=f"C{i}", alpha=0.15, linewidth=0)
+            data[label][sampler] = {"tau": taus.tolist(), "profile": p.tolist(), "lo": plo.tolist(), "hi": phi.tolist()}
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel(f"final {opts.metric} (tau)")
+    axes[0].set_ylabel("share of runs > tau")
+    axes[0].legend(fontsize=6)
+    for ax in axes[len(keys):]:
+        ax.set_visible(False)
+    return fig, data

@@ -55,8 +55,9 @@ class SuccessRule:
     """Decides whether an episode succeeded.
 
     Sparse-reward tasks that report ``info["is_success"]`` (Monolith) use it. Otherwise
-    an episode succeeds when its return reaches ``min_return``, or, with no threshold,
-    when it ran to its end without being cut by the collector (every complete episode).
+    an episode succeeds when its return reaches ``min_return``; a dense task (no
+    ``is_success`` info, e.g. HalfCheetah) with no threshold has no success rule, so
+    its episodes' success is undefined (None), not "every complete episode".
     """
 
     min_return: float | None = None
@@ -64,14 +65,15 @@ class SuccessRule:
     def describe(self) -> str:
         if self.min_return is not None:
             return f"return >= {self.min_return:g}"
-        return "info['is_success'] where the env reports it, else every complete episode"
+        return "info['is_success'] where the env reports it, else not defined (dense task; set --success-return)"
 
-    def __call__(self, episode_return: float, last_info: dict, complete: bool) -> bool:
+    def __call__(self, episode_return: float, last_info: dict, complete: bool) -> bool | None:
+        """Whether the episode succeeded; None where no rule defines it (a dense task, no threshold)."""
         if self.min_return is not None:
             return episode_return >= self.min_return
         if "is_success" in last_info:
             return bool(last_info["is_success"])
-        return complete
+        return None
 
 
 class EpisodeRecorder:
@@ -322,5 +324,5 @@ def collect_episodes(
     """
     envs = [envs] if isinstance(envs, gym.Env) else list(envs)
     return run_episodes(envs, actor_for(policy, len(envs)), lambda rec: rec.episode(source, success_rule),
-                        lambda ep: ep.success, seed=seed, episodes=episodes, successful=successful,
+                        lambda ep: bool(ep.success), seed=seed, episodes=episodes, successful=successful,
                         max_episodes=max_episodes, on_episode=on_episode)

@@ -35,7 +35,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Iterator
 
-from uges_cli.data.minari_io import base_name, dataset_id_for, is_dataset_dir, version_of
+from uges_cli.data.minari_io import (base_name, dataset_id_for, find_in_minari_root, is_dataset_dir,
+                                    minari_local_path, version_of)
 from uges_cli.errors import UgesError
 from uges_cli.fsutil import atomic_write_json, clean_stale_temps
 from uges_cli.names import check_name, safe_child  # noqa: F401  (names that become paths)
@@ -207,9 +208,13 @@ def resolve_dataset(ref: str, run: RunDir | None = None) -> Path:
             return max(versions, key=lambda q: version_of(q.name))
     if p.exists():
         raise UgesError(f"{ref} is not a Minari dataset (no data/metadata.json)")
+    shared = find_in_minari_root(ref)  # last: the run's own datasets come first
+    if shared is not None:
+        return shared
     where = f" in {run.path}" if run is not None else ""
     have = ", ".join(run.dataset_ids()) if run is not None and run.dataset_ids() else "none"
-    raise UgesError(f"no dataset {ref!r}{where} (datasets there: {have})")
+    raise UgesError(f"no dataset {ref!r}{where} (datasets there: {have}), nor in the Minari root "
+                    f"{minari_local_path()} (MINARI_DATASETS_PATH)")
 
 
 def package_versions() -> dict[str, str]:

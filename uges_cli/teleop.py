@@ -433,7 +433,7 @@ def record_demonstrations(
                 return
             assert ep is not None
             status.kept += 1
-            status.successful += int(ep.success)
+            status.successful += int(bool(ep.success))
             summary.kept, summary.successful = status.kept, status.successful
             summary.steps += ep.length
             status.message = (f"episode {status.kept} kept: "

@@ -4,13 +4,14 @@ What a frame shows: for Monolith, the robot's camera next to the top-down view o
 the arena; for other envs, the env's own ``rgb_array`` frame. Below the views, the
 step, the action just taken, its reward and the return so far.
 
-Frame rate: the video runs in simulated time at :data:`FPS` frames per second.
-When one env step covers more simulated time than one frame (a Monolith step
-is 0.6 or 1.2 s), the in-between frames are rendered from configurations
-interpolated between the step's start and end (``mj_differentiatePos`` /
-``mj_integratePos``, so hinges and free joints move as joints do), drawn on a
-scratch copy of the env's state; the env itself is never touched. MuJoCo's
-Gymnasium envs step 0.05 s or less, so they get one frame per step.
+Frame rate: one frame per :data:`FRAME_SECONDS` of simulated time (at least one
+per step), played at :data:`FPS` frames per second. A Monolith step is 0.6 or 1.2 s,
+so it gets 3 or 6 frames and the video runs at 4x real time; the in-between
+frames are rendered from configurations interpolated between the step's start
+and end (``mj_differentiatePos`` / ``mj_integratePos``, so hinges and free joints
+move as joints do), drawn on a scratch copy of the env's state; the env itself
+is never touched. MuJoCo's Gymnasium envs step 0.05 s or less, so they get one
+frame per step (real time for HalfCheetah and Ant).
 
 Formats by extension: ``.mp4`` (H.264 through the ffmpeg inside the
 ``imageio-ffmpeg`` wheel: ``pip install 'uges[video]'``) and ``.gif`` (Pillow,
@@ -32,8 +33,9 @@ import numpy as np
 
 from uges_cli.errors import UgesError, UsageError
 
-#: Frames per second of simulated time in an MP4 (a GIF shows every other one).
+#: Frames per second of an MP4 (a GIF shows every other one), and simulated seconds per frame.
 FPS = 20
+FRAME_SECONDS = 0.2
 GIF_FPS = 10
 #: Side of each Monolith view, and of other envs' frames, in pixels.
 VIEW_PIXELS = 240
@@ -59,7 +61,7 @@ def video_path(path: Path | str, episode: int = 0) -> Path:
     if p.is_dir() or text.endswith(("/", os.sep)):
         return p / RECORD_VIDEO_NAME.format(episode)
     if p.suffix.lower() not in FORMATS:
-        raise UsageError(f"--video must end in .mp4 or .gif (or be a folder), got {p.name!r}")
+        raise UsageError(f"--video must end in .gif or .mp4 (or be a folder), got {p.name!r}")
     return p
 
 
@@ -88,6 +90,7 @@ class VideoWriter:
         check_writable(self.path)
         self.fps = fps
         self.frames = 0
+        self._offered = 0
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         self._mp4 = None
         self._gif: list[Any] = []
@@ -110,12 +113,15 @@ class VideoWriter:
                     ffmpeg_log_level="error")
                 self._mp4.send(None)
             self._mp4.send(frame.tobytes())
-        elif self.frames % max(1, round(self.fps / GIF_FPS)) == 0:
+        else:
+            self._offered += 1
+            if (self._offered - 1) % max(1, round(self.fps / GIF_FPS)):
+                return
             from PIL import Image
 
             # Paletted now, so a long episode costs a byte per pixel while it is held.
             self._gif.append(Image.fromarray(frame).quantize(colors=256, method=Image.Quantize.MEDIANCUT))
-        self.frames += 1
+        self.frames += 1  # frames in the file
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
@@ -305,7 +311,7 @@ class EpisodeVideo(gym.Wrapper):
         """Frames between the step's start (``q0`` at time ``t0``) and its end."""
         mj = self._mujoco
         span = float(self._data.time) - t0
-        n = int(round(span * self.fps))
+        n = int(round(span / FRAME_SECONDS))
         if not self._views or n <= 1:
             return
         m, d = self._model, self._scratch

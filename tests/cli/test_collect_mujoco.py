@@ -219,7 +219,8 @@ def test_import_a_d4rl_style_halfcheetah_dataset(tmp_path, monkeypatch):
     assert ds.env_id == ENV and isinstance(ds.action_space, gym.spaces.Box) and ds.action_space.shape == (6,)
     st = ds.stats()
     assert st.episodes == 3 and st.steps == sum(lengths) and set(st.sources) == {"soa"}
-    assert st.successful == 3  # every complete (truncated) episode
+    # A dense task: ending (truncated) is not success; without --success-return it is not defined.
+    assert st.successful == 0 and st.success_undefined == 3 and not st.success_defined
     assert ds.metadata["ref_min_score"] == -280.178953 and ds.metadata["ref_max_score"] == 12135.0
     assert ds.uges["imported_from"]["ref"] == "mujoco/halfcheetah/medium-v0"
     src = minari.load_dataset("mujoco/halfcheetah/medium-v0")

@@ -98,7 +98,7 @@ def test_eval_video_gif(run_copy, tmp_path):
     from PIL import Image
 
     with Image.open(gif) as im:
-        assert im.format == "GIF" and im.n_frames >= 2 and im.size == (256, 256)
+        assert im.format == "GIF" and im.n_frames >= 2 and im.size[0] > im.size[1]  # camera | top-down
     d = json.loads((run_copy / "eval" / "mix-naive-s0.json").read_text())
     assert d["video"]["frames"] == Image.open(gif).n_frames
 
@@ -116,7 +116,7 @@ def test_eval_bad_input(run_copy, tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     r = invoke("eval", bad)
-    assert r.exit_code == 1 and "not a readable uges checkpoint" in one_line_error(r)
+    assert r.exit_code == 1 and "it was not loaded" in one_line_error(r)
     r = invoke("eval", run_copy / "train" / "mix-naive-s0", "--video", tmp_path / "x.avi")
     assert r.exit_code == 2 and ".gif or .mp4" in one_line_error(r)
     r = invoke("eval", run_copy / "train" / "mix-naive-s0", "--episodes", 0)
@@ -134,7 +134,7 @@ def test_eval_mp4_needs_an_ffmpeg_backend(run_copy, tmp_path):
         assert r.exit_code == 0, r.output
         assert mp4.stat().st_size > 0
     else:
-        assert r.exit_code == 2 and "imageio" in one_line_error(r)
+        assert r.exit_code == 1 and "imageio" in one_line_error(r)
         assert not (run_copy / "eval" / "mix-naive-s0.json").exists()  # refused before writing anything
 
 

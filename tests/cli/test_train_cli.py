@@ -153,6 +153,24 @@ def test_existing_run_and_config_mismatch(mixed_run):
     assert torch.load(mixed_run / "train" / "dup" / "last.pt", weights_only=True)["step"] == 40
 
 
+def test_resume_by_folder_with_more_steps_matches_an_uninterrupted_run(mixed_run):
+    """A run started without --name resumes from its folder alone; a bigger --steps continues it."""
+    args = ["train", "--eval-every", "0", "--checkpoint-every", "10", "--seed", "7", *TINY, "--run-dir", mixed_run]
+    r = run(*args, "--steps", "20")
+    assert r.exit_code == 0, r.output
+    folder = mixed_run / "train" / "mix-uges-s7"
+    assert folder.is_dir(), r.output
+    r = run("train", "--resume", folder, "--steps", "30")
+    assert r.exit_code == 0, r.output
+    assert torch.load(folder / "last.pt", weights_only=True)["step"] == 30
+    r = run(*args, "--steps", "30", "--name", "straight-30")
+    assert r.exit_code == 0, r.output
+    _same_state(_weights(mixed_run / "train" / "straight-30" / "last.pt"), _weights(folder / "last.pt"))
+    # The shorter run logged its own last step (20) too; from there on the logs agree.
+    resumed, straight = (_comparable_metrics(f / "metrics.jsonl") for f in (folder, mixed_run / "train" / "straight-30"))
+    assert resumed[-1] == straight[-1] and resumed[-1]["step"] == 30
+
+
 def test_cli_defaults_match_the_config_defaults():
     """The typer options repeat TrainConfig's defaults (to keep `uges --help` free of torch); keep them equal."""
     import typer.main

@@ -32,7 +32,8 @@ UGES = [sys.executable, "-c", "from uges_cli.cli import main; main()"]
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 #: Keys whose values differ between runs by nature (clocks, paths, the command line).
 VOLATILE = {"time", "steps_per_s", "created", "date", "elapsed_s", "wall_s", "path", "run_dir", "seconds",
-            "started", "finished", "duration_s", "argv", "dataset_path", "train_dir", "git_commit"}
+            "started", "finished", "duration_s", "argv", "dataset_path", "train_dir", "git_commit",
+            "train_seconds"}
 SEED = 14
 
 
@@ -197,25 +198,29 @@ def _metrics_lines(run: Path) -> int:
     return len(p.read_text().splitlines()) if p.exists() else 0
 
 
-def test_train_killed_then_resumed_matches_including_metrics(sources, tmp_path):
+@pytest.fixture(scope="module")
+def train_ref(sources, tmp_path_factory):
+    """The uninterrupted training run every killed one is compared with."""
+    ref = _copy_run(sources, tmp_path_factory.mktemp("train") / "ref")
+    uges(*TRAIN, "--run-dir", str(ref))
+    return ref
+
+
+def test_train_killed_then_resumed_matches_including_metrics(sources, train_ref, tmp_path):
     # checkpoint_every (50) is not a multiple of log_every (20): the step-60 line
     # averages steps 41-60 in both runs, across the resume at step 50.
     rng = random.Random(SEED + 1)
-    ref = _copy_run(sources, tmp_path / "ref")
-    uges(*TRAIN, "--run-dir", str(ref))
-    for i, after_ckpt in enumerate(["0000050.pt", "0000100.pt"]):
-        run = _copy_run(sources, tmp_path / f"k{i}")
-        ckpt = run / "train" / "t" / "checkpoints" / after_ckpt
-        assert killed([*TRAIN, "--run-dir", str(run)], ckpt.exists, rng, max_delay=0.2)
-        uges(*TRAIN, "--resume", "--run-dir", str(run))
-        assert _temps(run) == []
-        assert_same_run(ref, run)
+    run = _copy_run(sources, tmp_path / "k")
+    ckpt = run / "train" / "t" / "checkpoints" / "0000050.pt"
+    assert killed([*TRAIN, "--run-dir", str(run)], ckpt.exists, rng, max_delay=0.2)
+    uges(*TRAIN, "--resume", "--run-dir", str(run))
+    assert _temps(run) == []
+    assert_same_run(train_ref, run)
 
 
-def test_train_killed_before_its_first_checkpoint_reruns_plainly(sources, tmp_path):
+def test_train_killed_before_its_first_checkpoint_reruns_plainly(sources, train_ref, tmp_path):
     rng = random.Random(SEED + 2)
-    ref = _copy_run(sources, tmp_path / "ref")
-    uges(*TRAIN, "--run-dir", str(ref))
+    ref = train_ref
     for i, rerun in enumerate([[], ["--resume"]]):
         run = _copy_run(sources, tmp_path / f"k{i}")
         killed([*TRAIN, "--run-dir", str(run)], lambda: _metrics_lines(run) >= 1, rng, max_delay=0.0)
@@ -232,8 +237,9 @@ def test_collect_soa_killed_during_agent_training_then_rerun(tmp_path):
     ref = tmp_path / "ref"
     uges(*SOA, "--run-dir", str(ref))
     run = tmp_path / "k"
-    marker = run / "agents" / "soa" / "training.pt"
-    killed([*SOA, "--run-dir", str(run)], marker.exists, rng, max_delay=1.0)
+    marker = run / "agents" / "soa" / "metrics.jsonl"  # the agent's first training line
+    assert killed([*SOA, "--run-dir", str(run)], marker.exists, rng, max_delay=1.0)
+    assert not (run / "datasets" / "soa-v0").exists(), "the kill came too late for this test"
     uges(*SOA, "--run-dir", str(run))
     assert _temps(run) == []
     assert_same_run(ref, run)

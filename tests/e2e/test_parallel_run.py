@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
-from uges_cli.executors import ProcessExecutor
+from uges_cli.commands.executors import ProcessExecutor
 from uges_cli.recipes import load_recipe
 from uges_cli.runs import RunDir
 
@@ -162,7 +162,7 @@ def test_two_worker_processes_give_the_serial_result(serial, tmp_path):
 def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
     ray = pytest.importorskip("ray")
     from uges_cli.errors import UgesError
-    from uges_cli.executors.ray_backend import RayExecutor
+    from uges_cli.commands.executors.ray_backend import RayExecutor
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)

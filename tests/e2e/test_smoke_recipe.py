@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
 from uges_cli.errors import UgesError
-from uges_cli.executors import InProcessExecutor
+from uges_cli.commands.executors import InProcessExecutor
 from uges_cli.recipes import load_recipe
 from uges_cli.runs import RunDir
 
@@ -123,7 +123,7 @@ def test_an_unreadable_checkpoint_is_named_not_loaded(smoke_run):
     saved = victim.read_bytes()
     try:
         victim.write_bytes(saved[: len(saved) // 2])  # a truncated checkpoint
-        with pytest.raises(UgesError, match=r"last.pt is not a uges checkpoint .*it was not loaded"):
+        with pytest.raises(UgesError, match=r"last.pt .*cannot be read.*it was not loaded"):
             run_recipe(load_recipe(SMOKE), run)
     finally:
         victim.write_bytes(saved)

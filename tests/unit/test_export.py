@@ -151,3 +151,28 @@ def test_missing_onnx_extra_is_one_line(tmp_path, monkeypatch):
         export.export_policy(out, "onnx")
     assert "\n" not in str(e.value)
     assert not (out / "policy.onnx").exists()
+
+
+def test_uges_export_command(tmp_path):
+    from typer.testing import CliRunner
+
+    from uges_cli.cli import app
+
+    runner = CliRunner()
+    run = str(tmp_path / "run")
+    assert runner.invoke(app, ["collect", "--policy", "scripted", "--episodes", "3", "--run-dir", run]).exit_code == 0
+    r = runner.invoke(app, ["train", "--dataset", "scripted", "--sampler", "naive", "--steps", "6", "--eval-every", "0",
+                            "--eval-episodes", "1", "--checkpoint-every", "3", "--critics", "2", "--quantiles", "2",
+                            "--hidden", "8", "--run-dir", run])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "run" / "train" / "scripted-naive-s0"
+    r = runner.invoke(app, ["export", str(out), "--checkpoint", "3"])
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip().splitlines()[-1] == str(out / "policy-3.pt")
+    policy = torch.jit.load(str(out / "policy-3.pt"))
+    obs = torch.zeros(4, 7)
+    assert policy(obs).shape == (4,) and policy(obs).dtype == torch.int64
+    r = runner.invoke(app, ["export", str(out), "--checkpoint", "3"])
+    assert r.exit_code == 1 and "already exists" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["export", str(out), "--format", "keras"])
+    assert r.exit_code == 2 and "--format must be one of" in r.output

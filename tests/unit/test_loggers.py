@@ -121,3 +121,32 @@ def test_no_loggers_is_a_no_op(tmp_path):
     with loggers.open_loggers([], tmp_path, run_name="r", config={}) as log:
         log.log(TRAIN)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_uges_train_logs_live_and_a_resume_continues_the_logs(tmp_path):
+    pytest.importorskip("tensorboard", reason="the tensorboard extra is not installed")
+    from typer.testing import CliRunner
+
+    from uges_cli.cli import app
+
+    runner = CliRunner()
+    run = str(tmp_path / "run")
+    r = runner.invoke(app, ["collect", "--policy", "scripted", "--episodes", "4", "--run-dir", run])
+    assert r.exit_code == 0, r.output
+    tiny = ["--dataset", "scripted", "--sampler", "naive", "--eval-every", "10", "--eval-episodes", "1",
+            "--log-every", "5", "--checkpoint-every", "10", "--critics", "2", "--quantiles", "2", "--hidden", "8",
+            "--run-dir", run]
+    r = runner.invoke(app, ["train", "--steps", "10", "--logger", "tensorboard", "--logger", "csv", *tiny])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "run" / "train" / "scripted-naive-s0"
+    r = runner.invoke(app, ["train", "--resume", "--steps", "20", "--logger", "tensorboard,csv", *tiny])
+    assert r.exit_code == 0, r.output
+    metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    scalars = read_tensorboard(out / "tensorboard")
+    train_steps = [m["step"] for m in metrics if m["kind"] == "train"]
+    assert [s for s, _ in scalars["train/loss"]] == train_steps == [5, 10, 15, 20]
+    assert [v for _, v in scalars["train/loss"]] == pytest.approx([m["loss"] for m in metrics if m["kind"] == "train"])
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [m["step"] for m in metrics]
+    r = runner.invoke(app, ["train", "--steps", "5", "--logger", "mlflow", "--force", *tiny])
+    assert r.exit_code == 2 and "--logger must be one of" in r.output

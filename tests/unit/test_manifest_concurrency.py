@@ -4,7 +4,7 @@ import json
 import multiprocessing
 import threading
 
-from uges_cli.executors.storage import check_token, storage_token
+from uges_cli.commands.executors.storage import check_token, storage_token
 from uges_cli.runs import RunDir
 
 PER_WRITER = 8

@@ -47,21 +47,19 @@ def test_combined_dataset_keeps_returns_and_successes(minari_root, rng):
     assert [e.success for e in eps] == [e.success for e in truth]
 
 
-def test_minari_integrity_checks_pass_on_uges_datasets(minari_root, rng):
-    from minari.utils import get_dataset_path  # noqa: F401  (minari's own helpers import)
+def test_minari_reads_uges_datasets_with_their_infos(minari_root, rng):
     import minari
 
-    two_uges_datasets(minari_root, rng)
-    for dataset_id in ("random-v0", "scripted-v0"):
+    a, b = two_uges_datasets(minari_root, rng)
+    for dataset_id, truth in (("random-v0", a), ("scripted-v0", b)):
         ds = minari.load_dataset(dataset_id)
         env = ds.recover_environment()
-        try:
-            for ep in ds.iterate_episodes():
-                assert len(ep.observations) == len(ep.actions) + 1
-                assert env.observation_space.contains(ep.observations[0].astype(np.float32)) or True
-                assert "is_success" in ep.infos and len(ep.infos["is_success"]) == len(ep.actions) + 1
-        finally:
-            env.close()
+        env.close()
+        assert ds.total_episodes == len(truth) and ds.total_steps == sum(e.length for e in truth)
+        for ep, want in zip(ds.iterate_episodes(), truth):
+            assert len(ep.observations) == len(ep.actions) + 1 == want.length + 1
+            flags = ep.infos["is_success"]
+            assert len(flags) == want.length + 1 and flags[-1] == want.success and not flags[:-1].any()
 
 
 def foreign_dataset(root, dataset_id, data_format, with_infos=True, rng=None):
@@ -129,3 +127,26 @@ def test_arrow_without_pyarrow_is_one_line(minari_root, monkeypatch):
         open_dataset(minari_root / "arrowed-v0")
     assert "\n" not in str(e.value)
     assert os.path.isdir(minari_root / "arrowed-v0")
+
+
+def test_info_mix_and_train_find_datasets_in_the_minari_root(minari_root, rng, tmp_path):
+    from typer.testing import CliRunner
+
+    from uges_cli.cli import app
+    from uges_cli.runs import RunDir, resolve_dataset
+
+    import minari
+
+    two_uges_datasets(minari_root, rng)
+    minari.combine_datasets([minari.load_dataset("random-v0"), minari.load_dataset("scripted-v0")],
+                            new_dataset_id="combined-v0")
+    write_synthetic(minari_root / "shared" / "expert-v1", [make_episode(rng, 3)])  # a namespaced id
+    run = RunDir(tmp_path / "run")
+    assert resolve_dataset("combined-v0", run) == minari_root / "combined-v0"
+    assert resolve_dataset("shared/expert", run) == minari_root / "shared" / "expert-v1"  # highest version
+    assert resolve_dataset("shared/expert-v1", None) == minari_root / "shared" / "expert-v1"
+    r = CliRunner().invoke(app, ["info", "combined-v0"])
+    assert r.exit_code == 0, r.output
+    assert "6" in r.output  # 6 successful of 10, from the infos Minari kept
+    r = CliRunner().invoke(app, ["info", "nothing-v3"])
+    assert r.exit_code == 1 and "MINARI_DATASETS_PATH" in r.output

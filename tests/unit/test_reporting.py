@@ -204,7 +204,9 @@ def test_report_files(tmp_path):
     res = report([run], ReportOptions(n_boot=100))
     assert res.out == run / "report"
     names = sorted(p.name for p in res.out.iterdir())
-    assert names == ["curves.png", "report.json", "scores.csv", "summary.md"]
+    assert names == ["curves.png", "profiles.png", "report.json", "scores.csv", "stats.json", "summary.md"]
+    verdicts = json.loads((res.out / "stats.json").read_text())["verdicts"]
+    assert any("P(uges > naive)" in line for line in verdicts)
     data = json.loads((res.out / "report.json").read_text())
     assert data["speed_of_learning"][0]["speedup"]["value"] == pytest.approx(2.0)
     csv_lines = (res.out / "scores.csv").read_text().splitlines()

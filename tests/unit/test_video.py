@@ -23,7 +23,7 @@ def turn_then_forward(obs):
 def test_video_path_names():
     assert video.video_path("out.MP4").name == "out.MP4"
     assert video.video_path("clips/") == video.Path("clips") / "rl-video-episode-0.mp4"
-    with pytest.raises(UsageError, match=r"must end in \.mp4 or \.gif"):
+    with pytest.raises(UsageError, match=r"must end in \.gif or \.mp4"):
         video.video_path("out.avi")
 
 
@@ -50,8 +50,8 @@ def test_mp4_has_both_views_motion_between_steps_and_the_evaluations_return(tmp_
     got = [np.asarray(f) for f in reader]
     reader.close()
     assert len(got) == frames
-    # 4 steps of 0.6-1.2 s of simulated time at 20 frames/s: in-between frames, not 5 stills
-    assert 4 * 0.6 * video.FPS <= frames <= 4 * 1.2 * video.FPS + 1
+    # 4 steps of 0.6-1.2 s of simulated time, a frame per 0.2 s: in-between frames, not 5 stills
+    assert 4 * 3 + 1 <= frames <= 4 * 6 + 1
     h, w = got[0].shape[:2]
     assert h % 2 == 0 and w % 2 == 0 and w >= 2 * video.VIEW_PIXELS  # two views side by side
     # consecutive frames differ (the robot moves), but not by a whole step's jump each time
@@ -80,14 +80,14 @@ def test_gif_by_extension(tmp_path):
     dest, frames, _ = video.record_episode(turn_then_forward, "uges/Monolith-v0", SHORT, tmp_path / "a.gif", seed=0)
     with Image.open(dest) as im:
         assert im.format == "GIF"
-        assert im.n_frames == -(-frames // (video.FPS // video.GIF_FPS))
+        assert im.n_frames == frames >= 4
 
 
 def test_other_envs_use_their_own_frames(tmp_path):
     # HalfCheetah: one frame per 0.05 s step, from its body-tracking camera
     dest, frames, ret = video.record_episode(lambda o: np.zeros((len(o), 6)), "HalfCheetah-v5",
                                              {"max_episode_steps": 3}, tmp_path / "c.gif", seed=0)
-    assert frames == 4 and np.isfinite(ret)
+    assert frames == 2 and np.isfinite(ret)  # reset + 3 steps = 4 frames; the GIF keeps every other
 
 
 def test_missing_encoder_is_one_line_and_writes_nothing(tmp_path, monkeypatch):

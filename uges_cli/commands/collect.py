@@ -31,6 +31,7 @@ import gymnasium as gym
 from uges_cli.agents.online import torch_threads
 from uges_cli.agents.prepare import prepare_agent
 from uges_cli.data.minari_io import DatasetStats, write_dataset
+from uges_cli.data.validate import checked
 from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import reference_scores
 from uges_cli.errors import UgesError
@@ -73,7 +74,7 @@ class _EpisodeCounter:
 
     def __call__(self, ep) -> None:
         self.episodes += 1
-        self.successful += int(ep.success)
+        self.successful += int(bool(ep.success))  # None (not defined) is not a success
         self.steps += ep.length
         if self.on_episode is not None:
             self.on_episode(self.episodes, self.successful, self.steps)
@@ -110,6 +111,7 @@ def collect(
     cfg.validate()
     name = cfg.name or cfg.policy
     dest = run.dataset_path(name)
+    run.prepare_to_write()  # a damaged manifest is refused before anything is collected
     if dest.exists() and not cfg.force:
         raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
     env = make_env(cfg.env, **cfg.env_options)
@@ -153,6 +155,8 @@ def collect(
             stack.enter_context(torch_threads(1))
             episodes = _rollout(cfg, envs, policy, rule, count)
             extra_meta, description = prepared.extra_meta, prepared.description
+            if not continuous:  # the offline agents are evaluated greedily: report the SOA that way too
+                description = _with_greedy(policy, cfg, prepared, description, notes)
         else:
             episodes = _rollout(cfg, [env], make_policy(cfg.policy, env), rule, count)
             description = f"{cfg.policy} policy on {cfg.env}: {COLLECT_POLICIES[cfg.policy]}; collected by uges."
@@ -206,6 +210,20 @@ def collect(
     return CollectResult(dest, digest, stats, seconds, notes)
 
 
+def _with_greedy(policy: Any, cfg: CollectConfig, prepared: Any, description: str, notes: list[str]) -> str:
+    """Measure the Monolith SOA greedily, record it next to its epsilon-greedy score, and say so."""
+    from uges_cli.policies import soa_greedy_scores
+
+    greedy = soa_greedy_scores(policy, cfg.env, dict(cfg.env_options))
+    prepared.facts["greedy"] = greedy  # the dataset's soa_agent metadata and the manifest entry
+    eps = prepared.facts.get("rollout_epsilon", 0.0)
+    line = (f"greedy (epsilon 0, as offline agents are evaluated) it scores mean return {greedy['return_mean']:.3f}, "
+            f"success {greedy['success_rate']:.0%} over {greedy['episodes']} evaluation episodes; the data is "
+            f"epsilon-greedy (epsilon {eps:g}, measured mean return {prepared.facts['measured_success']:.3f})")
+    notes.append(f"SOA: {line}")
+    return f"{description.rstrip('.')}; {line}."
+
+
 def _rollout(cfg: CollectConfig, envs: list, policy: Any, rule: SuccessRule,
              count: _EpisodeCounter) -> Iterator[Any]:
     """The episodes of ``policy`` in ``envs``, with ``--max-episodes`` defaulting to 50 x ``--successful``."""
@@ -256,6 +274,7 @@ def import_dataset(
     cfg.validate()
     name = cfg.name or cfg.label
     dest = run.dataset_path(name)
+    run.prepare_to_write()
     if dest.exists() and not cfg.force:
         raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
     src = importing.resolve_source(cfg.source)
@@ -294,7 +313,9 @@ def import_dataset(
     t0 = time.perf_counter()
     digest, stats = write_dataset(
         dest,
-        importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
+        # Checked at the door: every episode, before it is written (the copy appears only if all pass).
+        checked(importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
+                reader.observation_space, reader.action_space, f"dataset {cfg.source}"),
         observation_space=reader.observation_space,
         action_space=reader.action_space,
         env_spec=env_spec,

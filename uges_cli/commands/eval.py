@@ -6,7 +6,9 @@ training run (``RUN/train/<name>``: its ``last.pt``) or a checkpoint file
 checkpoint's resolved training config (env id and options included) the way
 ``uges train`` builds it, and its greedy policy runs E episodes from the fixed
 evaluation seeds of :mod:`uges_cli.evaluation`, so evaluations of different runs
-are paired.
+are paired. By default (``--starts held-out``) those are starts no training run
+saw, neither in its data nor in its training-time evaluations, so a final score
+is not read on the starts its learning curve was measured on.
 
 Results go to ``RUN/eval/<train-name>.json`` (``<train-name>-<step>.json`` for a
 periodic checkpoint), written atomically: return mean and spread, success rate,
@@ -27,11 +29,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from uges_cli.agents.storage import torch_load
+from uges_cli.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.evaluation import EVAL_SEED, EvalResult, evaluate
+from uges_cli.evaluation import EVAL_STARTS, EvalResult, evaluate
 from uges_cli.fsutil import atomic_write_json, refuse_existing
-from uges_cli.rollout_video import check_mp4, record_video
+from uges_cli.video import check_writable, record_episode, video_path
 from uges_cli.runs import EVAL, TRAIN, RunDir
 
 from uges_cli.config.eval import VIDEO_SUFFIXES, EvalConfig  # noqa: E402
@@ -121,12 +123,13 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
     from uges_cli.commands.train import TrainConfig
     from uges_cli.envs.make import make_env
 
-    state = torch_load(path, "uges checkpoint", device)
+    hint = "evaluate another checkpoint, or train that run again with --force"
+    state = load_checkpoint(path, required=("config", "step", "learner"), map_location=device, hint=hint)
     try:
         saved = json.loads(state["config"])
         step = int(state["step"])
-    except (TypeError, KeyError, ValueError) as exc:  # a torch file, but not a uges checkpoint
-        raise UgesError(f"{path} is not a readable uges checkpoint (no {exc})") from None
+    except (TypeError, ValueError):  # a torch file with uges' keys, but not their values
+        raise CheckpointError(f"checkpoint {path} has an unreadable config; it was not loaded ({hint})") from None
     env_id, env_options = saved.get("env_id"), dict(saved.get("env_options") or {})
     if not env_id:
         raise UgesError(f"{path}: its config records no env_id")
@@ -189,12 +192,16 @@ def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None
     """Evaluate one checkpoint and write its JSON (and video); ``on_start`` once it has loaded."""
     dest = Path(out) if out is not None else result_path(ck)
     refuse_existing(dest, cfg.force, "evaluation")
+    if ck.run_dir is not None:
+        RunDir(ck.run_dir).prepare_to_write()  # a damaged manifest is refused before the evaluation runs
     if video is not None:
+        video = video_path(video)
         refuse_existing(video, cfg.force, "video")
     act, saved, step, env_id, env_options = load_policy(ck.path, cfg.device, cfg.env)
     if on_start is not None:
         on_start(ck)
-    res = evaluate(act, env_id, env_options, cfg.episodes, refs=_training_refs(ck, saved, env_id))
+    seed = EVAL_STARTS[cfg.starts]
+    res = evaluate(act, env_id, env_options, cfg.episodes, seed=seed, refs=_training_refs(ck, saved, env_id))
     rec: dict[str, Any] = {
         "train_run": ck.train_dir.name,
         "checkpoint": str(ck.path),
@@ -204,15 +211,15 @@ def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None
         "sampler": saved.get("sampler"),
         "seed": saved.get("seed"),
         "dataset": saved.get("dataset"),
-        "eval_seed": EVAL_SEED,
+        "eval_seed": seed,
+        "starts": cfg.starts,
         "time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         **res.to_dict(with_episodes=True),
     }
     vid = None
     if video is not None:
-        frames, ret = record_video(act, env_id, env_options, video, seed=EVAL_SEED)
-        rec["video"] = {"path": str(video), "frames": frames, "return": ret}
-        vid = Path(video)
+        vid, frames, ret = record_episode(act, env_id, env_options, video, seed=seed)
+        rec["video"] = {"path": str(vid), "frames": frames, "return": ret}
     atomic_write_json(dest, rec)
     if ck.run_dir is not None:
         RunDir(ck.run_dir).record(
@@ -241,9 +248,8 @@ def eval_run(cfg: EvalConfig, on_checkpoint: Callable[[Checkpoint], None] | None
     for ck in cks:  # refuse before evaluating anything
         refuse_existing(Path(cfg.out) if cfg.out else result_path(ck), cfg.force, "evaluation")
     if cfg.video:
-        refuse_existing(Path(cfg.video), cfg.force, "video")
-        if Path(cfg.video).suffix.lower() == ".mp4":
-            check_mp4()
+        refuse_existing(video_path(cfg.video), cfg.force, "video")
+        check_writable(video_path(cfg.video))
     outs = []
     for ck in cks:
         outs.append(evaluate_checkpoint(ck, cfg, Path(cfg.out) if cfg.out else None,
@@ -251,10 +257,11 @@ def eval_run(cfg: EvalConfig, on_checkpoint: Callable[[Checkpoint], None] | None
     return outs
 
 
-def is_current(path: Path, step: int, episodes: int) -> bool:
-    """Whether an evaluation JSON exists for this checkpoint step and episode count (``uges run`` skips it)."""
+def is_current(path: Path, step: int, episodes: int, starts: str = "held-out") -> bool:
+    """Whether an evaluation JSON exists for this checkpoint step, episode count and starts (``uges run`` skips it)."""
     try:
         d = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return d.get("step") == step and d.get("episodes") == episodes and not math.isnan(d.get("return_mean", math.nan))
+    return (d.get("step") == step and d.get("episodes") == episodes and d.get("eval_seed") == EVAL_STARTS[starts]
+            and not math.isnan(d.get("return_mean", math.nan)))

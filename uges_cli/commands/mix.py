@@ -29,7 +29,8 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from uges_cli.data.episodes import Episode, nonfinite_field
+from uges_cli.data.episodes import Episode
+from uges_cli.data.validate import check_episode
 from uges_cli.data.minari_io import DatasetReader, DatasetStats, dataset_id_for, open_dataset, write_dataset
 from uges_cli.data.mixing import (
     DEFAULT_RATIO,
@@ -72,8 +73,11 @@ class _Source:
     role: str
     path: Path
     reader: DatasetReader
-    success: np.ndarray  # [n_episodes] bool
+    success: np.ndarray  # [n_episodes] bool; all True where success is not defined
     steps: np.ndarray  # [n_episodes] int64
+    #: False for a dense task collected without --success-return: no episode has a defined
+    #: success, so every episode is eligible and the mix is counted in trajectories.
+    success_defined: bool = True
 
     @property
     def label(self) -> str:
@@ -98,9 +102,11 @@ def _open_source(role: str, ref: str, run: RunDir) -> _Source:
     path = resolve_dataset(ref, run)
     reader = open_dataset(path)
     metas = reader.episode_metadata()
-    success = np.array([bool(m.get("success", False)) for m in metas], dtype=bool)
+    defined = any("success" in m for m in metas)
+    # Where no episode defines success (a dense task), every episode counts as eligible.
+    success = np.array([bool(m.get("success", False)) or not defined for m in metas], dtype=bool)
     steps = np.array([int(m.get("total_steps", 0)) for m in metas], dtype=np.int64)
-    src = _Source(role, path, reader, success, steps)
+    src = _Source(role, path, reader, success, steps, success_defined=defined)
     if len(metas) == 0:
         raise UgesError(f"{src.label} is empty (0 episodes)")
     if src.successful == 0:
@@ -170,8 +176,13 @@ def _composition(plan: _Plan, cfg: MixConfig, sources: list[_Source]) -> dict[st
             "steps": int(src.steps[sel.indices].sum()),
             "available_episodes": len(src.success),
             "available_successful": src.successful,
+            **({} if src.success_defined else {"success_defined": False}),
         }
+    # Only a mix of sources without a success rule says so (sparse-task mixes stay as they were).
+    counted = ({} if all(s.success_defined for s in sources)
+               else {"counted_in": "trajectories (success not defined: dense task without --success-return)"})
     return {
+        **counted,
         "ratio_requested": plan.ratio_requested,
         "ratio_achieved": plan.size.ratio_value,
         "ratio_achieved_counts": plan.size.ratio_text,
@@ -188,9 +199,9 @@ def _mixed_episodes(
     for src in sources:
         indices = plan.selections[src.role].indices
         for i, ep in zip(indices, src.reader.iter_episodes(indices)):
-            bad = nonfinite_field(ep)
-            if bad:
-                raise UgesError(f"{src.reader.dataset_id}: episode {int(i)} has NaN or infinite values in its {bad}")
+            # At the door: actions outside the spaces, NaN/inf, counts (data/validate.py).
+            check_episode(ep, int(i), src.reader.observation_space, src.reader.action_space,
+                          f"dataset {src.reader.dataset_id}")
             # Checked while streaming, so a disagreement aborts the write before the mix exists.
             if ep.length != int(src.steps[i]):
                 raise UgesError(f"{src.reader.dataset_id}: episode {int(i)} has {ep.length} steps, "
@@ -224,6 +235,7 @@ def mix(
             All of these are raised before anything is written.
     """
     cfg.validate()
+    run.prepare_to_write()  # a damaged manifest is refused, dead writers' temporary mixes removed
     soa = _open_source("soa", cfg.soa, run)
     expert = _open_source("expert", cfg.expert, run)
     _check_compatible(soa, expert)
@@ -256,7 +268,8 @@ def mix(
             env_spec=soa.reader.env_spec,
             algorithm_name="mix",
             description=(
-                f"uges mix of {c['soa']['successful']} successful SOA trajectories from {soa.reader.dataset_id} "
+                f"uges mix of {c['soa']['successful']} {'successful ' if 'counted_in' not in composition else ''}"
+                f"SOA trajectories from {soa.reader.dataset_id} "
                 f"and {c['expert']['successful']} from the expert dataset {expert.reader.dataset_id} "
                 f"(ratio {plan.size.ratio_text}, seed {cfg.seed}). Each episode's 'role' attribute "
                 f"(soa or expert) says which side it belongs to."

@@ -14,7 +14,14 @@ given directly), computes what :mod:`uges_cli.reporting` describes, and writes i
     scores.csv             one row per sampler and amount of data: final and best scores,
                            steps to the threshold, AUC
     report.json            all of it, with the curves, the options and both measures
-    summary.md             a short summary, with the command that regenerates it
+    summary.md             a short summary, with the command that regenerates it, and the
+                           statistics section's verdict lines
+    stats.json             the statistics section (:mod:`uges_cli.reporting_verdicts`):
+                           IQM with stratified-bootstrap intervals, probability of
+                           improvement at several horizons, steps to the threshold on the
+                           evaluation grid, the expert-data multiplier, each with a verdict
+    profiles.<fmt>         performance profiles of the final scores, per amount of data
+    timing.<fmt>           when the expert batches came (runs with a decisions log)
 
 Figures are PNG unless ``formats`` asks for SVG and/or PDF too (or instead).
 """
@@ -22,12 +29,14 @@ Figures are PNG unless ``formats`` asks for SVG and/or PDF too (or instead).
 from __future__ import annotations
 
 import shlex
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 from uges_cli.fsutil import atomic_dir, to_json
 from uges_cli.reporting import METRICS, Report, ReportOptions, build_report, parse_formats
+from uges_cli.reporting import _finite as finite_json
+from uges_cli.reporting_verdicts import build_section, profiles_figure, timing_figure
 from uges_cli.reporting_figures import report_figures, save_figure
 from uges_cli.reporting_runs import REPORT_DIR, default_out, load_runs
 from uges_cli.reporting_text import csv_text, headline, score_rows, summary_md
@@ -40,6 +49,8 @@ class ReportResult:
     out: Path
     report: Report
     files: list[Path]
+    #: the statistics section's key verdict lines (the terminal shows them)
+    verdicts: list[str] = field(default_factory=list)
 
     @property
     def plot(self) -> Path:
@@ -80,6 +91,11 @@ def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, 
     rows = score_rows(rep)
     command = regenerate_command(paths, opts, out, formats)
     figures = report_figures(rep)  # built before the folder is touched: a failure leaves nothing behind
+    section = build_section(rep, runs, reps=opts.n_boot)
+    profiles, profile_data = profiles_figure(rep, runs, reps=min(opts.n_boot, 500))
+    timing = timing_figure(runs)
+    figures += [(stem, fig) for stem, fig in (("profiles", profiles), ("timing", timing)) if fig is not None]
+    stats_data = finite_json({**section.data, "profiles": profile_data, "verdicts": section.lines})
     names: list[str] = []
     with atomic_dir(out, force=force, what="report folder") as tmp:
         for stem, fig in figures:
@@ -87,9 +103,19 @@ def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, 
         figure_names = list(names)
         (tmp / "scores.csv").write_text(csv_text(rows))
         (tmp / "report.json").write_text(to_json({**rep.to_dict(), "command": command, "paths": list(map(str, paths))}))
-        names += ["scores.csv", "report.json", "summary.md"]
-        (tmp / "summary.md").write_text(summary_md(rep, rows, figure_names, command))
-    return ReportResult(out, rep, [out / n for n in names])
+        (tmp / "stats.json").write_text(to_json(stats_data))
+        names += ["scores.csv", "report.json", "stats.json", "summary.md"]
+        (tmp / "summary.md").write_text(summary_md(rep, rows, figure_names, command) + _verdicts_md(section.lines))
+    return ReportResult(out, rep, [out / n for n in names], section.key_lines)
+
+
+def _verdicts_md(lines: Sequence[str]) -> str:
+    """The statistics section of summary.md: every verdict line."""
+    if not lines:
+        return ""
+    return ("\n## Statistics (rliable: IQM, stratified bootstrap, probability of improvement)\n\n"
+            "An effect is claimed only where its interval excludes no effect (stats.json has every number).\n\n"
+            + "".join(f"- {line}\n" for line in lines))
 
 
 __all__ = ["REPORT_DIR", "METRICS", "ReportOptions", "ReportResult", "report", "load_runs", "score_rows", "headline"]

@@ -3,7 +3,7 @@
 A recipe is a grid. Its datasets are made first, one after another in this
 process (collect, then mix); then its *cells*, one per dataset x sampler x seed
 (a training run and its final evaluation), go to an executor that runs them one
-at a time, in worker processes or as Ray tasks (:mod:`uges_cli.executors`);
+at a time, in worker processes or as Ray tasks (:mod:`uges_cli.commands.executors`);
 then the report. Each step first checks whether its output is already there:
 
 - a dataset is skipped when it exists and the manifest's entry for it records the
@@ -45,10 +45,12 @@ from uges_cli.commands.report import ReportResult, report
 from uges_cli.commands.train import TrainConfig
 from uges_cli.data.minari_io import dataset_id_for
 from uges_cli.errors import UgesError
-from uges_cli.executors import CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor, train_status
-from uges_cli.executors.cell import complete_outcome
-from uges_cli.executors.storage import storage_token
+from uges_cli.commands.executors import (CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor,
+                                         train_status)
+from uges_cli.commands.executors.cell import complete_outcome
+from uges_cli.commands.executors.storage import storage_token
 from uges_cli.fsutil import atomic_write_json, to_json
+from uges_cli.grid_order import run_in_waves, waves
 from uges_cli.recipes import Recipe
 from uges_cli.runs import RunDir
 
@@ -159,6 +161,7 @@ def check_run(recipe: Recipe, run: RunDir) -> None:
         dataset_status(run, "collect", ccfg.name, ccfg)
     for mcfg in recipe.mix_configs():
         dataset_status(run, "mix", mcfg.name, mcfg)
+    waves(recipe.train_configs())  # every matched control's run is in the grid
     for tcfg in recipe.train_configs():
         train_status(run, tcfg)
 
@@ -229,7 +232,10 @@ def run_recipe(
                 ev = recipe.eval
                 tasks = [CellTask(i, str(run.path), cfg, ev.episodes, ev.video, executor.threads, token)
                          for i, cfg in enumerate(trains)]
-                results = _run_cells(executor, tasks, first_cell, total, emit, on_train_progress)
+                # Matched controls (ratio at UGES's share, shuffled timing) wait for their run.
+                results = run_in_waves(
+                    tasks, lambda wave: _run_cells(executor, wave, first_cell, total, emit, on_train_progress),
+                    lambda task, why: _blocked(task, why, first_cell, total, emit))
         except BaseException:
             if created and run.path.is_dir() and not any(run.path.iterdir()):
                 run.path.rmdir()  # refused before anything was made: leave no empty folder behind
@@ -274,16 +280,24 @@ def _make_datasets(recipe: Recipe, run: RunDir, step: Callable[..., None]) -> No
         step("mix", mcfg.name, do_mix)
 
 
+def _blocked(task: CellTask, why: str, first: int, total: int, emit: Callable[[StepEvent], None]) -> CellOutcome:
+    """The outcome of a cell not started (the run it is matched to failed), reported as its failed training."""
+    emit(StepEvent(first + 2 * task.index, total, "train", task.name, "failed", why))
+    return CellOutcome(task.index, why, "train", [CellMessage(task.index, "step", "train", "failed", why)])
+
+
 def _run_cells(executor: Executor, tasks: list[CellTask], first: int, total: int, emit: Callable[[StepEvent], None],
                on_train_progress: TrainProgressFn | None) -> list[CellOutcome]:
     """Hand the cells to ``executor``, turning their messages into step events.
 
     Cell ``i`` is steps ``first + 2i`` (its training run) and ``first + 2i + 1``
-    (its evaluation), whatever order the cells finish in.
+    (its evaluation), whatever order the cells finish in; ``tasks`` may be any
+    subset of the grid (one wave of :func:`uges_cli.grid_order.waves`).
     """
+    by_cell = {t.index: t for t in tasks}
 
     def on_message(msg: CellMessage) -> None:
-        task = tasks[msg.cell]
+        task = by_cell[msg.cell]
         if msg.kind == "progress":
             if on_train_progress and msg.record is not None:
                 on_train_progress(task.config, msg.record)

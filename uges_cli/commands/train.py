@@ -31,6 +31,7 @@ Checkpoints load with ``torch.load(weights_only=True)``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -42,20 +43,26 @@ import numpy as np
 import torch
 
 from uges_cli.algos.factory import algo_for, make_learner
+from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_io import base_name
 from uges_cli.data.replay import ReplayData
 from uges_cli.config.train import (ALGOS, CONTINUOUS_ONLY, DISCRETE_ONLY, RESUMABLE_CHANGES, TrainConfig,
                                     algo_defaults)
-from uges_cli.errors import UgesError, UsageError
+from uges_cli.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.evaluation import evaluate
 from uges_cli.envs.make import make_env
-from uges_cli.fsutil import atomic_save, atomic_write_json
+from uges_cli.fsutil import (atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree,
+                             write_failure)
+from uges_cli.loggers import check_available as check_loggers, open_loggers
 from uges_cli.metrics_log import MetricsLog, median_steps_per_s, read_metrics
 from uges_cli.metrics_log import first_eval as first_eval_in
 from uges_cli.scoring import dataset_reference_scores
-from uges_cli.runs import RunDir, resolve_dataset
-from uges_cli.sampling import POOLS_NEEDED, SAMPLERS, Threshold, make_sampler
+from uges_cli.runs import TRAIN, RunDir, resolve_dataset
+from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED, SAMPLERS
+from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
+from uges_cli.sampling.setup import build_sampler, threshold_of
 
 CHECKPOINT_FORMAT = 1
 #: Per-learner values of the options left at None (the learners' own defaults).
@@ -77,17 +84,49 @@ ProgressFn = Callable[[dict[str, Any]], None]
 
 
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in d.items() if k not in RESUMABLE_CHANGES}
+    # The name is the folder the checkpoint was found in, so it matches by construction; a run
+    # started without --name saved name=None, and its resume names the folder explicitly.
+    return {k: v for k, v in d.items() if k not in RESUMABLE_CHANGES and k != "name"}
 
 
 def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) -> TrainResult:
     """Train an offline agent on a dataset of ``run``; see the module docstring for outputs.
 
+    A training run killed before its first checkpoint is started again by a plain
+    rerun (or ``--resume``). A full disk or read-only folder ends it with a
+    :class:`~uges_cli.errors.DiskError`: a run started by this call is removed,
+    a resumed one stays resumable from its last complete checkpoint.
+
     Raises:
-        UsageError: bad options, or the sampler needs D_SOA/D_H that the dataset lacks.
-        UgesError: the run exists (without --resume or --force), or the resume does not match.
+        UsageError: bad options or name, or the sampler needs D_SOA/D_H that the dataset lacks.
+        UgesError: the run exists (without --resume or --force), another process
+            writes it, the resume does not match, or its checkpoint is unusable.
+        DiskError: no room or no permission to write.
     """
+    attempt: dict[str, Any] = {}
+    try:
+        with contextlib.ExitStack() as stack:
+            attempt["stack"] = stack
+            return _train(cfg, run, on_progress, attempt)
+    except (OSError, RuntimeError, DiskError) as exc:
+        reason = write_failure(exc) or getattr(exc, "reason", None)
+        if reason is None:
+            raise
+        out, fresh = attempt.get("out"), attempt.get("fresh")
+        what = f"training run {out.name}" if out is not None else "training run"
+        if fresh is not None:
+            safe_rmtree(fresh, run.path / TRAIN)
+            raise DiskError(f"{reason} while writing {what}; nothing was kept") from None
+        if out is not None and (out / "last.pt").exists():  # resumed: what earlier runs made stays
+            raise DiskError(f"{reason} while writing {what}; it stays resumable from its last "
+                            f"complete checkpoint") from None
+        raise DiskError(f"{reason} while writing {what}; nothing was kept") from None
+
+
+def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attempt: dict[str, Any]) -> TrainResult:
+    """The body of :func:`train`; records in ``attempt`` what a failed write must clean up."""
     cfg.validate()
+    check_loggers(cfg.loggers)  # a missing extra fails before anything is written
     ds_path = resolve_dataset(cfg.dataset, run)
     data = ReplayData.from_dataset(ds_path, device=cfg.device)
     reader = data.reader
@@ -98,6 +137,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     check_dataset_fits_env(ds_path.name, data, env_spec.id, dict(env_spec.kwargs))
     name = cfg.run_name(base_name(reader.dataset_id))
     out = run.train_dir(name)
+    attempt["out"] = out
     resolved = asdict(cfg)
     resolved["dataset_path"] = str(ds_path)
     resolved["dataset_hash"] = reader.content_hash
@@ -106,24 +146,33 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
     # Float results depend on the thread count, so a resume must use the same one.
     resolved["torch_threads"] = torch.get_num_threads()
 
-    if out.exists() and not cfg.resume:
-        if not cfg.force:
-            raise UgesError(f"training run {out} already exists (use --resume to continue it or --force to restart)")
+    run.prepare_to_write()  # a damaged manifest is refused; dead writers' temporary files go
     ckpt_path = out / "last.pt"
     checkpoint = None
-    if cfg.resume:
-        if not ckpt_path.exists():
-            raise UgesError(f"nothing to resume: {ckpt_path} does not exist")
-        checkpoint = torch.load(ckpt_path, weights_only=True, map_location=cfg.device)
-        saved = json.loads(checkpoint["config"])
+    if out.exists() and folder_in_use(out):
+        raise UgesError(f"training run {out} is being written by another uges process; wait for it to finish")
+    # A folder without last.pt was killed before its first checkpoint: it holds nothing
+    # to continue, so a plain rerun and --resume both start it again (same result).
+    unfinished = out.exists() and not ckpt_path.exists()
+    if out.exists() and not cfg.resume and not cfg.force and not unfinished:
+        raise UgesError(f"training run {out} already exists (use --resume to continue it or --force to restart)")
+    if cfg.resume and not unfinished:
+        if not out.exists():
+            raise UgesError(f"nothing to resume: {out} does not exist")
+        hint = f"use --force to start training run {name} again"
+        checkpoint = load_checkpoint(ckpt_path, map_location=cfg.device, hint=hint)
+        try:
+            saved = json.loads(checkpoint["config"])
+        except (TypeError, ValueError):
+            raise CheckpointError(f"checkpoint {ckpt_path} has an unreadable config; it was not loaded ({hint})") from None
         diff = sorted(k for k in set(_comparable(saved)) | set(_comparable(resolved))
                       if _comparable(saved).get(k) != _comparable(resolved).get(k))
         if diff:
             raise UgesError(f"cannot resume {out}: the config differs in {', '.join(diff)}")
-    elif out.exists() and cfg.force:
-        import shutil
-
-        shutil.rmtree(out)
+    # --force, or an unfinished folder: removed only once every check below has passed.
+    restart = out.exists() and checkpoint is None
+    if cfg.resume and checkpoint is None:
+        resolved["resume"] = False  # nothing was resumed: config.json reads as a fresh start's
 
     needs = POOLS_NEEDED[cfg.sampler]
     pools = {"soa": ("D_SOA (role 'soa')", data.roles.soa), "expert": ("D_H (role 'expert')", data.roles.expert)}
@@ -135,17 +184,22 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
             f"roles come from `uges mix --soa ... --expert ...`)"
         )
     soa_pool = data.roles.soa
-    if cfg.sampler == "naive" and data.roles.unassigned:
-        # Naive sampling is uniform over the whole dataset, role or no role (a
+    if cfg.sampler in LABEL_FREE and data.roles.unassigned:
+        # Label-free samplers draw from the whole dataset, role or no role (a
         # dataset not made by `uges mix`, e.g. one collected or imported directly).
         assigned = np.concatenate([data.roles.soa, data.roles.expert])
         soa_pool = np.sort(np.concatenate([data.roles.soa, np.setdiff1d(np.arange(data.n), assigned)]))
-    sampler = make_sampler(
-        cfg.sampler, soa_pool, data.roles.expert, cfg.batch_size, cfg.seed,
-        threshold=Threshold.parse(cfg.threshold, cfg.threshold_scale), expert_ratio=cfg.expert_ratio,
-    )
+
+    def run_dir_of(sampler: str) -> Path:
+        """The training run of ``sampler`` on the same dataset and seed (matched controls read its decisions)."""
+        return run.train_dir(replace(cfg, sampler=sampler, name=None).run_name(base_name(reader.dataset_id)))
+
+    sampler = build_sampler(cfg, soa_pool, data.roles.expert, episode_of=data.transitions.episode,
+                            rewards=data.transitions.rewards, run_dir_of=run_dir_of)
     torch.manual_seed(cfg.seed)
     learner = make_learner(cfg, tuple(data.observations.shape[1:]), reader.action_space)
+    probe = make_probe(learner, data) if sampler.needs_probe else None
+    decisions = DecisionLog(out / DECISIONS_FILE, cfg.sampler, threshold_of(cfg).describe())
     log = MetricsLog(out / "metrics.jsonl")
     start = 0
     if checkpoint is not None:
@@ -154,12 +208,17 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
         torch.set_rng_state(checkpoint["torch_rng"])
         start = int(checkpoint["step"])
         log.truncate_after(start)
+        decisions.resume_from(start)
     else:
+        if restart:
+            safe_rmtree(out, run.path / TRAIN)
+        attempt["fresh"] = out
         (out / "checkpoints").mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / "config.json", resolved)
         run.record("train", config=resolved, inputs={"dataset": str(ds_path), "content_hash": reader.content_hash},
                    outputs={"train_dir": str(out.relative_to(run.path))})
 
+    attempt["stack"].enter_context(exclusive_folder(out, "training run"))  # one writer per training run
     env_id, env_options = env_spec.id, dict(env_spec.kwargs)
     eval_envs = [make_env(env_id, **env_options) for _ in range(cfg.eval_episodes)]
 
@@ -172,11 +231,12 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
         res = evaluate(act, env_id, env_options, cfg.eval_episodes, envs=eval_envs, refs=refs).to_dict()
         rec = {"kind": "eval", "step": step, **res}
         log.write(rec)
+        live.log(rec)
         if on_progress:
             on_progress(rec)
         return rec
 
-    def save(step: int) -> None:
+    def save(step: int, pending: dict[str, Any]) -> None:
         state = {
             "format": CHECKPOINT_FORMAT,
             "step": step,
@@ -184,24 +244,32 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
             "learner": learner.state_dict(),
             "sampler": json.dumps(sampler.state_dict()),
             "torch_rng": torch.get_rng_state(),
+            # The running sums of the metrics line in progress: a resume between two
+            # log steps writes the same averages as an uninterrupted run.
+            "metrics_pending": json.dumps(pending),
         }
+        decisions.save()  # before last.pt, so that a resumable checkpoint always has its decisions
         # The periodic checkpoint first, then last.pt: both complete or absent.
         atomic_save(out / "checkpoints" / f"{step:07d}.pt", lambda tmp: torch.save(state, tmp))
         atomic_save(ckpt_path, lambda tmp: torch.save(state, tmp))
 
     first_eval = None
     last_eval = None
+    live = open_loggers(cfg.loggers, out, run_name=name, config=resolved,
+                        resume_step=start if checkpoint is not None else None)
     try:
         if start == 0:
             first_eval = run_eval(0)
-        acc: dict[str, float] = {}
-        acc_n = 0
-        share_sum = 0.0
+        pending = json.loads(checkpoint.get("metrics_pending", "{}")) if checkpoint is not None else {}
+        acc: dict[str, float] = dict(pending.get("acc", {}))
+        acc_n = int(pending.get("n", 0))
+        share_sum = float(pending.get("share_sum", 0.0))
         t_last = time.perf_counter()
         steps_done_since = 0
         for step in range(start + 1, cfg.steps + 1):
-            idx = sampler.next_batch()
+            idx = sampler.next_batch(probe=probe)
             share_sum += sampler.last_expert_share
+            decisions.append(step, sampler.last_expert_share, sampler.last_signal, sampler.last_eps)
             metrics = learner.update(data.batch(idx))
             sampler.observe(metrics["sigma"])
             for k, v in metrics.items():
@@ -215,6 +283,7 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
                        "expert_share": share_sum / acc_n, **{k: v for k, v in sampler.metrics().items() if k != "expert_share"},
                        "steps_per_s": steps_done_since / dt if dt > 0 else float("nan"),}
                 log.write(rec)
+                live.log(rec)
                 if on_progress:
                     on_progress(rec)
                 acc, acc_n, share_sum, steps_done_since, t_last = {}, 0, 0.0, 0, time.perf_counter()
@@ -222,10 +291,11 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
                 last_eval = run_eval(step)
                 t_last = time.perf_counter()
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save(step)
+                save(step, {"acc": acc, "n": acc_n, "share_sum": share_sum})
                 t_last = time.perf_counter()
         last_eval = run_eval(cfg.steps) if start < cfg.steps or last_eval is None else last_eval
     finally:
+        live.close()
         for e in eval_envs:
             e.close()
     if first_eval is None:

@@ -19,9 +19,13 @@ class EvalConfig:
         argument=True, cli_type=Path,
         help="A run directory (every training run in it), a training run (RUN/train/<name>) or a checkpoint (.pt).")
     episodes: int = option(50, help="Online episodes per checkpoint, from fixed evaluation seeds.", positive=True)
+    starts: str = option(
+        "held-out", help="Start states: held-out (seeds no training run saw, in its data or its training-time "
+                         "evaluations) | training (those of the training-time evaluations).")
     video: str | None = option(
         None, cli_type=Path,
-        help="Also write one episode from the top-down camera: a .gif, or an .mp4 when imageio is installed.")
+        help="Also write the first episode, camera and top-down views with step, action and return: an .mp4 "
+             "(pip install \"uges\\[video]\"), a .gif, or a folder (rl-video-episode-0.mp4 in it).")
     env: str | None = option(None, help="Refuse a checkpoint trained on another env.")
     out: str | None = option(None, cli_type=Path,
                              help="Result JSON \\[default: RUN/eval/<train-name>\\[-<step>].json].")
@@ -31,8 +35,14 @@ class EvalConfig:
     def validate(self) -> None:
         """Raise UsageError on bad values."""
         check_bounds(self)
-        if self.video is not None and Path(self.video).suffix.lower() not in VIDEO_SUFFIXES:
-            raise UsageError(f"--video must end in .gif or .mp4, got {self.video}")
+        from uges_cli.evaluation import EVAL_STARTS
+
+        if self.starts not in EVAL_STARTS:
+            raise UsageError(f"--starts must be one of {', '.join(EVAL_STARTS)}, got {self.starts!r}")
+        if self.video is not None:
+            from uges_cli.video import video_path
+
+            video_path(self.video)  # .gif, .mp4 or a folder
         from uges_cli.config.train import check_device
 
         check_device(self.device)

@@ -15,7 +15,7 @@ ALGOS = ("auto", "discrete-cql", "cql-sac")
 DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
 CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction", "precision")
 #: Config fields that may differ between a run and its resume.
-RESUMABLE_CHANGES = ("steps", "resume", "force")
+RESUMABLE_CHANGES = ("steps", "resume", "force", "loggers")
 #: A training run's name becomes a folder of RUN/train: one word, no path separators.
 _RUN_NAME_RE = re.compile(r"^[A-Za-z0-9][-\w.]*$")
 
@@ -31,9 +31,23 @@ def parse_widths(text: str) -> list[int]:
     return widths
 
 
+def _logger_names(values: list[str]) -> list[str]:
+    from uges_cli.loggers import parse_loggers
+
+    return parse_loggers(values)
+
+
 def _threshold_text(value: float) -> str:
     """A recipe's ``threshold = 16`` as the CLI's ``--threshold 16``."""
     return f"{value:g}"
+
+
+def _expert_ratio_value(value: Any) -> float | str:
+    """``--expert-ratio``: a share in [0, 1] (a float), or ``match:<sampler>`` kept as that text."""
+    from uges_cli.sampling import MATCH_PREFIX, parse_expert_ratio
+
+    parsed = parse_expert_ratio(value)
+    return MATCH_PREFIX + parsed if isinstance(parsed, str) else parsed
 
 
 def algo_defaults(algo: str) -> dict[str, Any]:
@@ -57,14 +71,31 @@ class TrainConfig:
 
     dataset: str = option("mix", help="Dataset: its name in --run-dir, its id, or a path.")
     algo: str = option("auto", help="auto (from the dataset's actions) | discrete-cql (Discrete) | cql-sac (Box).")
-    sampler: str = option("uges", help="naive | uges | soa-only | expert-only | ratio.")
+    sampler: str = option(
+        "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
+                     "steps) | return-weighted (Hong et al. 2023, label-free).")
     threshold: str = option(
-        "auto", help="UGES eps: 'auto' (relative to sigma's running mean) or a positive number in units of Q.",
+        "quantile", help="UGES rule: 'quantile' (relative sigma of the candidate D_SOA batch against its recent "
+                         "quantile, with an expert budget), 'running-mean' (the old 'auto': sigma against its "
+                         "running mean), or a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
         file_type=float, parse_file=_threshold_text)
     threshold_scale: float = option(
-        1.0, help="With --threshold auto: expert batch when sigma > scale x running mean.")
-    expert_ratio: float = option(0.5, help="With --sampler ratio: expert share of every batch.",
-                                 interval=(0, 1, "[]"))
+        1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean.")
+    uges_quantile: float = option(0.8, help="With --threshold quantile: eps is this quantile of the recent signal.",
+                                  interval=(0, 1, "()"))
+    uges_window: int = option(500, help="With --threshold quantile: steps of signal (and of decisions, for the "
+                                        "budget) eps is computed over.", minimum=2)
+    expert_budget: float | None = option(
+        None, help="UGES: most expert share over the last --uges-window decisions \\[default: 0.25 with "
+                   "quantile, none with the literal rules].", interval=(0, 1, "(]"))
+    expert_ratio: float | str = option(
+        0.5, cli_type=str, parse=_expert_ratio_value, file_type=str, parse_file=_expert_ratio_value,
+        help="With --sampler ratio: expert share of every batch, or match:<sampler> (e.g. match:uges): the share "
+             "that sampler's run of the same dataset and seed used.")
+    match: str = option("uges", help="With --sampler shuffled: the run (by sampler, same dataset and seed) whose "
+                                     "expert batches are placed at random steps.")
+    rw_temperature: float = option(0.1, help="With --sampler return-weighted: softmax temperature over the "
+                                             "trajectories' normalised returns.", positive=True)
     steps: int = option(50_000, help="Gradient steps.", positive=True)
     seed: int = option(0, help="Seeds network init and the sampler.")
     batch_size: int | None = option(None, help="\\[default: 32 discrete-cql, 256 cql-sac]", positive=True)
@@ -98,6 +129,11 @@ class TrainConfig:
     eval_episodes: int = option(20, positive=True)
     checkpoint_every: int = option(5000, positive=True)
     log_every: int = option(500, help="Steps per metrics line.", positive=True)
+    loggers: list[str] = option(
+        factory=list, flag="--logger", cli_type=list[str], parse=_logger_names,
+        help="Live logs beside metrics.jsonl: tensorboard | wandb (offline unless WANDB_MODE says otherwise) | "
+             "csv; repeat or comma-separate for several (extras: pip install \"uges\\[tensorboard]\", "
+             "\"uges\\[wandb]\").")
     name: str | None = option(None, help="Training run name \\[default: <dataset>-<sampler>-s<seed>].")
     device: str = option("cpu", help="cpu or cuda.")
     resume: bool = option(False, help="Continue the run from its last checkpoint (a training run folder "
@@ -108,11 +144,15 @@ class TrainConfig:
         """Raise UsageError on bad values (the one check for the CLI, recipes and config files)."""
         if self.algo not in ALGOS:
             raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
-        from uges_cli.sampling import SAMPLERS, Threshold
+        from uges_cli.sampling import SAMPLERS, parse_expert_ratio
+        from uges_cli.sampling.setup import threshold_of
 
         if self.sampler not in SAMPLERS:
             raise UsageError(f"unknown sampler {self.sampler!r} (known: {', '.join(SAMPLERS)})")
-        Threshold.parse(self.threshold, self.threshold_scale)
+        threshold_of(self)
+        parse_expert_ratio(self.expert_ratio)
+        if self.match not in SAMPLERS or self.match in ("shuffled",):
+            raise UsageError(f"--match must name the sampler whose run is matched (e.g. uges), got {self.match!r}")
         if self.sampler == "uges" and self.n_critics < 2:
             raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {self.n_critics} "
                              f"critic sigma is 0 on every batch")
@@ -129,6 +169,7 @@ class TrainConfig:
             raise UsageError(f"--name must be one word of letters, digits, '-', '_' or '.' "
                              f"(it names a folder of RUN/train), got {self.name!r}")
         check_device(self.device)
+        self.loggers = _logger_names(self.loggers)  # a recipe's list is checked here
 
     def resolved_for(self, action_space) -> "TrainConfig":
         """A copy for the dataset's ``action_space``: ``algo`` decided, Nones filled.

@@ -41,7 +41,8 @@ class Episode:
         terminations: ``[T]`` bool; True at a step that ended the MDP (no bootstrap).
         truncations: ``[T]`` bool; True at a step cut by a time limit (bootstrap).
         source: which policy made it (``scripted``, ``random``, ``soa``, ``human``...).
-        success: whether the episode reached the task's goal.
+        success: whether the episode reached the task's goal; None where the task defines
+            no success (a dense task collected without ``--success-return``).
         seed: the ``reset`` seed, when known.
         extra: per-episode metadata kept as is (str/int/float/bool values).
     """
@@ -52,7 +53,7 @@ class Episode:
     terminations: np.ndarray
     truncations: np.ndarray
     source: str
-    success: bool
+    success: bool | None
     seed: int | None = None
     extra: dict = field(default_factory=dict)
 
@@ -75,15 +76,3 @@ class Episode:
     def episode_return(self) -> float:
         """Undiscounted sum of rewards."""
         return float(np.sum(self.rewards, dtype=np.float64))
-
-
-def nonfinite_field(ep: Episode) -> str | None:
-    """The first of observations, actions, rewards holding NaN or inf, or None.
-
-    ``data/validate.py`` checks this and more, naming the step; prefer it.
-    """
-    for field_name in ("observations", "actions", "rewards"):
-        arr = np.asarray(getattr(ep, field_name))
-        if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
-            return field_name
-    return None

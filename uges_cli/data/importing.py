@@ -16,7 +16,8 @@ Success of an imported episode, first rule that applies:
 2. the episode's infos have ``is_success`` or ``success`` (Gymnasium-Robotics
    and the D4RL ports store ``infos/success``): its value at the last step;
 3. the source is a uges dataset: its own ``success`` label;
-4. every complete episode (ended by termination or truncation) succeeds.
+4. otherwise success is not defined (a dense task: set ``--success-return``); a
+   complete episode is not counted as a success just for ending.
 
 Reading goes through :class:`~uges_cli.data.minari_io.DatasetReader` (spaces,
 metadata, per-episode attributes) and, for the infos that it does not expose,
@@ -34,6 +35,7 @@ from typing import Any, Callable, Iterator
 import gymnasium as gym
 import numpy as np
 
+from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS  # info keys read as an episode's success, in order
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_io import DatasetReader, episodes_with_infos, is_dataset_dir, minari_local_path, open_dataset
 from uges_cli.envs.make import make_env
@@ -54,8 +56,6 @@ __all__ = [
     "space_str",
 ]
 
-#: Info keys read as an episode's success flag, in this order.
-SUCCESS_INFO_KEYS = ("is_success", "success")
 #: Per-episode attributes not carried over: ids and labels that the copy rewrites,
 #: and a mix's role assignment, which belongs to that mix.
 _DROPPED_ATTRS = frozenset({"id", "seed", "total_steps", "source", "success", "return", "role"})
@@ -216,7 +216,7 @@ def describe_success(rule: SuccessRule) -> str:
     if rule.min_return is not None:
         return f"return >= {rule.min_return:g}"
     keys = " or ".join(f"infos['{k}']" for k in SUCCESS_INFO_KEYS)
-    return f"{keys} at the last step where present, else the source's success label, else every complete episode"
+    return f"{keys} at the last step where present, else the source's success label, else not defined (dense task; set --success-return)"
 
 
 def _info_success(infos: Any) -> bool | None:
@@ -258,7 +258,7 @@ def relabelled_episodes(
         truncs = np.asarray(raw.truncations, dtype=bool)
         ep_return = float(rewards.sum())
         complete = bool(len(terms) and (terms[-1] or truncs[-1]))
-        # SuccessRule orders the rules (threshold, is_success, complete); the
+        # SuccessRule orders the rules (threshold, is_success, else undefined); the
         # infos or the source's own label stand in as the episode's last info.
         known = _info_success(raw.infos)
         why = "infos"
@@ -268,7 +268,7 @@ def relabelled_episodes(
         if rule.min_return is not None:
             why = "return threshold"
         elif known is None:
-            why = "complete episode"
+            why = "not defined"
         extra = {k: v for k, v in meta.items() if k not in _DROPPED_ATTRS}
         old = meta.get("source", default_source)
         if old is not None and str(old) != label:

@@ -8,8 +8,17 @@ Minari JPEG-encodes image spaces by default, which changes pixels.
 
 Per-episode facts that uges needs later (the source label, the success flag,
 the return) are HDF5 attributes of each ``episode_N`` group, which Minari
-exposes as episode metadata. Dataset-level facts go in ``metadata.json`` under
-the key ``uges``.
+exposes as episode metadata. Minari's own tools (``minari combine``) drop those
+attributes but keep the arrays and the per-step ``infos``, so every episode
+also carries ``infos/is_success`` (T+1 entries, True at the last step of a
+successful episode, as Gymnasium envs report it), and a reader recovers a
+missing return from the rewards and a missing success flag from the infos.
+Dataset-level facts go in ``metadata.json`` under the key ``uges``, beside
+Minari's provenance fields (``requirements``, ``code_permalink``,
+``author_email``, ``eval_env_spec``).
+
+Reading also takes Minari's arrow format (``data_format: arrow``), with the
+``[arrow]`` extra (pyarrow); uges writes HDF5.
 
 A dataset folder is what Minari calls the dataset's main directory: it holds
 ``data/metadata.json`` and ``data/main_data.hdf5``. Its name is the dataset id
@@ -32,9 +41,10 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-from uges_cli.data.episodes import Episode
+from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, fill_derived, provenance, step_infos
+from uges_cli.data.episodes import Episode, InvalidEpisode
 from uges_cli.errors import UgesError
-from uges_cli.fsutil import atomic_dir
+from uges_cli.fsutil import atomic_dir, hdf5_room, release_reserve, reserve_space
 
 #: Version of the ``uges`` block in metadata.json; bump when its meaning changes.
 METADATA_FORMAT = 1
@@ -109,23 +119,36 @@ class DatasetStats:
     returns_sum: float = 0.0
     sources: dict[str, SourceCount] = field(default_factory=dict)
     #: Episodes whose success is not defined (no label, no ``is_success`` info): counted as
-    #: not successful. Not part of :meth:`to_dict` (what is written into metadata.json).
+    #: not successful. In :meth:`to_dict` (what is written into metadata.json) only when nonzero.
     success_undefined: int = 0
 
-    def add(self, source: str, success: bool, steps: int, episode_return: float) -> None:
-        """Count one episode."""
+    def add(self, source: str, success: bool | None, steps: int, episode_return: float) -> None:
+        """Count one episode (``success`` None: not defined, counted in :attr:`success_undefined`)."""
+        self.success_undefined += int(success is None)
         self.episodes += 1
         self.steps += steps
-        self.successful += int(success)
+        self.successful += int(bool(success))
         self.returns_sum += episode_return
         s = self.sources.setdefault(source, SourceCount())
         s.episodes += 1
-        s.successful += int(success)
+        s.successful += int(bool(success))
         s.steps += steps
 
     @property
     def success_rate(self) -> float:
         return self.successful / self.episodes if self.episodes else 0.0
+
+    @property
+    def success_defined(self) -> bool:
+        """False when no episode has a defined success (a dense task without a threshold)."""
+        return self.success_undefined < self.episodes
+
+    @property
+    def success_text(self) -> str:
+        """The success rate as printed: a percentage, or why there is none."""
+        if self.success_defined:
+            return f"{self.success_rate:.1%}"
+        return "not defined (dense task; set --success-return)"
 
     @property
     def mean_return(self) -> float:
@@ -140,9 +163,10 @@ class DatasetStats:
             "episodes": self.episodes,
             "steps": self.steps,
             "successful": self.successful,
-            "success_rate": self.success_rate,
+            "success_rate": self.success_rate if self.success_defined else None,
             "mean_return": self.mean_return,
             "sources": {k: vars(v) for k, v in sorted(self.sources.items())},
+            **({"success_undefined": self.success_undefined} if self.success_undefined else {}),
         }
 
 
@@ -157,7 +181,8 @@ class _ContentHash:
             a = np.ascontiguousarray(arr)
             self._h.update(f"{a.dtype.str}{a.shape}".encode())
             self._h.update(a.tobytes())
-        self._h.update(f"{ep.source}|{bool(ep.success)}".encode())
+        # Undefined success hashes as its own label; True/False hash as they always have.
+        self._h.update(f"{ep.source}|{'undefined' if ep.success is None else bool(ep.success)}".encode())
 
     def hexdigest(self) -> str:
         return "sha256:" + self._h.hexdigest()
@@ -241,19 +266,28 @@ def write_dataset(
                     rewards=np.asarray(ep.rewards, dtype=np.float64),
                     terminations=np.asarray(ep.terminations, dtype=bool),
                     truncations=np.asarray(ep.truncations, dtype=bool),
+                    infos=step_infos(ep),
                 )
                 for i, ep in enumerate(chunk)
             ]
+            # libhdf5 crashes the process at its next flush after a failed write (a full
+            # disk): reserve the blocks first, so running out of room is a clean DiskError.
+            data_file = tmp / "data" / "main_data.hdf5"
+            raw = sum(ep.observations.nbytes + np.asarray(ep.actions).nbytes + 10 * ep.length for ep in chunk)
+            reserve_space(data_file, hdf5_room(raw, len(chunk)), f"dataset {dataset_id}")
             storage.update_episodes(buffers)
+            reserve_space(data_file, 2**20 + 4096 * len(chunk), f"dataset {dataset_id}")  # the attributes
             # Per-episode labels as HDF5 attributes: Minari reads them back as episode metadata.
-            with h5py.File(tmp / "data" / "main_data.hdf5", "a") as f:
+            with h5py.File(data_file, "a") as f:
                 for i, ep in enumerate(chunk):
                     attrs = f[f"episode_{first + i}"].attrs
                     attrs["source"] = ep.source
-                    attrs["success"] = bool(ep.success)
+                    if ep.success is not None:  # absent: not defined (a dense task without a threshold)
+                        attrs["success"] = bool(ep.success)
                     attrs["return"] = ep.episode_return
                     for k, v in ep.extra.items():
                         attrs[k] = v
+            release_reserve(data_file)
             chunk.clear()
 
         for ep in episodes:
@@ -283,6 +317,7 @@ def write_dataset(
                 **(uges_metadata or {}),
             },
         }
+        meta.update(provenance(env_spec))
         if author:
             meta["author"] = {author}
         if ref_max_score is not None and ref_min_score is not None:
@@ -384,7 +419,7 @@ class DatasetReader:
             for start in range(0, len(missing), 64):  # arrow: whole episodes are the unit of reading
                 part = missing[start : start + 64]
                 for i, ep in zip(part, self._storage.get_episodes(part)):
-                    _fill_derived(metas[i], np.asarray(ep["rewards"]), ep.get("infos") or {})
+                    fill_derived(metas[i], np.asarray(ep["rewards"]), ep.get("infos") or {})
             return metas
         except _READ_ERRORS as exc:
             raise UgesError(f"{self.path}: cannot read episode metadata ({_short(exc)})") from None
@@ -397,9 +432,9 @@ class DatasetReader:
                 attrs = {k: _plain(v) for k, v in group.attrs.items()}
                 if "return" not in attrs or "success" not in attrs:  # read only the arrays needed
                     infos = group.get("infos")
-                    flags = {k: infos[k][()] for k in _SUCCESS_INFO_KEYS
+                    flags = {k: infos[k][()] for k in SUCCESS_INFO_KEYS
                              if isinstance(infos, h5py.Group) and isinstance(infos.get(k), h5py.Dataset)}
-                    _fill_derived(attrs, group["rewards"][()], flags)
+                    fill_derived(attrs, group["rewards"][()], flags)
                 out.append(attrs)
             return out
 
@@ -410,11 +445,10 @@ class DatasetReader:
         for m in self.episode_metadata():
             stats.add(
                 str(m.get("source", default_source)),
-                bool(m.get("success", False)),
+                bool(m["success"]) if "success" in m else None,
                 int(m.get("total_steps", 0)),
                 float(m.get("return", 0.0)),
             )
-            stats.success_undefined += int("success" not in m)
         return stats
 
     def iter_episodes(self, indices: Sequence[int] | None = None, chunk: int = 64) -> Iterator[Episode]:
@@ -438,17 +472,21 @@ class DatasetReader:
                     for k, v in m.items()
                     if k not in {"id", "seed", "total_steps", "source", "success", "return"}
                 }
-                yield Episode(
-                    observations=np.asarray(ep["observations"]),
-                    actions=np.asarray(ep["actions"]),
-                    rewards=np.asarray(ep["rewards"]),
-                    terminations=np.asarray(ep["terminations"], dtype=bool),
-                    truncations=np.asarray(ep["truncations"], dtype=bool),
-                    source=str(m.get("source", default_source)),
-                    success=bool(m.get("success", False)),
-                    seed=int(m["seed"]) if m.get("seed") is not None else None,
-                    extra=extra,
-                )
+                try:
+                    episode = Episode(
+                        observations=np.asarray(ep["observations"]),
+                        actions=np.asarray(ep["actions"]),
+                        rewards=np.asarray(ep["rewards"]),
+                        terminations=np.asarray(ep["terminations"], dtype=bool),
+                        truncations=np.asarray(ep["truncations"], dtype=bool),
+                        source=str(m.get("source", default_source)),
+                        success=bool(m["success"]) if "success" in m else None,
+                        seed=int(m["seed"]) if m.get("seed") is not None else None,
+                        extra=extra,
+                    )
+                except InvalidEpisode as exc:  # e.g. as many observations as actions
+                    raise UgesError(f"dataset {self.dataset_id}: episode {i} {exc.problem}") from None
+                yield episode
 
     def load_with_minari(self):
         """The dataset as a ``minari.MinariDataset`` (for users who want Minari's own API)."""
@@ -470,22 +508,6 @@ def open_dataset(path: Path) -> DatasetReader:
     if not is_dataset_dir(path):
         raise UgesError(f"{path} is not a Minari dataset (no data/metadata.json)")
     return DatasetReader(path)
-
-
-#: Per-step info keys that say whether an episode succeeded (Gymnasium-Robotics, D4RL ports, uges).
-_SUCCESS_INFO_KEYS = ("is_success", "success")
-
-
-def _fill_derived(meta: dict[str, Any], rewards: np.ndarray, infos: dict[str, Any]) -> None:
-    """Set the ``return`` and ``success`` an episode's attributes lack, from its rewards and infos."""
-    if "return" not in meta:
-        meta["return"] = float(np.sum(rewards, dtype=np.float64))
-    if "success" not in meta:
-        for key in _SUCCESS_INFO_KEYS:
-            flags = infos.get(key) if isinstance(infos, dict) else None
-            if flags is not None and np.size(flags):
-                meta["success"] = bool(np.asarray(flags).reshape(-1)[-1])  # the last step's, as gym reports it
-                break
 
 
 def _plain(v: Any) -> Any:
@@ -522,15 +544,36 @@ def read_raw_metadata(path: Path) -> dict[str, Any]:
 def minari_local_path(dataset_id: str | None = None) -> Path | None:
     """Where Minari keeps ``dataset_id`` locally (the root without an id); None for a malformed id."""
     from minari.dataset.minari_dataset import parse_dataset_id
-    from minari.storage.datasets_root_dir import get_dataset_path
 
     if dataset_id is not None:
         try:
             parse_dataset_id(dataset_id)
         except (ValueError, TypeError):  # TypeError: Minari's answer to an id without -vN
             return None
-    # MINARI_DATASETS_PATH, else ~/.minari/datasets (Minari creates the root if missing).
-    return Path(get_dataset_path(dataset_id or ""))
+    # MINARI_DATASETS_PATH, else ~/.minari/datasets, as Minari's get_dataset_path
+    # computes it, but without creating the root: a lookup must write nothing.
+    import os
+
+    root = os.environ.get("MINARI_DATASETS_PATH") or os.path.join(os.path.expanduser("~"), ".minari", "datasets")
+    return Path(root) / (dataset_id or "")
+
+
+def find_in_minari_root(ref: str) -> Path | None:
+    """The dataset ``ref`` names in Minari's local root (``MINARI_DATASETS_PATH``, else
+    ``~/.minari/datasets``): an id (``mujoco/halfcheetah/medium-v0``), or a name without
+    its version (the highest ``-vN``); None when there is none."""
+    root = minari_local_path()
+    if root is None or not root.is_dir() or not ref or ref.startswith(("/", ".")) or ".." in ref.split("/"):
+        return None
+    direct = root / ref
+    if is_dataset_dir(direct):
+        return direct
+    parent, name = direct.parent, direct.name
+    if parent.is_dir() and not _VERSION_RE.search(name):
+        versions = [q for q in parent.glob(f"{name}-v*") if base_name(q.name) == name and is_dataset_dir(q)]
+        if versions:
+            return max(versions, key=lambda q: version_of(q.name))
+    return None
 
 
 def episodes_with_infos(reader: "DatasetReader") -> Iterator[Any]:

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uges_cli.data.episodes import Episode, nonfinite_field
+from uges_cli.data.episodes import Episode
+from uges_cli.data.validate import check_all
 from uges_cli.data.minari_io import open_dataset
 from uges_cli.data.transitions import Transitions, flatten
 from uges_cli.errors import UgesError
@@ -60,19 +61,6 @@ def split_roles(roles: list[str | None], sources: list[str], episode_of: np.ndar
     )
 
 
-def check_finite(episodes: list[Episode], name: str) -> None:
-    """Raise UgesError when an episode holds NaN or infinite observations, actions or rewards.
-
-    Learners would train on them silently (one NaN reward poisons every critic
-    within a few steps), so a dataset is refused before anything is written.
-    """
-    for i, ep in enumerate(episodes):
-        bad = nonfinite_field(ep)
-        if bad:
-            raise UgesError(f"{name}: episode {i} has NaN or infinite values in its {bad}; "
-                            f"uges trains only on finite data")
-
-
 class ReplayData:
     """Transitions as tensors on ``device``, sampled by index arrays.
 
@@ -103,7 +91,8 @@ class ReplayData:
         """Read the dataset at ``path`` once and keep it as tensors."""
         reader = open_dataset(path)
         episodes = list(reader.iter_episodes())
-        check_finite(episodes, Path(path).name)
+        # At the door of training: counts, spaces, NaN/inf, and a dataset with no episodes.
+        check_all(episodes, reader.observation_space, reader.action_space, f"dataset {Path(path).name}")
         t = flatten(episodes)
         roles = split_roles([e.extra.get("role") for e in episodes], [e.source for e in episodes], t.episode)
         out = cls(t, roles, device)

@@ -18,9 +18,9 @@ from __future__ import annotations
 import os
 
 from uges_cli.errors import UsageError
-from uges_cli.executors.base import Executor, OnMessage
-from uges_cli.executors.cell import CellMessage, CellOutcome, CellTask, run_cell, train_status
-from uges_cli.executors.local import InProcessExecutor, ProcessExecutor
+from uges_cli.commands.executors.base import Executor, OnMessage
+from uges_cli.commands.executors.cell import CellMessage, CellOutcome, CellTask, run_cell, train_status
+from uges_cli.commands.executors.local import InProcessExecutor, ProcessExecutor
 
 EXECUTORS = ("local", "ray")
 
@@ -66,7 +66,7 @@ def make_executor(kind: str = "local", jobs: int = 0, threads: int = 1, address:
                          "cells at a time as its nodes' CPUs and GPUs hold")
     jobs = jobs or auto_jobs(threads)
     if kind == "ray":
-        from uges_cli.executors.ray_backend import RayExecutor, import_ray
+        from uges_cli.commands.executors.ray_backend import RayExecutor, import_ray
 
         import_ray()  # a missing extra is refused before anything starts
         return RayExecutor(jobs, threads, address)

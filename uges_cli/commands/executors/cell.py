@@ -22,7 +22,7 @@ from typing import Any, Callable
 from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
 from uges_cli.commands.train import RESUMABLE_CHANGES, TrainConfig, train
 from uges_cli.errors import UgesError
-from uges_cli.executors.storage import check_token
+from uges_cli.commands.executors.storage import check_token
 from uges_cli.fsutil import to_json
 from uges_cli.runs import RunDir
 
@@ -131,8 +131,6 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
         UgesError: it exists with another config, has more steps than asked, or
             its ``last.pt`` cannot be read.
     """
-    import torch
-
     out = run.train_dir(cfg.run_name(cfg.dataset))
     if not out.exists():
         return "new", 0
@@ -154,11 +152,10 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
     last = out / "last.pt"
     if not last.exists():
         return "restart", 0  # killed before its first checkpoint: nothing to resume
-    try:
-        step = int(torch.load(last, weights_only=True, map_location="cpu")["step"])
-    except Exception as exc:  # truncated, foreign or tensors-only: never unpickled unsafely
-        raise UgesError(f"{last} is not a uges checkpoint ({type(exc).__name__}); it was not loaded: "
-                        f"remove {out} to train that cell again") from None
+    # Truncated, foreign or tensors-only: never unpickled unsafely; the error says which.
+    from uges_cli.checkpoints import load_checkpoint
+
+    step = int(load_checkpoint(last, required=("step", "config"), hint=f"remove {out} to train that cell again")["step"])
     if step > cfg.steps:
         raise UgesError(f"training run {out} is at step {step}, beyond the recipe's {cfg.steps} steps")
     if step == cfg.steps and _has_eval_at(out / "metrics.jsonl", step):

@@ -20,8 +20,8 @@ import time
 from multiprocessing import connection
 from typing import Any
 
-from uges_cli.executors.base import Executor, OnMessage
-from uges_cli.executors.cell import CellMessage, CellOutcome, CellTask, run_cell
+from uges_cli.commands.executors.base import Executor, OnMessage
+from uges_cli.commands.executors.cell import CellMessage, CellOutcome, CellTask, run_cell
 
 #: Seconds the driver waits for a message before it checks on its workers.
 POLL_S = 0.2
@@ -164,7 +164,7 @@ def _context():
     """A fork server that has imported the cell code (plain spawn where there is none)."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["uges_cli.executors.cell"])
+        ctx.set_forkserver_preload(["uges_cli.commands.executors.cell"])
         return ctx
     return multiprocessing.get_context("spawn")
 

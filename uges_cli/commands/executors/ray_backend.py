@@ -9,7 +9,7 @@ it connects to that cluster and leaves it running.
 
 Every node's workers must see the run directory at the same path: before the
 first cell, one probe task per node reads the driver's token (see
-:mod:`uges_cli.executors.storage`), and each cell checks it again when it starts.
+:mod:`uges_cli.commands.executors.storage`), and each cell checks it again when it starts.
 A cell whose worker dies (a node lost) is retried by Ray, resuming from its last
 checkpoint, to the same result.
 """
@@ -21,9 +21,9 @@ import os
 from typing import Any
 
 from uges_cli.errors import UgesError
-from uges_cli.executors.base import Executor, OnMessage
-from uges_cli.executors.cell import CellMessage, CellOutcome, CellTask, one_line, run_cell
-from uges_cli.executors.storage import check_token
+from uges_cli.commands.executors.base import Executor, OnMessage
+from uges_cli.commands.executors.cell import CellMessage, CellOutcome, CellTask, one_line, run_cell
+from uges_cli.commands.executors.storage import check_token
 
 MISSING = 'the ray executor needs Ray, an optional extra: pip install "uges[ray]"'
 #: Ray re-runs a cell whose worker process or node died this many times.
@@ -63,6 +63,9 @@ class RayExecutor(Executor):
 
         ray = self.ray = import_ray()
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        # Ray runs its workers at nice 15 by default; the cells are this command's work, and serial
+        # or --jobs cells run at normal priority, so a local instance's workers do too.
+        os.environ.setdefault("RAY_worker_niceness", "0")
         t0 = time.perf_counter()
         if not ray.is_initialized():
             quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}

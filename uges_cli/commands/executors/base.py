@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from uges_cli.executors.cell import CellMessage, CellOutcome, CellTask
+from uges_cli.commands.executors.cell import CellMessage, CellOutcome, CellTask
 
 OnMessage = Callable[[CellMessage], None]
 

@@ -1,0 +1,85 @@
+"""What a uges dataset records beside its arrays, and what a reader recovers when it is missing.
+
+* :func:`step_infos`: the per-step ``infos`` every episode is written with
+  (``is_success``, which survives Minari's own tools, unlike HDF5 attributes);
+* :func:`fill_derived`: an episode's ``return`` and ``success`` from its rewards
+  and infos, for datasets that lost (or never had) uges' attributes;
+* :func:`provenance`: Minari's provenance fields of ``metadata.json``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from uges_cli.data.episodes import Episode
+
+#: Per-step info keys that say whether an episode succeeded (Gymnasium-Robotics, D4RL ports, uges).
+SUCCESS_INFO_KEYS = ("is_success", "success")
+
+
+def fill_derived(meta: dict[str, Any], rewards: np.ndarray, infos: dict[str, Any]) -> None:
+    """Set the ``return`` and ``success`` an episode's attributes lack, from its rewards and infos."""
+    if "return" not in meta:
+        meta["return"] = float(np.sum(rewards, dtype=np.float64))
+    if "success" not in meta:
+        for key in SUCCESS_INFO_KEYS:
+            flags = infos.get(key) if isinstance(infos, dict) else None
+            if flags is not None and np.size(flags):
+                meta["success"] = bool(np.asarray(flags).reshape(-1)[-1])  # the last step's, as gym reports it
+                break
+
+
+def provenance(env_spec: gym.envs.registration.EnvSpec | None) -> dict[str, Any]:
+    """Minari's provenance fields: what to install to recover the env, the code, a contact.
+
+    ``requirements`` name uges when the env is uges' own (``uges/Monolith-v0``: its
+    entry point lives in ``uges_cli``) and MuJoCo for MuJoCo envs, so a Minari user
+    knows what ``recover_environment()`` needs. ``code_permalink`` is the project's
+    URL where the package declares one, else the uges version that wrote the data.
+    ``author_email`` comes from ``EMAIL`` (the variable git and mail
+    tools read); an empty set otherwise, as Minari's own default.
+    """
+    import os
+    from importlib import metadata as importlib_metadata
+
+    from uges_cli import __version__
+
+    entry = str(getattr(env_spec, "entry_point", "") or "")
+    requirements = []
+    if entry.startswith("uges_cli"):
+        requirements.append("uges")
+    if entry.startswith("uges_cli") or "mujoco" in entry:
+        requirements += ["gymnasium[mujoco]>=1.0", "mujoco>=3.1"]
+    try:
+        urls = importlib_metadata.metadata("uges").get_all("Project-URL") or []
+    except importlib_metadata.PackageNotFoundError:
+        urls = []
+    link = next((u.split(",", 1)[1].strip() for u in urls if "," in u), None)
+    if link is None:  # the run's manifest.json records the exact git commit
+        link = f"uges {__version__}"
+    out: dict[str, Any] = {"requirements": requirements, "code_permalink": link,
+                           "author_email": {os.environ["EMAIL"]} if os.environ.get("EMAIL") else set()}
+    if env_spec is not None:
+        out["eval_env_spec"] = env_spec.to_json()  # evaluation runs on the env the data came from
+    return out
+
+
+def step_infos(ep: Episode) -> dict[str, np.ndarray]:
+    """The per-step ``infos`` an episode is stored with: T+1 entries (the reset's, then each step's).
+
+    ``is_success`` is there whenever the episode's success is defined: True at the last
+    step of a successful episode, as Gymnasium envs report it (and as Monolith does). It is what carries the success
+    label through Minari's own tools (``minari combine`` keeps infos but drops
+    uges' per-episode attributes). An episode's own recorded infos (``ep.infos``,
+    numeric arrays of T+1 entries, e.g. Monolith's ``distance``) are stored beside it.
+    """
+    t = ep.length
+    infos = {k: np.asarray(v) for k, v in (getattr(ep, "infos", None) or {}).items() if len(v) == t + 1}
+    if ep.success is not None:  # an undefined success must read back as undefined, not False
+        flags = np.zeros(t + 1, dtype=bool)
+        flags[-1] = bool(ep.success)
+        infos["is_success"] = flags
+    return infos
