@@ -250,3 +250,19 @@ def test_cql_is_conservative_on_unseen_actions():
         learner.update(batch)
     q = learner.q_values(torch.eye(2)).mean(0)
     assert (q[:, 0] > q[:, 1] + 0.5).all(), q
+
+
+def test_precision_sets_the_cnn_arithmetic_only_for_images():
+    from uges_cli.nets.precision import cpu_has_fast_bf16
+
+    img = DiscreteCQLLearner((1, 48, 48), 4, DiscreteCQLConfig(n_critics=2, n_quantiles=4, hidden_sizes=(8,),
+                                                               precision="bf16"))
+    assert img.critic.encoder.compute_dtype == torch.bfloat16
+    assert img.target.encoder.compute_dtype == torch.bfloat16
+    fp32 = DiscreteCQLLearner((1, 48, 48), 4, DiscreteCQLConfig(n_critics=2, n_quantiles=4, hidden_sizes=(8,),
+                                                                precision="fp32"))
+    assert fp32.critic.encoder.compute_dtype == torch.float32
+    auto = DiscreteCQLLearner((1, 48, 48), 4, DiscreteCQLConfig(n_critics=2, n_quantiles=4, hidden_sizes=(8,)))
+    assert auto.critic.encoder.compute_dtype == (torch.bfloat16 if cpu_has_fast_bf16() else torch.float32)
+    with pytest.raises(ValueError, match="precision"):
+        DiscreteCQLConfig(precision="fp16")

@@ -161,3 +161,33 @@ def test_parameters_are_few_batched_tensors():
     shapes = [tuple(p.shape) for p in critic.parameters()]
     assert shapes == [(10, 7, 256), (10, 1, 256), (10, 256, 256), (10, 1, 256),
                       (10, 256, 800), (10, 1, 800)]
+
+
+@pytest.mark.parametrize("impl", ["batched", "loop"])
+def test_bf16_cnn_agrees_with_float32_to_bf16_rounding(impl):
+    gen = torch.Generator().manual_seed(3)
+    enc = make_encoder((2, 48, 48), n_members=3, generator=gen, impl=impl)
+    obs = torch.randint(0, 256, (5, 2, 48, 48), dtype=torch.uint8, generator=gen)
+    ref = enc(obs)
+    enc.compute_dtype = torch.bfloat16
+    low = enc(obs)
+    assert low.dtype == torch.float32 and low.shape == ref.shape
+    err = (low - ref).abs().max() / ref.abs().max()
+    assert 0 < err < 0.05, err  # bf16 has 8 significant bits: close, but not the same numbers
+    low.sum().backward()  # gradients reach the float32 parameters
+    assert all(c.weight.grad is not None and c.weight.grad.dtype == torch.float32 for c in enc.convs)
+
+
+def test_cnn_reads_channels_last_and_contiguous_images_alike():
+    enc = make_encoder((2, 48, 48), n_members=2, generator=torch.Generator().manual_seed(0))
+    obs = torch.randint(0, 256, (3, 2, 48, 48), dtype=torch.uint8)
+    torch.testing.assert_close(enc(obs), enc(obs.contiguous(memory_format=torch.channels_last)))
+
+
+def test_auto_cnn_path_depends_on_device_and_dtype():
+    enc = make_encoder(IMAGE, n_members=3)
+    cpu = torch.device("cpu")
+    assert enc.resolve_impl(cpu) == "loop"
+    enc.compute_dtype = torch.bfloat16
+    assert enc.resolve_impl(cpu) == "batched"
+    assert make_encoder(IMAGE, n_members=3).resolve_impl(torch.device("cuda")) == "batched"

@@ -35,6 +35,8 @@ from uges_cli.algos.qrdqn import (
     quantile_midpoints,
 )
 from uges_cli.nets.ensemble import EnsembleQuantileCritic
+from uges_cli.nets.precision import PRECISIONS, resolve_compute_dtype
+from uges_cli.nets.sigma import ensemble_sigma
 
 __all__ = ["discrete_cql_penalty", "ensemble_sigma", "DiscreteCQLConfig", "DiscreteCQLLearner"]
 
@@ -58,16 +60,6 @@ def discrete_cql_penalty(q_all: Tensor, actions: Tensor, *, reduction: str = "me
     if reduction == "none":
         return per_sample
     raise ValueError(f"reduction must be 'mean', 'member' or 'none', got {reduction!r}")
-
-
-def ensemble_sigma(q: Tensor) -> Tensor:
-    """Algorithm 1's sigma: population std over members (dim 0), ``[M, ...] -> [...]``.
-
-    Zero for M = 1.
-    """
-    if q.shape[0] == 1:
-        return torch.zeros_like(q[0])
-    return q.std(dim=0, correction=0)
 
 
 @dataclass
@@ -110,6 +102,10 @@ class DiscreteCQLConfig:
     """Images only: ``per_member`` (M independent CNNs) or ``shared`` (one CNN, M heads)."""
     impl: str = "auto"
     """How member MLPs are computed: ``auto``, ``batched`` or ``loop`` (same numbers)."""
+    precision: str = "auto"
+    """``auto`` | ``fp32`` | ``bf16``: arithmetic of the CNN on image observations (heads,
+    targets and losses stay float32; state critics are float32 always). ``auto``: bf16 on
+    CPUs with AVX512-BF16/AMX, float32 elsewhere."""
     seed: int = 0
     """Seed of the critics' initialisation."""
     device: str = "cpu"
@@ -123,6 +119,8 @@ class DiscreteCQLConfig:
             raise ValueError("target_update_interval must be >= 1")
         if self.alpha < 0:
             raise ValueError("alpha must be >= 0")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 class DiscreteCQLLearner:
@@ -147,7 +145,8 @@ class DiscreteCQLLearner:
         self.critic = EnsembleQuantileCritic(
             obs_shape, n_actions, n_quantiles=config.n_quantiles, n_members=config.n_critics,
             hidden_sizes=config.hidden_sizes, impl=config.impl,
-            image_encoder=config.image_encoder, generator=gen).to(self.device)
+            image_encoder=config.image_encoder, generator=gen,
+            compute_dtype=resolve_compute_dtype(config.precision, self.device)).to(self.device)
         self.target = copy.deepcopy(self.critic).requires_grad_(False)
         # fused Adam: one kernel over each parameter instead of ~10 passes; at M=10
         # on the 2-core CPU 0.77 ms per step against 12.5 ms (for-loop) and 4.0 ms

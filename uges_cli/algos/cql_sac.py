@@ -40,34 +40,22 @@ float32 elsewhere (including CUDA, where it was not measured).
 from __future__ import annotations
 
 import copy
-import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from uges_cli.algos.cql import ensemble_sigma
 from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor
+from uges_cli.nets.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
+from uges_cli.nets.sigma import ensemble_sigma
 
 __all__ = ["CQLSACConfig", "CQLSACLearner", "continuous_cql_gap", "reduce_ensemble", "PRECISIONS",
            "cpu_has_fast_bf16", "policy_from_state"]
 
-PRECISIONS = ("auto", "fp32", "bf16")
 REDUCTIONS = ("min", "mean")
-
-
-@functools.lru_cache(maxsize=None)
-def cpu_has_fast_bf16() -> bool:
-    """Whether this CPU has bfloat16 matmul instructions (AVX512-BF16 or AMX-BF16)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def reduce_ensemble(q: Tensor, how: str) -> Tensor:
@@ -160,11 +148,7 @@ class CQLSACConfig:
 
     def compute_dtype(self) -> torch.dtype:
         """The dtype of the sampled-action pass that ``precision`` resolves to."""
-        if self.precision == "bf16":
-            return torch.bfloat16
-        if self.precision == "auto" and torch.device(self.device).type == "cpu" and cpu_has_fast_bf16():
-            return torch.bfloat16
-        return torch.float32
+        return resolve_compute_dtype(self.precision, self.device)
 
 
 class CQLSACLearner:

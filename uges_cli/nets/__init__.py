@@ -8,6 +8,8 @@ from uges_cli.nets.ensemble import (
     VectorizedLinear,
     VectorizedMLP,
 )
+from uges_cli.nets.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
+from uges_cli.nets.sigma import ensemble_sigma
 
 __all__ = [
     "ActionScaler",
@@ -21,4 +23,8 @@ __all__ = [
     "EnsembleQuantileCritic",
     "VectorizedLinear",
     "VectorizedMLP",
+    "PRECISIONS",
+    "cpu_has_fast_bf16",
+    "resolve_compute_dtype",
+    "ensemble_sigma",
 ]

@@ -13,17 +13,17 @@ grouped convolutions (``groups=M``), so member m owns channels
 ``[16 m, 16 m + 16)`` and no member's weights touch another's activations. It
 returns ``[M, B, F]``. Two ways to run it from the same weights (``impl``):
 ``"batched"`` runs the grouped convolutions, ``"loop"`` runs M ordinary conv
-stacks on the members' weight slices. ``"auto"``: loop on CPU, batched on CUDA.
+stacks on the members' weight slices; ``"auto"`` is batched on CUDA and for
+bfloat16, loop for float32 on CPU (oneDNN's grouped float32 convolutions with 16
+channels per group are the slower form there).
 
-Measured (this project's CPU machine, torch 2.13, one thread, process CPU time
-because other jobs were loading both cores; M=10, B=32, forward + backward):
-
-    image       grouped (batched)   loop of M plain convs
-    2x48x48     63-66 ms            43-47 ms
-    2x100x100   428-536 ms          246-313 ms
-
-oneDNN's grouped convolution with 16 channels per group is the slower form on
-CPU; on GPUs one grouped kernel avoids M launches.
+Speed (measured by ``bench/bench_image_ensemble.py``): activations are kept
+channels-last (NHWC), the layout oneDNN's CPU convolutions and cuDNN's tensor
+cores want; the uint8 image is only converted to floating point inside
+:meth:`ConvEncoder.forward`. ``compute_dtype=torch.bfloat16`` runs the
+convolutions in bfloat16 (weights cast per call, so gradients and Adam stay on
+the float32 parameters; outputs are returned as float32), which on CPUs with
+AVX512-BF16 / AMX is where most of the speed of an image learner comes from.
 """
 
 from __future__ import annotations
@@ -83,17 +83,22 @@ class ConvEncoder(nn.Module):
 
     Input ``[B, C, H, W]`` uint8 (values 0..255; float input is taken on the same
     0..255 scale). Output ``[B, F]`` for ``n_members=None``, else ``[M, B, F]``,
-    with ``F = channels * h * w`` found by a dummy forward (any image size for
-    which the four convolutions leave at least 1x1).
+    float32, with ``F = channels * h * w`` found by a dummy forward (any image size
+    for which the four convolutions leave at least 1x1).
+
+    ``compute_dtype`` (attribute, settable): ``None`` / ``torch.float32`` or
+    ``torch.bfloat16``, the arithmetic of the convolutions (module docstring).
     """
 
     def __init__(self, obs_shape: Sequence[int], n_members: int | None = None,
                  channels: int = 16, kernel: int = 5, strides: Sequence[int] = (2, 2, 1, 1),
-                 generator: torch.Generator | None = None, impl: str = "auto"):
+                 generator: torch.Generator | None = None, impl: str = "auto",
+                 compute_dtype: torch.dtype | None = None):
         super().__init__()
         if impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
         self.impl = impl
+        self.compute_dtype = compute_dtype
         if len(obs_shape) != 3:
             raise ValueError(f"ConvEncoder wants [C, H, W] images, got shape {tuple(obs_shape)}")
         self.obs_shape = tuple(int(d) for d in obs_shape)
@@ -128,35 +133,49 @@ class ConvEncoder(nn.Module):
         """The path ``"auto"`` takes on ``device`` (see the module docstring)."""
         if self.impl != "auto":
             return self.impl
-        return "loop" if device.type == "cpu" else "batched"
+        fp32 = self.compute_dtype in (None, torch.float32)
+        return "loop" if device.type == "cpu" and fp32 else "batched"
+
+    def _pixels(self, obs: Tensor) -> Tensor:
+        """uint8 ``[B, C, H, W]`` -> pixels / 255 in the compute dtype, channels-last.
+
+        The layout change happens on the uint8 tensor (a quarter of the bytes).
+        """
+        x = obs.contiguous(memory_format=torch.channels_last)
+        return x.to(self.compute_dtype or torch.float32) / 255.0
 
     def forward(self, obs: Tensor) -> Tensor:
-        x = obs.float() / 255.0  # [B, C, H, W]
+        x = self._pixels(obs)  # [B, C, H, W], channels-last
+        dtype = x.dtype
         b = x.shape[0]
         m = self.n_members
+        weights = [conv.weight.to(dtype) for conv in self.convs]  # differentiable casts
+        biases = [conv.bias.to(dtype) for conv in self.convs]
         if m is not None and m > 1 and self.resolve_impl(x.device) == "loop":
             outs = []
             # member-major weight slices: [M*c, in, k, k] -> M x [c, in, k, k]
-            weights = [conv.weight.unflatten(0, (m, -1)).unbind(0) for conv in self.convs]
-            biases = [conv.bias.unflatten(0, (m, -1)).unbind(0) for conv in self.convs]
+            w_m = [w.unflatten(0, (m, -1)).unbind(0) for w in weights]
+            b_m = [bb.unflatten(0, (m, -1)).unbind(0) for bb in biases]
             for i in range(m):
                 h = x
-                for conv, w, bias in zip(self.convs, weights, biases):
-                    h = torch.relu(F.conv2d(h, w[i], bias[i], stride=conv.stride))
+                for conv, w, bias in zip(self.convs, w_m, b_m):
+                    h = torch.relu_(F.conv2d(h, w[i], bias[i], stride=conv.stride))
                 outs.append(h.reshape(b, -1))
-            return torch.stack(outs)  # [M, B, F]
-        for conv in self.convs:
-            x = torch.relu(conv(x))  # [B, m * channels, h, w]
+            return torch.stack(outs).float()  # [M, B, F]
+        for conv, w, bias in zip(self.convs, weights, biases):
+            # relu_ in place: the convolution's backward does not need its output
+            x = torch.relu_(F.conv2d(x, w, bias, stride=conv.stride, groups=conv.groups))
         if m is None:
-            return x.reshape(b, -1)  # [B, F]
+            return x.reshape(b, -1).float()  # [B, F]
         # [B, M*c, h, w] -> [B, M, c*h*w] -> [M, B, F]; member m owns channels m*c..m*c+c-1.
-        return x.reshape(b, m, -1).transpose(0, 1)
+        return x.reshape(b, m, -1).transpose(0, 1).float()
 
 
 def make_encoder(obs_shape: Sequence[int], *, hidden_sizes: Sequence[int] = (256, 256),
                  n_members: int | None = None, channels: int = 16, kernel: int = 5,
                  strides: Sequence[int] = (2, 2, 1, 1),
-                 generator: torch.Generator | None = None, impl: str = "auto") -> nn.Module:
+                 generator: torch.Generator | None = None, impl: str = "auto",
+                 compute_dtype: torch.dtype | None = None) -> nn.Module:
     """An encoder for observations of ``obs_shape``; it has ``.out_dim`` (F) and ``.n_members``.
 
     Args:
@@ -168,6 +187,7 @@ def make_encoder(obs_shape: Sequence[int], *, hidden_sizes: Sequence[int] = (256
         channels, kernel, strides: the CNN (defaults: the OffWorld authors').
         generator: random generator for the CNN's init.
         impl: per-member CNN only: ``"auto" | "batched" | "loop"`` (same numbers).
+        compute_dtype: images only: arithmetic of the CNN (``None``: float32).
     """
     obs_shape = tuple(int(d) for d in obs_shape)
     if len(obs_shape) == 1:
@@ -176,5 +196,6 @@ def make_encoder(obs_shape: Sequence[int], *, hidden_sizes: Sequence[int] = (256
         return MLPEncoder(obs_shape[0], hidden_sizes)
     if len(obs_shape) == 3:
         return ConvEncoder(obs_shape, n_members=n_members, channels=channels, kernel=kernel,
-                           strides=strides, generator=generator, impl=impl)
+                           strides=strides, generator=generator, impl=impl,
+                           compute_dtype=compute_dtype)
     raise ValueError(f"observations must be 1-D states or [C, H, W] images, got {obs_shape}")

@@ -12,26 +12,14 @@ Two ways to compute the same thing from the same parameters (``impl``):
 - ``"auto"`` (default): batched on CUDA; on CPU batched below
   ``CPU_LOOP_MIN_ROWS`` rows per member, loop from there on.
 
-Why that rule. Measured on this project's CPU machine (2 cores AMD EPYC Zen 4,
-torch 2.13 CPU; M=10, MLP 7 -> 256 -> 256 -> 800, forward + backward, ms per
-call; other jobs were sharing the machine, so the 2-thread wall times are the
-best of repeated runs, +-20%, and the 1-thread column is process CPU time):
-
-    rows per member B        32     256    1024   2048   4096   7936
-    2 threads  batched       6.4    33     121    245    859    1463
-               loop          8.0    40     142    252    509    985
-    1 thread   batched       10.0   53     196    509    1140   1765
-               loop          11.5   55     215    510    1049   1790
-
-At the sizes of discrete CQL (B = 32) batched wins: the step is overhead-bound
-and one op beats ten. From a few thousand rows (continuous CQL at batch 256
-with sampled actions has 7,936) the 2-thread bmm falls well behind M 2-D
-matmuls (loop up to 1.7x faster, as NOTES.md reports), so ``auto`` switches to
+Why that rule (``bench/bench_ensemble_impl.py`` measures it). At the sizes of
+discrete CQL (B = 32) the step is overhead-bound and one op beats ten. From a
+few thousand rows per member (continuous CQL at batch 256 with sampled actions
+has 7,936) the CPU's bmm falls behind M 2-D matmuls, so ``auto`` switches to
 loop at ``CPU_LOOP_MIN_ROWS``. On GPUs the batched form is the one that wins
-(NOTES.md; no GPU was available to re-measure it here). Both paths agree to
-float32 rounding and share the parameter layout, so checkpoints load either
-way. The per-member CNN of image critics takes the same ``impl`` switch, with
-its own measured rule (``nets.encoders``: auto = loop on CPU).
+(NOTES.md). Both paths agree to float32 rounding and share the parameter
+layout, so checkpoints load either way. The per-member CNN of image critics
+takes the same ``impl`` switch, with its own rule (``nets.encoders``).
 """
 
 from __future__ import annotations
@@ -46,7 +34,7 @@ from uges_cli.nets.encoders import IMPLS, make_encoder
 __all__ = ["VectorizedLinear", "VectorizedMLP", "EnsembleQuantileCritic", "CPU_LOOP_MIN_ROWS",
            "IMPLS"]
 
-# Crossover measured above (between 2048 and 4096 rows per member on this CPU).
+# Crossover of the two paths on the project's CPU (between 2048 and 4096 rows per member).
 CPU_LOOP_MIN_ROWS = 3072
 
 
@@ -175,10 +163,6 @@ class EnsembleQuantileCritic(nn.Module):
       member's loss trains the shared CNN, so members are correlated and sigma
       is typically smaller (a threshold eps tuned on one is not valid for the other).
 
-    Cost of a learner step (M=10, N=200, B=32, head (64,), one thread, CPU
-    time, steps/s): 2x48x48 per_member 14, shared 42-57 (M=1: 117);
-    2x100x100 per_member 3.2, shared 19 (M=1: 30).
-
     Args:
         obs_shape: ``(D,)`` or ``(C, H, W)``.
         n_actions: A.
@@ -190,12 +174,15 @@ class EnsembleQuantileCritic(nn.Module):
             CNN (``nets.encoders``); every choice gives the same numbers.
         image_encoder: ``"per_member" | "shared"``.
         generator: random generator for the init (default: torch's global one).
+        compute_dtype: images only: arithmetic of the CNN(s) (``None``: float32;
+            ``torch.bfloat16``: see ``nets.encoders``). Heads stay float32.
     """
 
     def __init__(self, obs_shape: Sequence[int], n_actions: int, n_quantiles: int = 200,
                  n_members: int = 10, hidden_sizes: Sequence[int] = (256, 256),
                  impl: str = "auto", image_encoder: str = "per_member",
-                 generator: torch.Generator | None = None):
+                 generator: torch.Generator | None = None,
+                 compute_dtype: torch.dtype | None = None):
         super().__init__()
         obs_shape = tuple(int(d) for d in obs_shape)
         if n_members < 1 or n_actions < 1 or n_quantiles < 1:
@@ -214,7 +201,7 @@ class EnsembleQuantileCritic(nn.Module):
         elif len(obs_shape) == 3:
             self.encoder = make_encoder(
                 obs_shape, n_members=n_members if image_encoder == "per_member" else None,
-                generator=generator, impl=impl)
+                generator=generator, impl=impl, compute_dtype=compute_dtype)
             in_dim = self.encoder.out_dim
         else:
             raise ValueError(
