@@ -148,10 +148,9 @@ class DiscreteCQLLearner:
             image_encoder=config.image_encoder, generator=gen,
             compute_dtype=resolve_compute_dtype(config.precision, self.device)).to(self.device)
         self.target = copy.deepcopy(self.critic).requires_grad_(False)
-        # fused Adam: one kernel over each parameter instead of ~10 passes; at M=10
-        # on the 2-core CPU 0.77 ms per step against 12.5 ms (for-loop) and 4.0 ms
-        # (foreach). The ensemble is only 2 tensors per layer, so this is the whole
-        # optimizer cost. Same update rule as the default implementation.
+        # fused Adam: one kernel over each parameter instead of ~10 passes (an order of
+        # magnitude less optimizer time than the for-loop form at M=10). The ensemble is
+        # only 2 tensors per layer, so this is the whole optimizer cost. Same update rule.
         self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr,
                                           eps=config.adam_eps,
                                           fused=self.device.type in ("cpu", "cuda"))

@@ -31,8 +31,8 @@ critics in one forward pass (d3rlpy: three), and ``Q(s, a_data)`` is computed
 once and shared by the TD and conservative terms (d3rlpy computes it twice).
 
 Arithmetic (``precision``): with ``bf16`` the hidden layers of that sampled-action
-pass, 30/31 of the critic work at n=10, run in bfloat16 (on CPUs with
-AVX512-BF16 or AMX, 2-3x the float32 matmul rate); the last layer, the TD rows,
+pass, 30/31 of the critic work at n=10, run in bfloat16 (CPUs with
+AVX512-BF16 or AMX multiply bf16 several times faster than float32); the last layer, the TD rows,
 the targets, the actor and every loss stay float32. ``auto`` = bf16 on such CPUs,
 float32 elsewhere (including CUDA, where it was not measured).
 """

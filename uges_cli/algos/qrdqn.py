@@ -28,10 +28,9 @@ not matter: at u = 0 both the Huber value and its derivative are 0, and at
 |u| = kappa the two Huber branches agree (so Tianshou's ``1{u <= 0}`` gives the
 same numbers too).
 
-Measured on this project's 2-core CPU (torch 2.13, forward + backward of the
-loss alone, N = N' = 200, B = 32): M=10 sorted 7.7 ms against pairwise 458 ms;
-M=1 1.3 ms against 11.5 ms. Sorting and ``searchsorted`` are now most of the
-cost; both get faster as trained quantile heads become monotone.
+Against the pairwise form it is more than an order of magnitude faster at
+N = 200 (``bench/bench_qrdqn.py`` measures both); sorting and ``searchsorted``
+are now most of its cost.
 """
 
 from __future__ import annotations

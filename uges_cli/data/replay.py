@@ -20,7 +20,7 @@ import torch
 
 from uges_cli.data.episodes import Episode, nonfinite_field
 from uges_cli.data.minari_io import open_dataset
-from uges_cli.data.transitions import Transitions, flatten
+from uges_cli.data.transitions import Transitions, first_nonfinite, flatten, read_transitions
 from uges_cli.errors import UgesError
 
 EXPERT_SOURCES = ("human", "scripted", "expert")
@@ -102,10 +102,22 @@ class ReplayData:
     def from_dataset(cls, path: Path, device: str | torch.device = "cpu") -> "ReplayData":
         """Read the dataset at ``path`` once and keep it as tensors."""
         reader = open_dataset(path)
-        episodes = list(reader.iter_episodes())
-        check_finite(episodes, Path(path).name)
-        t = flatten(episodes)
-        roles = split_roles([e.extra.get("role") for e in episodes], [e.source for e in episodes], t.episode)
+        default_source = str(reader.metadata.get("algorithm_name", "unknown"))
+        metas = [{**m, "source": str(m.get("source", default_source))} for m in reader.episode_metadata()]
+        try:
+            t = read_transitions(Path(reader.path) / "data" / "main_data.hdf5", metas) if metas else None
+        except (OSError, KeyError, TypeError, ValueError):
+            t = None  # an unusual or damaged file: the Minari path below reads it or says what is wrong
+        if t is None:  # what the fast path does not read: through Minari, episode by episode
+            episodes = list(reader.iter_episodes())
+            check_finite(episodes, Path(path).name)
+            t = flatten(episodes)
+        else:
+            bad = first_nonfinite(t)
+            if bad is not None:
+                raise UgesError(f"{Path(path).name}: episode {bad[0]} has NaN or infinite values in its "
+                                f"{bad[1]}; uges trains only on finite data")
+        roles = split_roles([m.get("role") for m in metas], [m["source"] for m in metas], t.episode)
         out = cls(t, roles, device)
         out.reader = reader
         return out

@@ -14,6 +14,7 @@ true ``next_obs``, so learners bootstrap there as they should.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -114,3 +115,97 @@ def flatten(episodes: Iterable[Episode]) -> Transitions:
         source=source,
         source_names=source_names,
     )
+
+
+def read_transitions(h5_path: Path, episode_meta: list[dict]) -> Transitions | None:
+    """:class:`Transitions` read straight from a Minari ``main_data.hdf5``, or None.
+
+    The arrays are allocated once at their final size (from the episodes'
+    ``total_steps``) and each episode's datasets are read into their slices, so
+    loading holds the data once: no list of episodes beside the flat arrays, no
+    per-episode copies. Returns None where the file holds something this fast
+    path does not read (dictionary observations, missing fields); callers then
+    fall back to :func:`flatten` over the dataset's episodes.
+
+    Args:
+        h5_path: the dataset's ``data/main_data.hdf5``.
+        episode_meta: per-episode attributes in order (``DatasetReader.episode_metadata()``),
+            read for ``total_steps`` and ``source``.
+    """
+    import h5py
+
+    n_eps = len(episode_meta)
+    if n_eps == 0:
+        raise ValueError("no episodes to flatten")
+    try:
+        lengths = np.array([int(m["total_steps"]) for m in episode_meta], dtype=np.int64)
+    except (KeyError, TypeError, ValueError):
+        return None
+    sources = [str(m.get("source", "unknown")) for m in episode_meta]
+    with h5py.File(h5_path, "r") as f:
+        first = f.get("episode_0")
+        fields = ("observations", "actions", "rewards", "terminations", "truncations")
+        if first is None or any(not isinstance(first.get(k), h5py.Dataset) for k in fields):
+            return None
+        obs0, act0 = first["observations"], first["actions"]
+        n, rows = int(lengths.sum()), int((lengths + 1).sum())
+        obs_dtype = np.float32 if obs0.dtype == np.float64 else obs0.dtype  # float32 is what learners read
+        observations = np.empty((rows, *obs0.shape[1:]), dtype=obs_dtype)
+        actions = np.empty((n, *act0.shape[1:]), dtype=act0.dtype)
+        rewards = np.empty(n, dtype=np.float32)
+        terminated = np.empty(n, dtype=np.float32)
+        row = t = 0
+        for i in range(n_eps):  # one group per episode is Minari's layout; each read lands in place
+            g = f[f"episode_{i}"]
+            T = int(lengths[i])
+            o, a = g["observations"], g["actions"]
+            if not isinstance(o, h5py.Dataset) or o.shape != (T + 1, *obs0.shape[1:]) or a.shape[0] != T:
+                return None
+            o.read_direct(observations, dest_sel=np.s_[row : row + T + 1])
+            if T:
+                a.read_direct(actions, dest_sel=np.s_[t : t + T])
+                g["rewards"].read_direct(rewards, dest_sel=np.s_[t : t + T])
+                g["terminations"].read_direct(terminated, dest_sel=np.s_[t : t + T])
+            row += T + 1
+            t += T
+    starts = np.cumsum(lengths) - lengths  # first transition of each episode
+    episode = np.repeat(np.arange(n_eps, dtype=np.int32), lengths)
+    # each episode's observation rows are shifted by one per earlier episode (its extra T+1-th row)
+    obs_index = np.arange(n, dtype=np.int64) + episode
+    source_names = list(dict.fromkeys(sources))
+    source = np.repeat(np.array([source_names.index(s) for s in sources], dtype=np.int16), lengths)
+    # The flag ``flatten`` sets: the last step of an episode that did not terminate.
+    truncated = np.zeros(n, dtype=np.float32)
+    last = starts + lengths - 1
+    ends = last[lengths > 0]
+    truncated[ends[terminated[ends] == 0]] = 1.0
+    return Transitions(observations=observations, obs_index=obs_index, actions=actions, rewards=rewards,
+                       terminated=terminated, truncated=truncated, episode=episode, source=source,
+                       source_names=source_names)
+
+
+def first_nonfinite(t: Transitions, chunk: int = 1 << 16) -> tuple[int, str] | None:
+    """``(episode, field)`` of the first episode whose observations, actions or rewards hold
+    NaN or inf (in that order of fields within the episode), or None; scans in chunks of rows,
+    so a large float dataset needs no second full-size array."""
+    n_eps = int(t.episode[-1]) + 1 if len(t) else 0
+    lengths = np.bincount(t.episode, minlength=n_eps)
+    row_starts = np.cumsum(lengths + 1) - (lengths + 1)
+    best: tuple[int, int] | None = None  # (episode, field order)
+    for order, (name, arr, per_row) in enumerate((("observations", t.observations, True),
+                                                  ("actions", t.actions, False),
+                                                  ("rewards", t.rewards, False))):
+        if not np.issubdtype(arr.dtype, np.floating):
+            continue
+        for start in range(0, len(arr), chunk):
+            part = arr[start : start + chunk]
+            bad = ~np.isfinite(part.reshape(len(part), -1)).all(axis=1)
+            if bad.any():
+                pos = start + int(np.argmax(bad))
+                ep = int(np.searchsorted(row_starts, pos, side="right") - 1) if per_row else int(t.episode[pos])
+                if best is None or (ep, order) < best:
+                    best = (ep, order)
+                break
+    if best is None:
+        return None
+    return best[0], ("observations", "actions", "rewards")[best[1]]

@@ -12,7 +12,7 @@ Two ways to compute the same thing from the same parameters (``impl``):
 - ``"auto"`` (default): batched on CUDA; on CPU batched below
   ``CPU_LOOP_MIN_ROWS`` rows per member, loop from there on.
 
-Why that rule (``bench/bench_ensemble_impl.py`` measures it). At the sizes of
+Why that rule (measured on the project's CPU). At the sizes of
 discrete CQL (B = 32) the step is overhead-bound and one op beats ten. From a
 few thousand rows per member (continuous CQL at batch 256 with sampled actions
 has 7,936) the CPU's bmm falls behind M 2-D matmuls, so ``auto`` switches to
