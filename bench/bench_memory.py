@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 import torch  # imported before measuring: its own memory is not the dataset's
 from uges_cli.data.replay import ReplayData, check_finite, split_roles
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_io import _minari, open_dataset
+_minari()  # minari and h5py imported before measuring, for the same reason
 from uges_cli.data.transitions import flatten
 
 def rss_kb():
@@ -100,6 +101,7 @@ def main() -> None:
     p.add_argument("--obs", nargs="+", default=["state", "depth"], choices=["state", "depth"])
     p.add_argument("--scale", type=float, default=1.0)
     p.add_argument("--keep", type=Path, default=None, help="write (or reuse) the datasets here")
+    p.add_argument("--loaders", nargs="+", default=["old", "new"], choices=["old", "new"])
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = a.keep or Path(tmp)
@@ -109,7 +111,7 @@ def main() -> None:
             if not path.exists():
                 path = write(root, obs, a.scale)
             print(f"\n{obs}: {path}", flush=True)
-            for which in ("old", "new"):
+            for which in a.loaders:
                 out = subprocess.run([sys.executable, "-c", CHILD, which, str(path)], capture_output=True,
                                      text=True, check=True).stdout
                 r = json.loads(out.strip().splitlines()[-1])

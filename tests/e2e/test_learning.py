@@ -1,6 +1,8 @@
 """Learning is tested by learning: short offline runs must get clearly better than their start.
 
-Discrete CQL on Monolith `state`; CQL-SAC on Pendulum-v1 (a small continuous task).
+Discrete CQL on Monolith `state` and on Monolith's 48x48 depth camera (one CNN per
+member, in the arithmetic ``precision="auto"`` picks: bf16 convolutions on CPUs with
+AVX512-BF16/AMX); CQL-SAC on Pendulum-v1 (a small continuous task).
 """
 
 import gymnasium as gym
@@ -26,6 +28,23 @@ def test_short_cql_run_beats_its_start(tmp_path):
     # an untrained greedy policy almost never reaches the monolith; the scripted expert always does
     assert end >= start + 0.4, (start, end)
     assert end >= 0.7, (start, end)
+
+
+def test_short_cql_run_on_depth_images_beats_its_start(tmp_path):
+    run = RunDir(tmp_path)
+    camera = {"obs": "depth", "image_size": 48}
+    collect(CollectConfig(policy="random", episodes=60, seed=0, env_options=camera), run)
+    collect(CollectConfig(policy="scripted", episodes=20, seed=100, env_options=camera), run)
+    mix(MixConfig(soa="random", expert="scripted", ratio="2:1"), run)
+    steps = 400
+    result = train(TrainConfig(dataset="mix", sampler="uges", steps=steps, seed=0, n_critics=2, n_quantiles=16,
+                               hidden=[64], batch_size=32, alpha=4.0, lr=1e-3, target_update_interval=100,
+                               eval_every=0, eval_episodes=20, checkpoint_every=steps, log_every=100), run)
+    start, end = result.first_eval["success_rate"], result.final_eval["success_rate"]
+    # as in the state test: an untrained greedy policy almost never reaches the monolith
+    # (this run: 0.0 -> 0.6 after 400 steps)
+    assert end >= start + 0.4, (start, end)
+    assert end >= 0.5, (start, end)
 
 
 class NoisySwingUp:

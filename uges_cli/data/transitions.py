@@ -153,21 +153,25 @@ def read_transitions(h5_path: Path, episode_meta: list[dict]) -> Transitions | N
         observations = np.empty((rows, *obs0.shape[1:]), dtype=obs_dtype)
         actions = np.empty((n, *act0.shape[1:]), dtype=act0.dtype)
         rewards = np.empty(n, dtype=np.float32)
-        terminated = np.empty(n, dtype=np.float32)
+        terminations = np.empty(n, dtype=first["terminations"].dtype)
         row = t = 0
         for i in range(n_eps):  # one group per episode is Minari's layout; each read lands in place
-            g = f[f"episode_{i}"]
             T = int(lengths[i])
-            o, a = g["observations"], g["actions"]
-            if not isinstance(o, h5py.Dataset) or o.shape != (T + 1, *obs0.shape[1:]) or a.shape[0] != T:
-                return None
-            o.read_direct(observations, dest_sel=np.s_[row : row + T + 1])
+            # h5py's low-level reads: the high-level API's per-call overhead (selections,
+            # shape checks) would dominate at ten thousand small episodes. Each
+            # destination is a contiguous slice of the final array; HDF5 converts dtypes.
+            parts = [("observations", observations[row : row + T + 1])]
             if T:
-                a.read_direct(actions, dest_sel=np.s_[t : t + T])
-                g["rewards"].read_direct(rewards, dest_sel=np.s_[t : t + T])
-                g["terminations"].read_direct(terminated, dest_sel=np.s_[t : t + T])
+                parts += [("actions", actions[t : t + T]), ("rewards", rewards[t : t + T]),
+                          ("terminations", terminations[t : t + T])]
+            for key, dest in parts:
+                ds = h5py.h5d.open(f.id, f"episode_{i}/{key}".encode())
+                if ds.shape != dest.shape:
+                    return None
+                ds.read(h5py.h5s.ALL, h5py.h5s.ALL, dest)
             row += T + 1
             t += T
+    terminated = terminations.astype(np.float32)
     starts = np.cumsum(lengths) - lengths  # first transition of each episode
     episode = np.repeat(np.arange(n_eps, dtype=np.int32), lengths)
     # each episode's observation rows are shifted by one per earlier episode (its extra T+1-th row)

@@ -17,13 +17,12 @@ stacks on the members' weight slices; ``"auto"`` is batched on CUDA and for
 bfloat16, loop for float32 on CPU (oneDNN's grouped float32 convolutions with 16
 channels per group are the slower form there).
 
-Speed (measured by ``bench/bench_image_ensemble.py``): activations are kept
-channels-last (NHWC), the layout oneDNN's CPU convolutions and cuDNN's tensor
-cores want; the uint8 image is only converted to floating point inside
-:meth:`ConvEncoder.forward`. ``compute_dtype=torch.bfloat16`` runs the
-convolutions in bfloat16 (weights cast per call, so gradients and Adam stay on
-the float32 parameters; outputs are returned as float32), which on CPUs with
-AVX512-BF16 / AMX is where most of the speed of an image learner comes from.
+Speed (measured by ``bench/bench_image_ensemble.py``): the uint8 image is only
+converted to floating point inside :meth:`ConvEncoder.forward`.
+``compute_dtype=torch.bfloat16`` runs the convolutions in bfloat16, channels-last
+(weights cast per call, so gradients and Adam stay on the float32 parameters;
+outputs are returned as float32): on CPUs with AVX512-BF16 / AMX that is where
+the speed of an image learner comes from, and it grows with the image size.
 """
 
 from __future__ import annotations
@@ -137,12 +136,17 @@ class ConvEncoder(nn.Module):
         return "loop" if device.type == "cpu" and fp32 else "batched"
 
     def _pixels(self, obs: Tensor) -> Tensor:
-        """uint8 ``[B, C, H, W]`` -> pixels / 255 in the compute dtype, channels-last.
+        """uint8 ``[B, C, H, W]`` -> pixels / 255 in the compute dtype.
 
-        The layout change happens on the uint8 tensor (a quarter of the bytes).
+        bfloat16 (and CUDA) runs channels-last, the layout oneDNN's bf16 kernels
+        and cuDNN's tensor cores want; the layout change happens on the uint8
+        tensor (a quarter of the bytes). float32 on CPU stays NCHW, where oneDNN's
+        plain float32 convolutions are faster.
         """
-        x = obs.contiguous(memory_format=torch.channels_last)
-        return x.to(self.compute_dtype or torch.float32) / 255.0
+        dtype = self.compute_dtype or torch.float32
+        if dtype != torch.float32 or obs.device.type != "cpu":
+            obs = obs.contiguous(memory_format=torch.channels_last)
+        return obs.to(dtype) / 255.0
 
     def forward(self, obs: Tensor) -> Tensor:
         x = self._pixels(obs)  # [B, C, H, W], channels-last
