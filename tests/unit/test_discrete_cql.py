@@ -266,3 +266,18 @@ def test_precision_sets_the_cnn_arithmetic_only_for_images():
     assert auto.critic.encoder.compute_dtype == (torch.bfloat16 if cpu_has_fast_bf16() else torch.float32)
     with pytest.raises(ValueError, match="precision"):
         DiscreteCQLConfig(precision="fp16")
+
+
+def test_bf16_image_learner_is_deterministic():
+    def run():
+        learner = DiscreteCQLLearner((1, 48, 48), 4, DiscreteCQLConfig(n_critics=2, n_quantiles=4, hidden_sizes=(8,),
+                                                                       precision="bf16"))
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(3):
+            o = torch.randint(0, 256, (16, 1, 48, 48), dtype=torch.uint8, generator=gen)
+            learner.update(dict(obs=o[:8], next_obs=o[8:], actions=torch.randint(0, 4, (8,), generator=gen),
+                                rewards=torch.rand(8, generator=gen), terminated=torch.zeros(8)))
+        return learner.state_dict()["critic"]
+
+    a, b = run(), run()
+    assert all(torch.equal(a[k], b[k]) for k in a)
