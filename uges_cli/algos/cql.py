@@ -15,6 +15,10 @@ learner (M=1 and M=10 train each member the same way). Reported losses are
 With ``alpha = 0`` the learner is plain (ensemble) QR-DQN: the online
 sub-optimal agent reuses ``DiscreteCQLLearner`` with ``alpha=0`` and passes
 ``discount = gamma^n`` (and n-step reward sums) per sample for n-step returns.
+
+Arithmetic (``precision``): on image observations the members' CNNs run in
+bfloat16 with ``bf16`` (and with ``auto`` on CPUs with AVX512-BF16/AMX), the
+rest (heads, targets, losses, Adam) in float32; state critics are float32.
 """
 
 from __future__ import annotations
