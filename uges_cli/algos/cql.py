@@ -15,6 +15,10 @@ learner (M=1 and M=10 train each member the same way). Reported losses are
 With ``alpha = 0`` the learner is plain (ensemble) QR-DQN: the online
 sub-optimal agent reuses ``DiscreteCQLLearner`` with ``alpha=0`` and passes
 ``discount = gamma^n`` (and n-step reward sums) per sample for n-step returns.
+
+Arithmetic (``precision``): on image observations the members' CNNs run in
+bfloat16 with ``bf16`` (and with ``auto`` on CPUs with AVX512-BF16/AMX), the
+rest (heads, targets, losses, Adam) in float32; state critics are float32.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ from uges_cli.algos.qrdqn import (
     quantile_midpoints,
 )
 from uges_cli.nets.ensemble import EnsembleQuantileCritic
+from uges_cli.nets.precision import PRECISIONS, resolve_compute_dtype
+from uges_cli.nets.sigma import ensemble_sigma
 
 __all__ = ["discrete_cql_penalty", "ensemble_sigma", "DiscreteCQLConfig", "DiscreteCQLLearner"]
 
@@ -58,16 +64,6 @@ def discrete_cql_penalty(q_all: Tensor, actions: Tensor, *, reduction: str = "me
     if reduction == "none":
         return per_sample
     raise ValueError(f"reduction must be 'mean', 'member' or 'none', got {reduction!r}")
-
-
-def ensemble_sigma(q: Tensor) -> Tensor:
-    """Algorithm 1's sigma: population std over members (dim 0), ``[M, ...] -> [...]``.
-
-    Zero for M = 1.
-    """
-    if q.shape[0] == 1:
-        return torch.zeros_like(q[0])
-    return q.std(dim=0, correction=0)
 
 
 @dataclass
@@ -111,6 +107,10 @@ class DiscreteCQLConfig:
     """Images only: ``per_member`` (M independent CNNs) or ``shared`` (one CNN, M heads)."""
     impl: str = "auto"
     """How member MLPs are computed: ``auto``, ``batched`` or ``loop`` (same numbers)."""
+    precision: str = "auto"
+    """``auto`` | ``fp32`` | ``bf16``: arithmetic of the CNN on image observations (heads,
+    targets and losses stay float32; state critics are float32 always). ``auto``: bf16 on
+    CPUs with AVX512-BF16/AMX, float32 elsewhere."""
     seed: int = 0
     """Seed of the critics' initialisation."""
     device: str = "cpu"
@@ -124,6 +124,8 @@ class DiscreteCQLConfig:
             raise ValueError("target_update_interval must be >= 1")
         if self.alpha < 0:
             raise ValueError("alpha must be >= 0")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 class DiscreteCQLLearner:
@@ -148,12 +150,12 @@ class DiscreteCQLLearner:
         self.critic = EnsembleQuantileCritic(
             obs_shape, n_actions, n_quantiles=config.n_quantiles, n_members=config.n_critics,
             hidden_sizes=config.hidden_sizes, impl=config.impl,
-            image_encoder=config.image_encoder, generator=gen).to(self.device)
+            image_encoder=config.image_encoder, generator=gen,
+            compute_dtype=resolve_compute_dtype(config.precision, self.device)).to(self.device)
         self.target = copy.deepcopy(self.critic).requires_grad_(False)
-        # fused Adam: one kernel over each parameter instead of ~10 passes; at M=10
-        # on the 2-core CPU 0.77 ms per step against 12.5 ms (for-loop) and 4.0 ms
-        # (foreach). The ensemble is only 2 tensors per layer, so this is the whole
-        # optimizer cost. Same update rule as the default implementation.
+        # fused Adam: one kernel over each parameter instead of ~10 passes (an order of
+        # magnitude less optimizer time than the for-loop form at M=10). The ensemble is
+        # only 2 tensors per layer, so this is the whole optimizer cost. Same update rule.
         self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.lr,
                                           eps=config.adam_eps,
                                           fused=self.device.type in ("cpu", "cuda"))

@@ -35,7 +35,7 @@ def make_learner(cfg: Any, obs_shape: tuple[int, ...], action_space):
         return DiscreteCQLLearner(obs_shape, int(action_space.n), DiscreteCQLConfig(
             n_critics=cfg.n_critics, n_quantiles=cfg.n_quantiles, lr=cfg.lr, gamma=cfg.gamma,
             alpha=cfg.alpha, target_update_interval=cfg.target_update_interval, hidden_sizes=tuple(cfg.hidden),
-            seed=cfg.seed, device=cfg.device))
+            precision=cfg.precision, seed=cfg.seed, device=cfg.device))
     from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 
     if len(obs_shape) != 1:

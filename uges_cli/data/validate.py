@@ -186,3 +186,49 @@ def check_all(episodes: Iterable[Episode], observation_space, action_space, wher
     for _ in checked(episodes, observation_space, action_space, where):
         n += 1
     return n
+
+
+def check_transitions(t, lengths: np.ndarray, observation_space, action_space, where: str) -> None:
+    """The checks of :func:`check_episode` on a dataset already flattened to ``Transitions``.
+
+    The fast loader reads the arrays straight into place, so the checks run on the
+    flat arrays in one vectorised pass each; a problem is reported by episode and step.
+
+    Args:
+        t: the flat transitions.
+        lengths: ``[n_episodes]`` steps per episode, as the loader read them.
+
+    Raises:
+        InvalidDataset: as :func:`check_episode`.
+    """
+    if len(lengths) == 0:
+        raise InvalidDataset(f"{where} has no episodes")
+    empty = np.flatnonzero(lengths == 0)
+    if len(empty):
+        raise InvalidDataset(f"{where}: episode {int(empty[0])} has no steps (0 actions)")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+
+    def locate(step: int) -> tuple[int, int]:
+        ep = int(np.searchsorted(starts, step, side="right") - 1)
+        return ep, step - int(starts[ep])
+
+    obs_rows = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]])
+    for name, problem, step_of in (
+        ("observations", _check_observations(t.observations, observation_space),
+         lambda row: int(np.searchsorted(obs_rows, row, side="right") - 1)),
+        ("actions", _check_actions(t.actions, action_space), None),
+        ("rewards", _check_finite("rewards", t.rewards), None),
+    ):
+        if problem is None:
+            continue
+        where_step = ""
+        if " at step " in problem:
+            head, _, tail = problem.partition(" at step ")
+            flat = int(tail.split()[0])
+            if step_of is not None:
+                ep = step_of(flat)
+                where_step = f"episode {ep}: {head} at step {flat - int(obs_rows[ep])}{tail[len(str(flat)):]}"
+            else:
+                ep, step = locate(flat)
+                where_step = f"episode {ep}: {head} at step {step}{tail[len(str(flat)):]}"
+        raise InvalidDataset(f"{where}: {where_step or problem}")
