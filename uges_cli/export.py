@@ -178,6 +178,9 @@ def load_policy_module(path: Path) -> LoadedPolicy:
     cfg.algo = saved.get("algo") or "discrete-cql"  # checkpoints from before continuous control
     if cfg.algo != algo_for(act_space):
         raise UgesError(f"{path} is a {cfg.algo} checkpoint, which cannot act in {env_id} ({act_space} actions)")
+    # The exported graph computes in float32: bfloat16 convolutions are a training speed-up
+    # on some CPUs, and ONNX runtimes do not all run them.
+    cfg.precision = "fp32"
     learner = make_learner(cfg, tuple(obs_space.shape), act_space)
     try:
         learner.load_state_dict(state["learner"])

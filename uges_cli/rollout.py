@@ -30,6 +30,7 @@ from typing import Any, Callable, Iterator, Protocol, Sequence, TypeVar
 import gymnasium as gym
 import numpy as np
 
+from uges_cli.data.dataset_facts import infos_arrays, numeric_infos
 from uges_cli.data.episodes import Episode
 from uges_cli.envs.make import max_episode_steps
 from uges_cli.errors import UgesError
@@ -87,7 +88,8 @@ class EpisodeRecorder:
     has always summed them (a pairwise sum can differ in the last bit).
     """
 
-    def __init__(self, env: gym.Env, first_obs: np.ndarray, seed: int | None, index: int = 0):
+    def __init__(self, env: gym.Env, first_obs: np.ndarray, seed: int | None, index: int = 0,
+                 first_info: dict | None = None):
         self.limit = max_episode_steps(env)
         first_obs = np.asarray(first_obs)
         space = env.action_space
@@ -106,6 +108,8 @@ class EpisodeRecorder:
         self.done = False
         self.complete = False  # ended by the env (terminated or truncated), not cut by us
         self.last_info: dict = {}
+        # The env's numeric infos, T+1 of them as Minari keeps them: the reset's, then each step's.
+        self.step_infos: list[dict] = [numeric_infos(first_info or {})]
 
     @property
     def obs(self) -> np.ndarray:
@@ -123,6 +127,7 @@ class EpisodeRecorder:
         self.t = t + 1
         self.observations[self.t] = obs
         self.last_info = info
+        self.step_infos.append(numeric_infos(info))
         self.complete = bool(terminated or truncated)
         self.done = self.complete or self.t >= self.limit
         return self.done
@@ -141,6 +146,7 @@ class EpisodeRecorder:
             success=success_rule(ep_return, self.last_info, self.complete),
             seed=self.seed,
             extra=dict(extra or {}),
+            infos=infos_arrays(self.step_infos[: n + 1]),
         )
 
 
@@ -257,8 +263,8 @@ def run_episodes(
         n_launched += 1
         s = episode_seed(seed, i)
         actor.begin(k, s)
-        obs, _ = envs[k].reset(seed=s)
-        slots[k] = EpisodeRecorder(envs[k], obs, s, index=i)
+        obs, info = envs[k].reset(seed=s)
+        slots[k] = EpisodeRecorder(envs[k], obs, s, index=i, first_info=info)
 
     for k in range(len(envs)):
         if may_launch():

@@ -80,7 +80,12 @@ class RunDir:
         Raises:
             UsageError: ``name`` could lead outside ``datasets/`` (see :mod:`uges_cli.names`).
         """
-        return safe_child(self.datasets_dir, dataset_id_for(check_name(name, "dataset name")), "dataset name")
+        checked = check_name(name, "dataset name", namespaced=True)  # 'monolith/expert': Minari's namespaces
+        return safe_child(self.datasets_dir, dataset_id_for(checked), "dataset name", namespaced=True)
+
+    def dataset_id_of(self, path: Path) -> str:
+        """The Minari id of a dataset folder of this run: its path under ``datasets/`` (``ns/name-v0``)."""
+        return Path(path).relative_to(self.datasets_dir).as_posix()
 
     def agent_dir(self, name: str) -> Path:
         """``RUN/agents/<name>``; raises UsageError for a name that could lead outside it."""
@@ -116,7 +121,14 @@ class RunDir:
         """Ids of the datasets stored in this run, sorted by name then version."""
         if not self.datasets_dir.is_dir():
             return []
-        ids = [p.name for p in self.datasets_dir.iterdir() if not p.name.startswith(".") and is_dataset_dir(p)]
+        ids = []
+        for p in self.datasets_dir.iterdir():
+            if p.name.startswith("."):
+                continue
+            if is_dataset_dir(p):
+                ids.append(p.name)
+            elif p.is_dir():  # a namespace folder: datasets/monolith/expert-v0 is 'monolith/expert-v0'
+                ids += [f"{p.name}/{q.name}" for q in p.iterdir() if not q.name.startswith(".") and is_dataset_dir(q)]
         return sorted(ids, key=lambda i: (base_name(i), version_of(i)))
 
     def find_dataset(self, name: str) -> Path | None:

@@ -455,7 +455,7 @@ def _record_attempt(
 ) -> tuple[str, Episode | None]:
     """One attempt from ``env.reset(seed=seed)`` until it ends, or a discard/re-record/quit key."""
     obs, info = env.reset(seed=seed)
-    rec = EpisodeRecorder(env, obs, seed)
+    rec = EpisodeRecorder(env, obs, seed, first_info=info)
     status.step = 0
     while True:
         window.draw(status, obs)

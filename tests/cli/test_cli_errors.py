@@ -68,7 +68,7 @@ def test_bad_values_exit_2(tmp_path, args, expected):
     ["train", "--name", "../../escape"],
     ["train", "--name", "a/b"],
     ["train", "--name", "/abs"],
-    ["collect", "--episodes", "1", "--name", "a/b"],
+    ["collect", "--episodes", "1", "--name", "a/../b"],  # a/b is a Minari namespace, allowed
     ["collect", "--episodes", "1", "--name", "../x"],
     ["mix", "--soa", "a", "--expert", "b", "--name", "../x"],
 ])

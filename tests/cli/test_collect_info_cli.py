@@ -123,3 +123,29 @@ def test_info_bad_targets(tmp_path):
     (tmp_path / "r" / "datasets" / "scripted-v0" / "data" / "main_data.hdf5").write_bytes(b"garbage")
     r = run("info", tmp_path / "r" / "datasets" / "scripted-v0")
     assert r.exit_code == 1 and "not a readable Minari dataset" in r.output and "Traceback" not in r.output
+
+
+def test_namespaced_dataset_names(tmp_path):
+    """`--name monolith/expert`: Minari's namespaces; the dataset is datasets/monolith/expert-v0, found by that name."""
+    rd = tmp_path / "run"
+    for name, episodes, seed in (("monolith/expert", 3, 0), ("monolith/soa", 6, 1)):
+        r = CliRunner().invoke(app, ["collect", "--policy", "scripted", "--episodes", str(episodes), "--seed", str(seed),
+                                     "--name", name, "--run-dir", str(rd)])
+        assert r.exit_code == 0, r.output
+    assert open_dataset(rd / "datasets" / "monolith" / "expert-v0").dataset_id == "monolith/expert-v0"
+    r = CliRunner().invoke(app, ["info", "monolith/expert", "--run-dir", str(rd)])
+    assert r.exit_code == 0 and "monolith/expert-v0" in r.output
+    r = CliRunner().invoke(app, ["mix", "--soa", "monolith/soa", "--expert", "monolith/expert", "--ratio", "2:1",
+                                 "--name", "monolith/mix", "--run-dir", str(rd)])
+    assert r.exit_code == 0, r.output
+    assert open_dataset(rd / "datasets" / "monolith" / "mix-v0").dataset_id == "monolith/mix-v0"
+    r = CliRunner().invoke(app, ["train", "--dataset", "monolith/mix", "--steps", "5", "--eval-every", "0",
+                                 "--critics", "2", "--quantiles", "8", "--hidden", "16", "--batch-size", "8",
+                                 "--run-dir", str(rd)])
+    assert r.exit_code == 0, r.output
+    assert (rd / "train" / "monolith-mix-uges-s0" / "last.pt").is_file()
+    for bad in ("../x", "a//b", "monolith/.x", "monolith/"):  # each part is checked; nothing written outside
+        r = CliRunner().invoke(app, ["collect", "--policy", "scripted", "--episodes", "1", "--name", bad,
+                                     "--run-dir", str(rd)])
+        assert r.exit_code == 2 and "invalid dataset name" in r.output, (bad, r.output)
+    assert sorted(p.name for p in (rd / "datasets").iterdir()) == ["monolith"]

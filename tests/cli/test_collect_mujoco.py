@@ -70,7 +70,8 @@ def test_expert_trains_sac_and_records_the_reference(expert_run):
     assert path.endswith("datasets/expert-v0") and "trained the SAC agent" in r.output
     ds = open_dataset(path)
     st = ds.stats()
-    assert st.episodes == 2 and st.steps == 2000 and set(st.sources) == {"expert"} and st.successful == 2
+    assert st.episodes == 2 and st.steps == 2000 and set(st.sources) == {"expert"}
+    assert st.successful == 0 and st.success_undefined == 2  # dense task, no --success-return: not defined
     a = agent_json(rd)
     r_random, r_expert = a["random"]["return_mean"], a["expert"]["confirm_return"]
     assert r_random < r_expert
@@ -229,3 +230,41 @@ def test_import_a_d4rl_style_halfcheetah_dataset(tmp_path, monkeypatch):
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.observations, b.observations)
         np.testing.assert_array_equal(a.rewards, b.rewards)
+
+
+def test_dense_task_success_is_undefined_until_a_threshold_defines_it(tmp_path):
+    """HalfCheetah reports no is_success: a random policy is not '100% successful' for finishing its episodes."""
+    rd = tmp_path / "run"
+    for name, seed, episodes in (("slow", 0, 3), ("fast", 1, 2)):
+        r = run("collect", "--env", ENV, "--policy", "random", "--episodes", episodes, "--seed", seed,
+                "--name", name, "--run-dir", rd)
+        assert r.exit_code == 0, r.output
+        assert "not defined (dense task; set --success-return)" in " ".join(r.output.split())
+    st = open_dataset(rd / "datasets" / "slow-v0").stats()
+    assert st.successful == 0 and st.success_undefined == 3 and st.to_dict()["success_rate"] is None
+    # MuJoCo's per-step infos are kept (T+1): the reward terms come on steps only, so the reset's entry is NaN
+    ep = next(minari.MinariDataset(rd / "datasets" / "slow-v0" / "data").iterate_episodes())
+    assert "is_success" not in ep.infos and np.isfinite(ep.infos["x_position"]).all()
+    ctrl = ep.infos["reward_ctrl"]
+    assert ctrl.shape == (1001,) and np.isnan(ctrl[0]) and np.isfinite(ctrl[1:]).all()
+    np.testing.assert_allclose(ctrl[1:] + ep.infos["reward_forward"][1:], ep.rewards, rtol=1e-5, atol=1e-5)
+    r = run("info", "slow", "--run-dir", rd)
+    assert r.exit_code == 0 and "success rate not defined (dense task; set --success-return)" in " ".join(
+        r.output.replace("│", " ").split())
+
+    # mix counts trajectories (every episode eligible) and says so, in its output and metadata
+    r = run("mix", "--soa", "slow", "--expert", "fast", "--ratio", "3:2", "--run-dir", rd)
+    assert r.exit_code == 0, r.output
+    assert "counted in trajectories" in " ".join(r.output.split())
+    mixed = open_dataset(rd / "datasets" / "mix-v0")
+    c = mixed.uges["composition"]
+    assert c["counted_in"].startswith("trajectories") and c["sources"]["soa"]["success_defined"] is False
+    assert c["sources"]["soa"]["trajectories"] == 3 and c["sources"]["expert"]["trajectories"] == 2
+    assert mixed.stats().success_undefined == 5  # the mix's episodes stay undefined, not False
+
+    # a threshold defines it: the same policy's episodes succeed where their return reaches it
+    r = run("collect", "--env", ENV, "--policy", "random", "--episodes", 2, "--success-return", "-1e9",
+            "--name", "defined", "--run-dir", rd)
+    assert r.exit_code == 0, r.output
+    st = open_dataset(rd / "datasets" / "defined-v0").stats()
+    assert st.successful == 2 and st.success_undefined == 0 and st.success_rate == 1.0

@@ -166,7 +166,7 @@ def test_report_figure_formats(run_copy):
     assert "plot:" in r.output and "curves.svg" in r.output  # the first format asked for
     r = invoke("report", run_copy, "--n-boot", 10, "--format", "svg", "--out", run_copy / "svg-only")
     assert r.exit_code == 0, r.output
-    assert sorted(p.suffix for p in (run_copy / "svg-only").iterdir()) == [".csv", ".json", ".md", ".svg"]
+    assert {p.suffix for p in (run_copy / "svg-only").iterdir()} == {".csv", ".json", ".md", ".svg"}  # no png/pdf
 
 
 def test_report_bad_input(run_copy, tmp_path):

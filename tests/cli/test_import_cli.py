@@ -117,12 +117,16 @@ def test_import_by_path_uses_success_infos(tmp_path):
         assert ds.uges["imported_from"]["found_as"] == "path"
 
 
-def test_import_defaults_to_every_complete_episode(tmp_path):
+def test_import_without_a_success_rule_leaves_success_undefined(tmp_path):
+    """No threshold, no success infos, no label: a complete episode is not a success just for ending."""
     src = write_foreign(tmp_path / "cut-v0", "cut-v0", cut_last=True)
     r = run("collect", "--import", src, "--label", "expert", "--run-dir", tmp_path / "run")
     assert r.exit_code == 0, r.output
     ds = open_dataset(tmp_path / "run" / "datasets" / "expert-v0")
-    assert [m["success"] for m in ds.episode_metadata()] == [True, True, True, False]
+    assert all("success" not in m for m in ds.episode_metadata())
+    assert ds.stats().success_undefined == 4 and ds.stats().to_dict()["success_rate"] is None
+    r = run("info", "expert", "--run-dir", tmp_path / "run")
+    assert r.exit_code == 0 and "not defined (dense task; set --success-return)" in " ".join(r.output.split())
 
 
 def test_relabel_a_uges_dataset(tmp_path):
@@ -195,7 +199,7 @@ def test_recorded_env_that_does_not_exist_here(tmp_path):
     assert r.exit_code == 0, r.output
     ds = open_dataset(tmp_path / "run" / "datasets" / "soa-v0")
     assert ds.env_id == "HalfCheetah-v5" and ds.uges["imported_from"]["source_env_id"] == "nowhere/Gone-v0"
-    assert ds.stats().successful == 1
+    assert ds.stats().successful == 0 and ds.stats().success_undefined == 1  # no rule: not defined
 
 
 def test_existing_name_needs_force(tmp_path):

@@ -187,7 +187,9 @@ def _write(rd, name, episodes, action_space=None):
 
 
 def test_action_bounds_that_do_not_match_the_env_are_refused(tmp_path, rng):
-    _write(tmp_path, "wide", [_pendulum_episode(rng)], action_space=gym.spaces.Box(-1.0, 1.0, (1,), np.float32))
+    # Actions inside the dataset's own (narrower) bounds: the dataset is consistent, but not with its env.
+    acts = rng.uniform(-1, 1, size=(20, 1)).astype(np.float32)
+    _write(tmp_path, "wide", [_pendulum_episode(rng, actions=acts)], action_space=gym.spaces.Box(-1.0, 1.0, (1,), np.float32))
     r = run("train", "--dataset", "wide", "--sampler", "naive", "--name", "bad5", *TINY, "--run-dir", tmp_path)
     assert r.exit_code == 2 and "action bounds [-1, 1]" in r.output and "Pendulum-v1 has [-2, 2]" in r.output
     assert _no_train_dir(tmp_path, "bad5")
@@ -198,7 +200,8 @@ def test_actions_outside_the_env_bounds_are_refused(tmp_path, rng):
     acts[7] = 3.5
     _write(tmp_path, "out", [_pendulum_episode(rng, actions=acts)])
     r = run("train", "--dataset", "out", "--sampler", "naive", "--name", "bad6", *TINY, "--run-dir", tmp_path)
-    assert r.exit_code == 2 and "1 actions outside Pendulum-v1's bounds" in r.output and "transition 7" in r.output
+    # The dataset records the env's own action space, so the check at the door refuses it (bad data: exit 1).
+    assert r.exit_code == 1 and "episode 0: actions hold 3.5 (component 0) at step 7" in r.output, r.output
     assert _no_train_dir(tmp_path, "bad6")
 
 
@@ -210,10 +213,10 @@ def test_nan_or_inf_in_a_dataset_is_refused_by_train_and_mix(tmp_path, rng, wher
     _write(tmp_path, "good", [_pendulum_episode(rng)])
     _write(tmp_path, "bad", [_pendulum_episode(rng), bad])
     r = run("train", "--dataset", "bad", "--sampler", "naive", "--name", "bad7", *TINY, "--run-dir", tmp_path)
-    assert r.exit_code == 1 and f"episode 1 has NaN or infinite values in its {where}" in r.output
+    assert r.exit_code == 1 and f"episode 1: {where} hold" in r.output and "uses only finite data" in r.output
     assert "Traceback" not in r.output and _no_train_dir(tmp_path, "bad7")
     datasets_before = sorted(p.name for p in (tmp_path / "datasets").iterdir())
     r = run("mix", "--soa", "bad", "--expert", "good", "--ratio", "2:1", "--include-unsuccessful",
             "--run-dir", tmp_path)
-    assert r.exit_code == 1 and "NaN or infinite" in r.output, r.output
+    assert r.exit_code == 1 and "uses only finite data" in r.output, r.output
     assert sorted(p.name for p in (tmp_path / "datasets").iterdir()) == datasets_before  # nothing written

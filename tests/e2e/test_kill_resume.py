@@ -33,7 +33,10 @@ SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 #: Keys whose values differ between runs by nature (clocks, paths, the command line).
 VOLATILE = {"time", "steps_per_s", "created", "date", "elapsed_s", "wall_s", "path", "run_dir", "seconds",
             "started", "finished", "duration_s", "argv", "dataset_path", "train_dir", "git_commit",
-            "train_seconds"}
+            "train_seconds",
+            # the agent file's hash: its bytes include the training's wall-clock timings
+            # (the agent's tensors themselves are compared exactly)
+            "sha256"}
 SEED = 14
 
 
@@ -78,7 +81,8 @@ def killed(args, marker, rng, max_delay=0.3):
 
 def _clean(x, root):
     if isinstance(x, dict):
-        return {k: _clean(v, root) for k, v in x.items() if k not in VOLATILE}
+        # Rates (steps_per_s, env_steps_per_s, ...) are timings, not results.
+        return {k: _clean(v, root) for k, v in x.items() if k not in VOLATILE and not k.endswith("_per_s")}
     if isinstance(x, list):
         return [_clean(v, root) for v in x]
     if isinstance(x, str):

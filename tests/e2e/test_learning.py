@@ -38,7 +38,10 @@ def test_short_cql_run_on_depth_images_beats_its_start(tmp_path):
     collect(CollectConfig(policy="scripted", episodes=20, seed=100, env_options=camera), run)
     mix(MixConfig(soa="random", expert="scripted", ratio="2:1"), run)
     steps = 400
-    result = train(TrainConfig(dataset="mix", sampler="uges", steps=steps, seed=0, n_critics=2, n_quantiles=16,
+    # The running-mean rule, with which this bound was set (the quantile rule's expert budget
+    # gives fewer expert batches in a run this short).
+    result = train(TrainConfig(dataset="mix", sampler="uges", threshold="running-mean", steps=steps, seed=0,
+                               n_critics=2, n_quantiles=16,
                                hidden=[64], batch_size=32, alpha=4.0, lr=1e-3, target_update_interval=100,
                                eval_every=0, eval_episodes=20, checkpoint_every=steps, log_every=100), run)
     start, end = result.first_eval["success_rate"], result.final_eval["success_rate"]

@@ -138,10 +138,19 @@ def scratch(tmp_path_factory):
     return work, env
 
 
-@pytest.mark.parametrize("snippet", SNIPPETS, ids=str)
+#: Snippets that cannot run here (installs, hour-long runs, a display, a cluster) are not
+#: tests: each must carry a marker with its reason, and they are counted, not skipped.
+RUNNABLE = [s for s in SNIPPETS if not s.skip]
+NOT_RUN = [s for s in SNIPPETS if s.skip]
+
+
+def test_snippets_that_are_not_run_say_why():
+    # The two set-up commands are what CI's .ci/run executes; the others are long or need a cluster.
+    assert RUNNABLE and all(s.skip.startswith(SKIP_REASONS) for s in NOT_RUN), [str(s) for s in NOT_RUN]
+
+
+@pytest.mark.parametrize("snippet", RUNNABLE, ids=str)
 def test_snippet_runs_as_printed(snippet, scratch):
-    if snippet.skip:
-        pytest.skip(f"{snippet}: marked skip {snippet.skip}")
     work, env = scratch
     for command in snippet.setup:
         r = subprocess.run(["bash", "-euo", "pipefail", "-c", command], cwd=work, env=env, capture_output=True,

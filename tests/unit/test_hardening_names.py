@@ -91,10 +91,13 @@ def test_run_places_refuse_escaping_names(tmp_path):
     run = RunDir(tmp_path / "run")
     assert run.train_dir("naive-s0") == tmp_path / "run" / "train" / "naive-s0"
     assert run.dataset_path("mix") == tmp_path / "run" / "datasets" / "mix-v0"
-    for bad in ("../../escape", "a/b", str(tmp_path / "abs"), "", ".."):
+    for bad in ("../../escape", "a/b", str(tmp_path / "abs"), "", "..", "a//b", "a/../b", "a/"):
         for place in (run.train_dir, run.agent_dir, run.dataset_path):
+            if bad == "a/b" and place == run.dataset_path:
+                continue  # a Minari namespace: datasets/a/b-v0 (each part checked)
             with pytest.raises(UsageError):
                 place(bad)
+    assert run.dataset_path("a/b") == tmp_path / "run" / "datasets" / "a" / "b-v0"
     assert not (tmp_path / "run").exists() and not (tmp_path / "escape").exists()
 
 

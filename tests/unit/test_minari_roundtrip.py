@@ -150,3 +150,52 @@ def test_info_mix_and_train_find_datasets_in_the_minari_root(minari_root, rng, t
     assert "6" in r.output  # 6 successful of 10, from the infos Minari kept
     r = CliRunner().invoke(app, ["info", "nothing-v3"])
     assert r.exit_code == 1 and "MINARI_DATASETS_PATH" in r.output
+
+
+def test_success_rule_is_undefined_for_a_dense_task_without_a_threshold():
+    from uges_cli.rollout import SuccessRule
+
+    assert SuccessRule()(123.0, {}, True) is None  # complete, but nothing says it succeeded
+    assert SuccessRule()(0.0, {"is_success": True}, False) is True  # a sparse task's own flag
+    assert SuccessRule(10.0)(12.0, {}, True) is True and SuccessRule(10.0)(9.0, {}, True) is False
+
+
+def test_per_step_env_infos_are_stored_and_survive_minari_combine(minari_root, tmp_path):
+    """Monolith's `distance` is kept per step (T+1, as Minari keeps infos), read by Minari and kept by combine."""
+    import minari
+    from typer.testing import CliRunner
+
+    from uges_cli.cli import app
+
+    rd = tmp_path / "run"
+    for policy, seed in (("random", "0"), ("scripted", "0"), ("scripted", "1")):
+        r = CliRunner().invoke(app, ["collect", "--policy", policy, "--episodes", "3", "--seed", seed,
+                                     "--name", f"{policy}{seed}", "--run-dir", str(rd)])
+        assert r.exit_code == 0, r.output
+    ds = open_dataset(rd / "datasets" / "random0-v0")
+    env = gym.make(ds.env_spec)
+    for ep, meta, mine in zip(minari.MinariDataset(rd / "datasets" / "random0-v0" / "data").iterate_episodes(),
+                              ds.episode_metadata(), ds.iter_episodes()):
+        distance = ep.infos["distance"]
+        assert distance.shape == (len(ep.actions) + 1,) and np.isfinite(distance).all()
+        np.testing.assert_array_equal(mine.infos["distance"], distance)  # uges reads them back too
+        _, info = env.reset(seed=int(meta["seed"]))  # the env's own infos, replayed from the stored actions
+        truth = [info["distance"]] + [env.step(a)[4]["distance"] for a in ep.actions]
+        np.testing.assert_array_equal(distance, np.asarray(truth))
+    env.close()
+
+    # `uges mix` carries them on, and Minari's own combine keeps them
+    r = CliRunner().invoke(app, ["mix", "--soa", "scripted1", "--expert", "scripted0", "--ratio", "1:1",
+                                 "--run-dir", str(rd)])
+    assert r.exit_code == 0, r.output
+    mixed = next(open_dataset(rd / "datasets" / "mix-v0").iter_episodes())
+    assert mixed.infos["distance"].shape == (mixed.length + 1,)
+    import shutil
+    for name in ("random0-v0", "mix-v0"):
+        shutil.copytree(rd / "datasets" / name, minari_root / name)
+    combined = minari.combine_datasets([minari.load_dataset("random0-v0"), minari.load_dataset("mix-v0")],
+                                       new_dataset_id="both-v0")
+    for ep in combined.iterate_episodes():
+        assert ep.infos["distance"].shape == (len(ep.actions) + 1,) and "is_success" in ep.infos
+    assert open_dataset(minari_root / "both-v0").stats().successful == open_dataset(
+        rd / "datasets" / "random0-v0").stats().successful + open_dataset(rd / "datasets" / "mix-v0").stats().successful

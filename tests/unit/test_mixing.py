@@ -413,11 +413,21 @@ def test_existing_output_refused_unless_force(tmp_path, sources):
     with pytest.raises(UgesError, match="already exists"):
         run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[2])
     assert snapshot(run) == before and open_dataset(first.path).total_episodes == 6
-    # a sweep checks all its outputs first: sw-e2 exists, so sw-e1 is not written either
-    run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[2], name="sw-e2")
+    # a sweep checks all its outputs first: a different sw-e2 exists, so sw-e1 is not written either
+    run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[2], name="sw-e2", seed=7)
     before = snapshot(run)
     with pytest.raises(UgesError, match="sw-e2-v0 already exists"):
         run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[1, 2], name="sw")
     assert snapshot(run) == before
     _, (again,) = run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[2], force=True)
     assert open_dataset(again.path).total_episodes == 12
+
+
+def test_a_rerun_keeps_outputs_that_are_exactly_this_mix(tmp_path, sources):
+    # A sweep killed after its first output: the rerun keeps that one as it is and writes the rest.
+    run, (e1,) = run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[1], name="sw-e1")
+    before = (e1.path / "data" / "main_data.hdf5").read_bytes()
+    _, results = run_mix(tmp_path, *sources, ratio="5:1", expert_trajectories=[1, 2], name="sw")
+    assert [r.path.name for r in results] == ["sw-e1-v0", "sw-e2-v0"]
+    assert (e1.path / "data" / "main_data.hdf5").read_bytes() == before
+    assert results[0].content_hash == e1.content_hash

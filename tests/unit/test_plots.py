@@ -181,7 +181,9 @@ def test_the_same_report_gives_the_same_bytes(sweep_run, all_formats, tmp_path):
     a = all_formats
     b = report([sweep_run], ALL_FORMATS, out=tmp_path / "again")
     figures = [p for p in a.files if p.suffix in (".png", ".svg", ".pdf")]
-    assert len(figures) == 12
+    # curves, two per-data curves, sweep and the performance profiles, each in the three formats
+    assert {p.stem for p in figures} >= {"curves", "sweep", "profiles"}
+    assert len(figures) == 3 * len({p.stem for p in figures}) == 15
     for pa in figures:
         data = pa.read_bytes()
         assert data == (b.out / pa.name).read_bytes(), pa.name

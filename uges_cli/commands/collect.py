@@ -187,6 +187,7 @@ def collect(
                 **extra_meta,
             },
             force=cfg.force,
+            dataset_id=run.dataset_id_of(dest),
         )
         seconds = time.perf_counter() - t0
     finally:
@@ -332,6 +333,7 @@ def import_dataset(
             "reference_scores": ref_from,
         },
         force=cfg.force,
+        dataset_id=run.dataset_id_of(dest),
     )
     seconds = time.perf_counter() - t0
     run.record(

@@ -22,6 +22,7 @@ sizes, existing outputs) before the first dataset is written.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ from uges_cli.data.mixing import (
 )
 from uges_cli.config.mix import MixConfig
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.fsutil import to_json
 from uges_cli.runs import RunDir, default_author, resolve_dataset
 
 
@@ -96,6 +98,8 @@ class _Plan:
     size: MixSize
     ratio_requested: str
     selections: dict[str, Selection]
+    #: the output already exists with exactly this composition (a rerun after a kill)
+    already_made: bool = False
 
 
 def _open_source(role: str, ref: str, run: RunDir) -> _Source:
@@ -150,15 +154,29 @@ def _plan(cfg: MixConfig, run: RunDir, soa: _Source, expert: _Source) -> list[_P
         for src in (soa, expert):
             if dest.resolve() == src.path.resolve():
                 raise UsageError(f"the output {dest} is the {src.label}: choose another --name")
-        if dest.exists() and not cfg.force:
-            raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
         selections = {
             src.role: select_episodes(src.success, n, seed=cfg.seed, role=src.role,
                                       include_unsuccessful=cfg.include_unsuccessful)
             for src, n in ((soa, size.soa), (expert, size.expert))
         }
-        plans.append(_Plan(dest, size, requested, selections))
+        plan = _Plan(dest, size, requested, selections)
+        if dest.exists() and not cfg.force:
+            # The same mix of the same sources (a sweep killed part-way and run again) is kept
+            # as it is; anything else under that name is refused, before anything is written.
+            if not _is_this_mix(dest, _composition(plan, cfg, [soa, expert])):
+                raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
+            plan.already_made = True
+        plans.append(plan)
     return plans
+
+
+def _is_this_mix(dest: Path, composition: dict[str, Any]) -> bool:
+    """Whether the dataset at ``dest`` is a complete mix with exactly this composition."""
+    try:
+        made = open_dataset(dest).uges.get("composition")
+    except UgesError:
+        return False
+    return made == json.loads(to_json(composition))
 
 
 def _composition(plan: _Plan, cfg: MixConfig, sources: list[_Source]) -> dict[str, Any]:
@@ -248,6 +266,12 @@ def mix(
     results = []
     for plan in plans:
         composition = _composition(plan, cfg, sources)
+        if plan.already_made:
+            made = open_dataset(plan.dest)
+            if not _recorded(run, plan.dest):
+                _record(run, cfg, sources, plan, composition, made.content_hash, made.stats())
+            results.append(MixResult(plan.dest, made.content_hash, made.stats(), composition, 0.0))
+            continue
         total = sum(len(s) for s in plan.selections.values())
         done = [0]
 
@@ -279,20 +303,34 @@ def mix(
             ref_max_score=meta.get("ref_max_score"),
             uges_metadata={"source_policy": "mix", "seed": cfg.seed, "composition": composition},
             force=cfg.force,
+            dataset_id=run.dataset_id_of(plan.dest),
         )
         seconds = time.perf_counter() - t0
-        run.record(
-            "mix",
-            config=asdict(cfg),
-            inputs={
-                src.role: {"dataset": str(src.path), "dataset_id": src.reader.dataset_id,
-                           "content_hash": src.reader.content_hash or None}
-                for src in sources
-            },
-            outputs={"dataset": str(plan.dest.relative_to(run.path)), "content_hash": digest},
-            composition=composition,
-            selected={role: sel.indices.tolist() for role, sel in plan.selections.items()},
-            stats=stats.to_dict(),
-        )
+        _record(run, cfg, sources, plan, composition, digest, stats)
         results.append(MixResult(plan.dest, digest, stats, composition, seconds))
     return results
+
+
+def _recorded(run: RunDir, dest: Path) -> bool:
+    """Whether the manifest has a ``mix`` entry that wrote ``dest``."""
+    rel = str(dest.relative_to(run.path))
+    return any(e.get("command") == "mix" and (e.get("outputs") or {}).get("dataset") == rel
+               for e in run.manifest().get("entries", []))
+
+
+def _record(run: RunDir, cfg: MixConfig, sources: list[_Source], plan: _Plan, composition: dict[str, Any],
+            digest: str, stats: DatasetStats) -> None:
+    """The manifest entry of one mix output."""
+    run.record(
+        "mix",
+        config=asdict(cfg),
+        inputs={
+            src.role: {"dataset": str(src.path), "dataset_id": src.reader.dataset_id,
+                       "content_hash": src.reader.content_hash or None}
+            for src in sources
+        },
+        outputs={"dataset": str(plan.dest.relative_to(run.path)), "content_hash": digest},
+        composition=composition,
+        selected={role: sel.indices.tolist() for role, sel in plan.selections.items()},
+        stats=stats.to_dict(),
+    )

@@ -13,7 +13,7 @@ from uges_cli.errors import UsageError
 ALGOS = ("auto", "discrete-cql", "cql-sac")
 #: Options that only one learner reads (a non-default value for the other is an error).
 DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
-CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction", "precision")
+CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction")
 #: Config fields that may differ between a run and its resume.
 RESUMABLE_CHANGES = ("steps", "resume", "force", "loggers")
 #: A training run's name becomes a folder of RUN/train: one word, no path separators.
@@ -123,8 +123,8 @@ class TrainConfig:
     actor_reduction: str = option(
         "min", help="cql-sac: the actor maximises the min (pessimistic) or the mean of the M critics.")
     precision: str = option(
-        "auto", help="cql-sac: auto | fp32 | bf16 for the conservative term's sampled actions "
-                     "(auto: bf16 on CPUs with AVX512-BF16/AMX).")
+        "auto", help="auto | fp32 | bf16: cql-sac's conservative term's sampled actions, discrete-cql's "
+                     "image encoders (auto: bf16 on CPUs with AVX512-BF16/AMX, else fp32).")
     eval_every: int = option(5000, help="Steps between online evaluations (0: start and end only).", minimum=0)
     eval_episodes: int = option(20, positive=True)
     checkpoint_every: int = option(5000, positive=True)
@@ -195,7 +195,8 @@ class TrainConfig:
         return replace(self, algo=algo, **filled)
 
     def run_name(self, dataset_name: str) -> str:
-        return self.name or f"{dataset_name}-{self.sampler}-s{self.seed}"
+        # A namespaced dataset (monolith/expert) names a flat folder: monolith-expert-uges-s0.
+        return self.name or f"{dataset_name.replace('/', '-')}-{self.sampler}-s{self.seed}"
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":

@@ -67,6 +67,45 @@ def provenance(env_spec: gym.envs.registration.EnvSpec | None) -> dict[str, Any]
     return out
 
 
+def numeric_infos(info: dict) -> dict[str, Any]:
+    """The entries of one step's ``info`` that a dataset keeps: real scalars (bool, int, float).
+
+    The success keys are left out: a stored episode's ``is_success`` follows its label.
+    """
+    out = {}
+    for k, v in info.items():
+        if k in SUCCESS_INFO_KEYS or not isinstance(k, str):
+            continue
+        if isinstance(v, (bool, int, float, np.bool_, np.integer, np.floating)) or (
+                isinstance(v, np.ndarray) and v.ndim == 0 and v.dtype.kind in "biuf"):
+            out[k] = v
+    return out
+
+
+def infos_arrays(per_step: list[dict]) -> dict[str, np.ndarray]:
+    """``{key: [T+1]}`` from T+1 filtered infos; a key missing at some step reads NaN there.
+
+    MuJoCo envs report their reward terms only on steps, not on reset, so a key
+    present on some steps only is kept with NaN where the env did not report it.
+    """
+    keys = sorted({k for info in per_step for k in info})
+    out = {}
+    for k in keys:
+        if all(k in info for info in per_step):
+            out[k] = np.asarray([info[k] for info in per_step])
+        else:
+            out[k] = np.asarray([float(info.get(k, np.nan)) for info in per_step], dtype=np.float64)
+    return out
+
+
+def stored_infos(infos: Any, length: int) -> dict[str, np.ndarray]:
+    """The per-step infos read from a dataset that an :class:`Episode` carries on (not the success flags)."""
+    if not isinstance(infos, dict):
+        return {}
+    return {k: np.asarray(v) for k, v in infos.items()
+            if k not in SUCCESS_INFO_KEYS and isinstance(v, np.ndarray) and v.ndim == 1 and len(v) == length + 1}
+
+
 def step_infos(ep: Episode) -> dict[str, np.ndarray]:
     """The per-step ``infos`` an episode is stored with: T+1 entries (the reset's, then each step's).
 

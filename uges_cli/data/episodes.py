@@ -45,6 +45,9 @@ class Episode:
             no success (a dense task collected without ``--success-return``).
         seed: the ``reset`` seed, when known.
         extra: per-episode metadata kept as is (str/int/float/bool values).
+        infos: the env's numeric per-step infos, ``{key: [T+1]}`` (the reset's, then each
+            step's), e.g. Monolith's ``distance``; stored in the dataset's ``infos`` group.
+            The success flags (``is_success``) are not here: they follow ``success``.
     """
 
     observations: np.ndarray
@@ -56,6 +59,7 @@ class Episode:
     success: bool | None
     seed: int | None = None
     extra: dict = field(default_factory=dict)
+    infos: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.actions)
@@ -66,6 +70,9 @@ class Episode:
         for name in ("rewards", "terminations", "truncations"):
             if len(getattr(self, name)) != n:
                 raise InvalidEpisode(f"has {len(getattr(self, name))} {name} for {n} actions")
+        for key, values in self.infos.items():
+            if len(values) != n + 1:
+                raise InvalidEpisode(f"has {len(values)} entries of infos/{key} for {n} actions (needs {n + 1})")
 
     @property
     def length(self) -> int:

@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterator
 import gymnasium as gym
 import numpy as np
 
-from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS  # info keys read as an episode's success, in order
+from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, stored_infos  # success info keys, in order
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_io import DatasetReader, episodes_with_infos, is_dataset_dir, minari_local_path, open_dataset
 from uges_cli.envs.make import make_env
@@ -284,6 +284,7 @@ def relabelled_episodes(
                 success=rule(ep_return, last_info, complete),
                 seed=int(meta["seed"]) if meta.get("seed") is not None else None,
                 extra=extra,
+                infos=stored_infos(raw.infos, len(raw.actions)),
             )
         except ValueError as exc:
             raise UgesError(f"{reader.path}: episode {i} is malformed ({exc})") from None

@@ -41,7 +41,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, fill_derived, provenance, step_infos
+from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, fill_derived, provenance, step_infos, stored_infos
 from uges_cli.data.episodes import Episode, InvalidEpisode
 from uges_cli.errors import UgesError
 from uges_cli.fsutil import atomic_dir, hdf5_room, release_reserve, reserve_space
@@ -71,12 +71,16 @@ def _minari():
 def dataset_id_for(name: str) -> str:
     """The Minari id for a dataset name: ``scripted`` -> ``scripted-v0``; ``mix-v2`` stays.
 
+    A Minari namespace may precede the name (``monolith/expert`` -> ``monolith/expert-v0``,
+    stored at ``datasets/monolith/expert-v0``); each ``/``-separated part is checked.
+
     Raises:
         UgesError: the name has characters Minari ids do not allow.
     """
-    if not _NAME_RE.match(name):
+    if not all(_NAME_RE.match(part) for part in name.split("/")):
         raise UgesError(
-            f"invalid dataset name {name!r}: use letters, digits, '-' and '_' (starting with a letter or digit)"
+            f"invalid dataset name {name!r}: use letters, digits, '-' and '_' (starting with a letter or digit), "
+            f"optionally after a namespace, as in 'namespace/name'"
         )
     return name if _VERSION_RE.search(name) else f"{name}-v0"
 
@@ -210,6 +214,7 @@ def write_dataset(
     ref_max_score: float | None = None,
     uges_metadata: dict[str, Any] | None = None,
     force: bool = False,
+    dataset_id: str | None = None,
 ) -> tuple[str, DatasetStats]:
     """Write ``episodes`` as a Minari dataset at ``dest`` (its name is the dataset id).
 
@@ -228,6 +233,7 @@ def write_dataset(
         ref_min_score, ref_max_score: reference returns for normalised scores.
         uges_metadata: extra facts stored under metadata.json's ``uges`` key.
         force: replace an existing dataset.
+        dataset_id: the Minari id, for a namespaced one (``monolith/expert-v0``); default ``dest``'s name.
 
     Returns:
         The content hash and the counts of what was written.
@@ -237,7 +243,7 @@ def write_dataset(
     """
     _, MinariStorage, EpisodeBuffer = _minari()
     dest = Path(dest).absolute()  # MinariStorage mishandles relative paths
-    dataset_id = dest.name
+    dataset_id = dataset_id or dest.name
     stats = DatasetStats()
     digest = _ContentHash()
     with atomic_dir(dest, force=force, what="dataset") as tmp:
@@ -483,6 +489,7 @@ class DatasetReader:
                         success=bool(m["success"]) if "success" in m else None,
                         seed=int(m["seed"]) if m.get("seed") is not None else None,
                         extra=extra,
+                        infos=stored_infos(ep.get("infos"), len(ep["actions"])),
                     )
                 except InvalidEpisode as exc:  # e.g. as many observations as actions
                     raise UgesError(f"dataset {self.dataset_id}: episode {i} {exc.problem}") from None

@@ -224,11 +224,12 @@ def check_transitions(t, lengths: np.ndarray, observation_space, action_space, w
         where_step = ""
         if " at step " in problem:
             head, _, tail = problem.partition(" at step ")
-            flat = int(tail.split()[0])
+            digits = len(tail) - len(tail.lstrip("0123456789"))
+            flat = int(tail[:digits])
             if step_of is not None:
                 ep = step_of(flat)
-                where_step = f"episode {ep}: {head} at step {flat - int(obs_rows[ep])}{tail[len(str(flat)):]}"
+                where_step = f"episode {ep}: {head} at step {flat - int(obs_rows[ep])}{tail[digits:]}"
             else:
                 ep, step = locate(flat)
-                where_step = f"episode {ep}: {head} at step {step}{tail[len(str(flat)):]}"
+                where_step = f"episode {ep}: {head} at step {step}{tail[digits:]}"
         raise InvalidDataset(f"{where}: {where_step or problem}")
