@@ -23,10 +23,10 @@ import sys
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch
+from run_compare import clean, h5_items, tensors
 
 UGES = [sys.executable, "-c", "from uges_cli.cli import main; main()"]
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
@@ -79,38 +79,6 @@ def killed(args, marker, rng, max_delay=0.3):
 # --------------------------------------------------------------------------- comparison
 
 
-def _clean(x, root):
-    if isinstance(x, dict):
-        # Rates (steps_per_s, env_steps_per_s, ...) are timings, not results.
-        return {k: _clean(v, root) for k, v in x.items() if k not in VOLATILE and not k.endswith("_per_s")}
-    if isinstance(x, list):
-        return [_clean(v, root) for v in x]
-    if isinstance(x, str):
-        return x.replace(str(root), "<RUN>")
-    return x
-
-
-def _h5(path):
-    out = {}
-    with h5py.File(path, "r") as f:
-        def visit(name, obj):
-            attrs = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in obj.attrs.items()}
-            out[name] = (np.asarray(obj[()]) if isinstance(obj, h5py.Dataset) else None, attrs)
-        f.visititems(visit)
-    return out
-
-
-def _tensors(obj, prefix=""):
-    if isinstance(obj, torch.Tensor):
-        yield prefix, obj
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _tensors(v, f"{prefix}/{k}")
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            yield from _tensors(v, f"{prefix}/{i}")
-
-
 def assert_same_run(a: Path, b: Path, skip=("manifest.json",)):
     """Every output file of ``a`` exists in ``b`` with equal content (timings and paths aside), and vice versa."""
     def files(root):
@@ -123,24 +91,24 @@ def assert_same_run(a: Path, b: Path, skip=("manifest.json",)):
     for rel in sorted(fa):
         pa, pb = a / rel, b / rel
         if rel.suffix == ".hdf5":
-            ia, ib = _h5(pa), _h5(pb)
+            ia, ib = h5_items(pa), h5_items(pb)
             assert set(ia) == set(ib), rel
             for k in ia:
                 (xa, aa), (xb, ab) = ia[k], ib[k]
-                assert _clean(aa, a) == _clean(ab, b), f"{rel}:{k} attrs"
+                assert clean(aa, a, VOLATILE, drop_rates=True) == clean(ab, b, VOLATILE, drop_rates=True), f"{rel}:{k} attrs"
                 if xa is not None:
                     assert xa.dtype == xb.dtype and np.array_equal(xa, xb, equal_nan=xa.dtype.kind == "f"), f"{rel}:{k}"
         elif rel.suffix == ".pt":
-            ta, tb = dict(_tensors(torch.load(pa, weights_only=True))), dict(_tensors(torch.load(pb, weights_only=True)))
+            ta, tb = dict(tensors(torch.load(pa, weights_only=True))), dict(tensors(torch.load(pb, weights_only=True)))
             assert set(ta) == set(tb), rel
             for k in ta:
                 assert ta[k].dtype == tb[k].dtype and torch.equal(ta[k], tb[k]), f"{rel}:{k}"
         elif rel.suffix == ".jsonl":
-            la = [_clean(json.loads(x), a) for x in pa.read_text().splitlines() if x.strip()]
-            lb = [_clean(json.loads(x), b) for x in pb.read_text().splitlines() if x.strip()]
+            la = [clean(json.loads(x), a, VOLATILE, drop_rates=True) for x in pa.read_text().splitlines() if x.strip()]
+            lb = [clean(json.loads(x), b, VOLATILE, drop_rates=True) for x in pb.read_text().splitlines() if x.strip()]
             assert la == lb, f"{rel}: first differing line {next(i for i, (x, y) in enumerate(zip(la + [None], lb + [None])) if x != y)}"
         elif rel.suffix == ".json":
-            assert _clean(json.loads(pa.read_text()), a) == _clean(json.loads(pb.read_text()), b), rel
+            assert clean(json.loads(pa.read_text()), a, VOLATILE, drop_rates=True) == clean(json.loads(pb.read_text()), b, VOLATILE, drop_rates=True), rel
         elif rel.suffix == ".csv":
             assert pa.read_text() == pb.read_text(), rel
 

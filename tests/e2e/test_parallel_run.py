@@ -16,10 +16,10 @@ import signal
 import sys
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch
+from run_compare import clean, h5_items, tensors
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
@@ -40,37 +40,6 @@ VOLATILE = {"time", "steps_per_s", "checkpoint", "created", "date", "elapsed_s",
             "run_dir", "seconds", "started", "finished", "duration_s"}
 
 
-def _clean(x, root):
-    if isinstance(x, dict):
-        return {k: _clean(v, root) for k, v in x.items() if k not in VOLATILE}
-    if isinstance(x, list):
-        return [_clean(v, root) for v in x]
-    if isinstance(x, str):
-        return x.replace(str(root), "<RUN>")
-    return x
-
-
-def _h5(path):
-    out = {}
-    with h5py.File(path, "r") as f:
-        def visit(name, obj):
-            attrs = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in obj.attrs.items()}
-            out[name] = (np.asarray(obj[()]) if isinstance(obj, h5py.Dataset) else None, attrs)
-        f.visititems(visit)
-    return out
-
-
-def _tensors(obj, prefix=""):
-    if isinstance(obj, torch.Tensor):
-        yield prefix, obj
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _tensors(v, f"{prefix}/{k}")
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            yield from _tensors(v, f"{prefix}/{i}")
-
-
 def differences(a: Path, b: Path) -> list[str]:
     """What differs between run directories ``a`` and ``b`` (empty: identical up to timings and paths).
 
@@ -87,29 +56,29 @@ def differences(a: Path, b: Path) -> list[str]:
         if not fb.exists():
             problems.append(f"missing in B: {rel}")
         elif fa.suffix == ".hdf5":
-            ia, ib = _h5(fa), _h5(fb)
+            ia, ib = h5_items(fa), h5_items(fb)
             for k in set(ia) | set(ib):
                 if k not in ia or k not in ib:
                     problems.append(f"{rel}:{k} in one only")
                     continue
                 (xa, aa), (xb, ab) = ia[k], ib[k]
-                if _clean(aa, a) != _clean(ab, b):
+                if clean(aa, a, VOLATILE) != clean(ab, b, VOLATILE):
                     problems.append(f"{rel}:{k} attributes differ")
                 if xa is not None and not (xa.dtype == xb.dtype and xa.shape == xb.shape and np.array_equal(
                         xa, xb, equal_nan=xa.dtype.kind == "f")):
                     problems.append(f"{rel}:{k} data differ")
         elif fa.suffix == ".pt":
-            da = dict(_tensors(torch.load(fa, weights_only=True)))
-            db = dict(_tensors(torch.load(fb, weights_only=True)))
+            da = dict(tensors(torch.load(fa, weights_only=True)))
+            db = dict(tensors(torch.load(fb, weights_only=True)))
             if set(da) != set(db) or any(da[k].dtype != db[k].dtype or not torch.equal(da[k], db[k]) for k in da):
                 problems.append(f"{rel}: tensors differ")
         elif fa.suffix == ".jsonl":
-            la, lb = ([_clean(json.loads(line), r) for line in f.read_text().splitlines() if line.strip()]
+            la, lb = ([clean(json.loads(line), r, VOLATILE) for line in f.read_text().splitlines() if line.strip()]
                       for f, r in ((fa, a), (fb, b)))
             if la != lb:
                 problems.append(f"{rel}: lines differ")
         elif fa.suffix == ".json":
-            if _clean(json.loads(fa.read_text()), a) != _clean(json.loads(fb.read_text()), b):
+            if clean(json.loads(fa.read_text()), a, VOLATILE) != clean(json.loads(fb.read_text()), b, VOLATILE):
                 problems.append(f"{rel}: differs")
         elif fa.suffix == ".csv" and fa.read_text() != fb.read_text():
             problems.append(f"{rel}: differs")

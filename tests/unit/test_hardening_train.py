@@ -6,6 +6,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from run_compare import tensors
 from conftest import make_episode, write_synthetic
 from typer.testing import CliRunner
 
@@ -106,21 +107,12 @@ def test_killed_before_first_checkpoint_a_plain_rerun_works(run):
     (t / "metrics.jsonl").write_text((run / "train" / "ref" / "metrics.jsonl").read_text().splitlines()[0] + "\n")
     r = _train(run, "--name", "t")
     assert r.exit_code == 0, r.output
-    a = dict(_tensors(torch.load(run / "train" / "ref" / "last.pt", weights_only=True)["learner"]))
-    b = dict(_tensors(torch.load(t / "last.pt", weights_only=True)["learner"]))
+    a = dict(tensors(torch.load(run / "train" / "ref" / "last.pt", weights_only=True)["learner"]))
+    b = dict(tensors(torch.load(t / "last.pt", weights_only=True)["learner"]))
     assert a.keys() == b.keys() and len(a) > 0
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def _tensors(obj, prefix=""):
-    if isinstance(obj, torch.Tensor):
-        yield prefix, obj
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _tensors(v, f"{prefix}/{k}")
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            yield from _tensors(v, f"{prefix}/{i}")
 
 
 def test_library_callers_get_the_same_guard(run):
