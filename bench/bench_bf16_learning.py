@@ -1,20 +1,31 @@
-"""Does bfloat16 in CQL-SAC's sampled-action pass change learning? fp32 against bf16, same seeds.
+"""Do bfloat16 and the chunked critic pass change CQL-SAC's learning? Same seeds, side by side.
 
-    python bench/bench_bf16_learning.py [--dataset PATH] [--seeds 0 1 2] [--steps 2000] [...]
+    python bench/bench_bf16_learning.py [--dataset PATH] [--seeds 0 1 2] [--steps 2000]
+        [--variants ref-fp32 fp32 ref-bf16 bf16] [...]
 
 Without ``--dataset`` it builds the learning test's Pendulum-v1 dataset (30 episodes
 of a noisy swing-up controller, tests/e2e/test_learning.py) and trains the test's
 configuration. With ``--dataset`` (any continuous uges dataset, e.g. a recipe's
-mix) it trains the given configuration on it. Each seed runs once with
-``--precision fp32`` and once with ``--precision bf16``; the table shows the eval
-returns along the way and the mean over seeds. The two columns differ only in the
-arithmetic of the conservative term's sampled actions, so a learning curve that
-is "unchanged" means the difference is within the seed-to-seed spread.
+mix) it trains the given configuration on it. Each seed runs once per variant:
+
+  ref-fp32   the previous implementation (``sampled_pass="autograd"``), float32
+  fp32       the chunked pass (``sampled_pass="chunked"``, what ``auto`` picks on CPU at
+             the paper's sizes; forced here, since at the learning test's small
+             sizes ``auto`` keeps the reference), float32
+  ref-bf16   the previous implementation, the sampled-action pass in bfloat16
+  bf16       the chunked pass, bfloat16 (what ``--precision auto`` picks on CPUs with fast bf16)
+
+The table shows the mean eval return over seeds along the way, each variant's
+difference from ``ref-fp32``, and the seed-to-seed spread of ``ref-fp32``. The
+variants differ only in how the critics' passes are computed, so a learning curve
+that is "unchanged" means the differences are within that spread.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -24,13 +35,35 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 from uges_cli.commands.train import TrainConfig, train
 from uges_cli.metrics_log import read_metrics
-from uges_cli.data.minari_io import write_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.rollout import SuccessRule, collect_episodes
 from uges_cli.runs import RunDir
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "e2e"))
+
+# variant -> (--precision, CQLSACConfig.sampled_pass)
+VARIANTS = {"ref-fp32": ("fp32", "autograd"), "fp32": ("fp32", "chunked"),
+            "ref-bf16": ("bf16", "autograd"), "bf16": ("bf16", "chunked")}
+
+
+@contextlib.contextmanager
+def sampled_pass(value: str):
+    """Train with ``CQLSACConfig.sampled_pass = value`` (``uges train`` has no option for it:
+    the reference implementation is kept for benchmarks, not for users)."""
+    original = CQLSACLearner.__init__
+
+    def init(self, obs_dim, action_low, action_high, config=None):
+        config = dataclasses.replace(config or CQLSACConfig(), sampled_pass=value)
+        original(self, obs_dim, action_low, action_high, config)
+
+    CQLSACLearner.__init__ = init
+    try:
+        yield
+    finally:
+        CQLSACLearner.__init__ = original
 
 
 def pendulum_dataset(run: RunDir) -> str:
@@ -64,33 +97,40 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--actor-lr", type=float, default=1e-3)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     with tempfile.TemporaryDirectory() as tmp:
         run = RunDir(Path(tmp))
         dataset = str(a.dataset) if a.dataset else pendulum_dataset(run)
-        curves: dict[str, list[list[float]]] = {"fp32": [], "bf16": []}
+        curves: dict[str, list[list[float]]] = {v: [] for v in a.variants}
         steps: list[int] = []
         for seed in a.seeds:
-            for precision in ("fp32", "bf16"):
+            for variant in a.variants:
+                precision, how = VARIANTS[variant]
                 cfg = TrainConfig(dataset=dataset, sampler=a.sampler, steps=a.steps, seed=seed,
                                   n_critics=a.critics, hidden=a.hidden, batch_size=a.batch,
                                   n_action_samples=a.action_samples, gamma=a.gamma, lr=a.lr, actor_lr=a.actor_lr,
                                   precision=precision, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
-                                  checkpoint_every=a.steps, log_every=a.eval_every, name=f"{precision}-s{seed}")
-                res = train(cfg, run)
+                                  checkpoint_every=a.steps, log_every=a.eval_every, name=f"{variant}-s{seed}")
+                with sampled_pass(how):
+                    res = train(cfg, run)
                 evals = [r for r in read_metrics(res.path / "metrics.jsonl") if r["kind"] == "eval"]
                 steps = [r["step"] for r in evals]
-                curves[precision].append([r["return_mean"] for r in evals])
-                print(f"seed {seed} {precision}: " + " ".join(f"{s}:{v:.0f}" for s, v in zip(steps, curves[precision][-1]))
+                curves[variant].append([r["return_mean"] for r in evals])
+                print(f"seed {seed} {variant}: " + " ".join(f"{s}:{v:.0f}" for s, v in zip(steps, curves[variant][-1]))
                       + f"  ({res.steps_per_s:.1f} steps/s)", flush=True)
-        print(f"\nmean eval return over seeds {a.seeds} (dataset {dataset})")
-        print(f"{'step':>7} {'fp32':>9} {'bf16':>9} {'bf16-fp32':>10} {'seed spread (fp32 std)':>24}")
+        base = a.variants[0]
+        others = a.variants[1:]
+        print(f"\nmean eval return over seeds {a.seeds} (dataset {dataset}); differences from {base}")
+        print(f"{'step':>7} " + " ".join(f"{v:>9}" for v in a.variants) + " "
+              + " ".join(f"{v + '-' + base:>18}" for v in others) + f" {'seed spread (' + base + ' std)':>28}")
         for i, s in enumerate(steps):
-            f = [c[i] for c in curves["fp32"]]
-            b = [c[i] for c in curves["bf16"]]
-            spread = statistics.pstdev(f) if len(f) > 1 else float("nan")
-            print(f"{s:>7} {np.mean(f):>9.1f} {np.mean(b):>9.1f} {np.mean(b) - np.mean(f):>10.1f} {spread:>24.1f}")
+            mean = {v: float(np.mean([c[i] for c in curves[v]])) for v in a.variants}
+            ref = [c[i] for c in curves[base]]
+            spread = statistics.pstdev(ref) if len(ref) > 1 else float("nan")
+            print(f"{s:>7} " + " ".join(f"{mean[v]:>9.1f}" for v in a.variants) + " "
+                  + " ".join(f"{mean[v] - mean[base]:>18.1f}" for v in others) + f" {spread:>28.1f}")
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ import torch
 import uges_cli  # noqa: F401
 from uges_cli.agents.qrdqn_agent import load_agent
 from uges_cli.agents.qrdqn_online import SOAConfig, train_soa
-from uges_cli.data.minari_io import write_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.envs.make import make_env
 from uges_cli.policies import make_policy
 from uges_cli.rollout import SuccessRule, collect_episodes

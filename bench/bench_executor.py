@@ -1,18 +1,22 @@
 """``uges demo`` serial, with ``--jobs 2`` and on a local Ray instance, side by side (run by hand, not in CI).
 
-    python bench/bench_executor.py [--jobs 2] [--set train.steps=500] [--keep DIR]
+    python bench/bench_executor.py [--jobs 2] [--grid] [--set train.steps=500] [--keep DIR]
 
-1. ``uges demo --jobs 1`` from nothing: the whole command, and within it the
-   datasets (collect and mix, always serial) and the grid (the cells).
-2. ``--jobs N`` and 3. ``--executor ray --jobs N`` on copies of that run's
-   datasets (so collect and mix are skipped and each measures its grid alone;
-   the whole command is then datasets + grid).
-4. Ray's start-up cost: ``ray.init`` + ``ray.shutdown`` of the same local instance, alone.
+1. ``uges demo --jobs 1``, ``--jobs N`` and ``--executor ray --jobs N``, each
+   from nothing: the whole command, as a user runs it (the datasets are tasks
+   of the same graph as the cells, so with N jobs the two collections run side
+   by side, the mixes N at a time, and cells start as soon as their mix is
+   there). The serial run's step lines also give its datasets' time.
+2. With ``--grid``, also ``--jobs N`` and ray on copies of the serial run's
+   datasets (collect and mix skipped): the cells alone, against the serial
+   run's whole time less its datasets.
+3. Ray's start-up cost: ``ray.init`` + ``ray.shutdown`` of the same local
+   instance, alone (the ray run starts its first dataset while Ray starts).
 
-Prints wall times, the speed-ups over serial, and whether the three runs'
+Prints wall times, the speed-ups over serial, and whether the runs'
 evaluations and final checkpoints are identical (they must be). Each run is a
-fresh ``uges`` process, as a user starts it. The grid's speed-up is bounded by
-the cores actually free: on a machine shared with other work, say so with the
+fresh ``uges`` process, as a user starts it. The speed-up is bounded by the
+cores actually free: on a machine shared with other work, say so with the
 figures.
 """
 
@@ -80,38 +84,53 @@ def results(run: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--grid", action="store_true", help="Also time the cells alone, on copies of the datasets.")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                    help="Override a demo value in all three runs (e.g. train.steps=500 for a quick look).")
+                    help="Override a demo value in all runs (e.g. train.steps=500 for a quick look).")
     ap.add_argument("--keep", type=Path, default=None, help="Keep the runs in this folder.")
     args = ap.parse_args()
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench-executor-"))
     root.mkdir(parents=True, exist_ok=True)
     sets = [a for s in args.sets for a in ("--set", s)]
+    modes = {"serial": ["--jobs", "1"], f"jobs{args.jobs}": ["--jobs", str(args.jobs)],
+             "ray": ["--executor", "ray", "--jobs", str(args.jobs)]}
 
-    serial_run = root / "serial"
-    shutil.rmtree(serial_run, ignore_errors=True)
-    t_serial = uges(["demo", "--run-dir", str(serial_run), "--jobs", "1", *sets], root / "serial.log")
-    t_data = dataset_seconds(root / "serial.log")
-    grid = {"serial": t_serial - t_data}
-    for name, extra in ((f"jobs{args.jobs}", []), ("ray", ["--executor", "ray"])):
+    whole: dict[str, float] = {}
+    for name, extra in modes.items():
         run = root / name
         shutil.rmtree(run, ignore_errors=True)
-        datasets_only(serial_run, run)
-        grid[name] = uges(["demo", "--run-dir", str(run), "--jobs", str(args.jobs), *extra, *sets], root / f"{name}.log")
+        whole[name] = uges(["demo", "--run-dir", str(run), *extra, *sets], root / f"{name}.log")
+    t_data = dataset_seconds(root / "serial.log")
+    grid: dict[str, float] = {"serial": whole["serial"] - t_data}
+    if args.grid:
+        for name, extra in modes.items():
+            if name == "serial":
+                continue
+            run = root / f"{name}-grid"
+            shutil.rmtree(run, ignore_errors=True)
+            datasets_only(root / "serial", run)
+            grid[name] = uges(["demo", "--run-dir", str(run), *extra, *sets], root / f"{name}-grid.log")
     t_ray = ray_startup(args.jobs)
 
-    ref = results(serial_run)
-    same = {name: results(root / name) == ref for name in grid if name != "serial"}
+    ref = results(root / "serial")
+    runs = [name for name in whole if name != "serial"] + [f"{name}-grid" for name in grid if name != "serial"]
+    same = {name: results(root / name) == ref for name in runs}
+    jobs = f"jobs{args.jobs}"
     print(f"uges demo on {os.cpu_count()} cores (load average at the end: "
           f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}), runs in {root}")
-    print(f"  datasets (collect + mix, serial in every mode): {t_data:6.1f} s")
-    print(f"  {'mode':<10} {'grid s':>8} {'whole demo s':>13} {'grid speed-up':>14} {'whole speed-up':>15}  identical")
-    for name, g in grid.items():
-        whole = g + t_data
-        print(f"  {name:<10} {g:8.1f} {whole:13.1f} {grid['serial'] / g:13.2f}x {(grid['serial'] + t_data) / whole:14.2f}x"
-              f"  {'(reference)' if name == 'serial' else same[name]}")
+    print(f"  serial datasets (collect + mix, from its step lines): {t_data:6.1f} s")
+    print(f"  {'mode':<10} {'whole demo s':>13} {'speed-up':>9}  identical")
+    for name, w in whole.items():
+        tag = "(reference)" if name == "serial" else same[name]
+        print(f"  {name:<10} {w:13.1f} {whole['serial'] / w:8.2f}x  {tag}")
+    print(f"  ray vs --jobs {args.jobs}, whole demo: {whole['ray'] / whole[jobs] - 1:+.1%}")
+    if args.grid:
+        print("  cells alone (datasets copied; serial: whole less its datasets):")
+        for name, g in grid.items():
+            tag = "(reference)" if name == "serial" else same[f"{name}-grid"]
+            print(f"  {name:<10} {g:13.1f} {grid['serial'] / g:8.2f}x  {tag}")
+        print(f"  ray vs --jobs {args.jobs}, cells alone: {grid['ray'] / grid[jobs] - 1:+.1%}")
     print(f"  ray start-up (ray.init + shutdown of a {args.jobs}-CPU local instance, alone): {t_ray:.1f} s")
-    print(f"  ray grid vs --jobs {args.jobs}: {grid['ray'] / grid[f'jobs{args.jobs}'] - 1:+.1%}")
     if not all(same.values()):
         sys.exit("results differ between modes")
     if args.keep is None:

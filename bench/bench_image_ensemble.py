@@ -45,7 +45,7 @@ from torch import Tensor, nn
 
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.data.episodes import Episode
-from uges_cli.data.minari_io import write_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.data.replay import ReplayData
 
 BASELINE = Path(__file__).resolve().parents[2] / "shared" / "tools" / "d3rlpy-baseline"

@@ -36,8 +36,9 @@ from pathlib import Path
 import numpy as np
 import torch  # imported before measuring: its own memory is not the dataset's
 from uges_cli.data.replay import ReplayData, check_finite, split_roles
-from uges_cli.data.minari_io import _minari, open_dataset
-_minari()  # minari and h5py imported before measuring, for the same reason
+from uges_cli.data.minari_ids import minari_modules
+from uges_cli.data.minari_read import open_dataset
+minari_modules()  # minari and h5py imported before measuring, for the same reason
 from uges_cli.data.transitions import flatten
 
 def rss_kb():
@@ -71,7 +72,7 @@ print(json.dumps({"which": which, "seconds": secs, "peak_above_start_mb": (peak 
 
 def write(root: Path, obs: str, scale: float) -> Path:
     from uges_cli.data.episodes import Episode
-    from uges_cli.data.minari_io import write_dataset
+    from uges_cli.data.minari_write import write_dataset
 
     rng = np.random.default_rng(0)
     shape, space = ((7,), gym.spaces.Box(-np.inf, np.inf, (7,), np.float32)) if obs == "state" else \

@@ -51,7 +51,8 @@ def _imports():
 
     import uges_cli.envs  # noqa: F401
     from uges_cli.commands.mix import MixConfig, mix
-    from uges_cli.data.minari_io import open_dataset, write_dataset
+    from uges_cli.data.minari_read import open_dataset
+    from uges_cli.data.minari_write import write_dataset
     from uges_cli.runs import RunDir
 
     return gym, MixConfig, mix, open_dataset, write_dataset, RunDir

@@ -1,4 +1,4 @@
-"""Shared test set-up: headless rendering, and small datasets made on the fly."""
+"""Shared test set-up: headless rendering, a real X server for the teleop window, and small datasets made on the fly."""
 
 import os
 
@@ -10,7 +10,7 @@ import pytest
 
 import uges_cli  # noqa: F401  (registers uges/Monolith-v0)
 from uges_cli.data.episodes import Episode
-from uges_cli.data.minari_io import write_dataset
+from uges_cli.data.minari_write import write_dataset
 
 
 def make_episode(rng, length, obs_shape=(7,), source="scripted", success=True, terminated=True,
@@ -74,3 +74,49 @@ def one_thread():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+def _start_xvfb():
+    """Start Xvfb on a free display number (it picks one and writes it to ``-displayfd``); (process, ':N')."""
+    import select
+    import subprocess
+
+    r, w = os.pipe()
+    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(w)
+    number = b""
+    while not number.endswith(b"\n") and select.select([r], [], [], 30)[0]:  # Xvfb writes it once listening
+        chunk = os.read(r, 64)
+        if not chunk:
+            break
+        number += chunk
+    os.close(r)
+    number = number.decode().strip()
+    if not number:
+        proc.kill()
+        proc.wait()
+        raise RuntimeError("Xvfb did not start")
+    return proc, f":{number}"
+
+
+@pytest.fixture
+def xvfb_env():
+    """The environment of a child process that draws on a real X server (Xvfb with Mesa), stopped afterwards.
+
+    ``DISPLAY`` names the server, MuJoCo renders with EGL, and SDL's dummy driver
+    and framebuffer settings of this process are left out, so the child takes the
+    real X11 path. Skips when Xvfb is not installed (CI installs it).
+    """
+    import shutil
+
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
+    proc, display = _start_xvfb()
+    env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
+    env.update(DISPLAY=display, MUJOCO_GL="egl")
+    try:
+        yield env
+    finally:
+        proc.kill()
+        proc.wait()

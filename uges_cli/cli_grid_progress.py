@@ -17,6 +17,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from uges_cli.cli_support import err, say
 
+#: Redraws of the live view per second: the steps it shows last seconds to hours, and every redraw
+#: takes CPU (and the GIL) from the driver, which may be running the first dataset itself.
+REFRESH_PER_S = 2
+
 
 def _clock(seconds: float) -> str:
     s = int(round(seconds))
@@ -38,7 +42,7 @@ class GridProgress:
         self.t_first: float | None = None
         self.progress = Progress(TextColumn("  {task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TextColumn("{task.fields[detail]}"), TimeElapsedColumn(), console=err,
-                                 transient=True)
+                                 transient=True, refresh_per_second=REFRESH_PER_S)
         self.grid = self.progress.add_task("cells", total=len(cells), detail="", visible=bool(cells))
         self.bars: dict[str, Any] = {}
 
@@ -108,7 +112,9 @@ class GridProgress:
             self.bars[name] = self.progress.add_task(f"train {name}", total=cfg.steps, detail="")
         detail = ""
         if rec.get("kind") == "eval":
-            detail = f"eval return {rec['return_mean']:.2f}, success {rec['success_rate']:.0%}"
+            from uges_cli.evaluation import success_text
+
+            detail = f"eval return {rec['return_mean']:.2f}, success {success_text(rec.get('success_rate'))}"
         elif rec.get("kind") == "train":
             detail = f"{rec.get('steps_per_s', 0):.0f} steps/s, expert share {rec.get('expert_share', 0):.2f}"
         self.progress.update(self.bars[name], completed=step, **({"detail": detail} if detail else {}))

@@ -283,7 +283,9 @@ class TrainProgress:
         if not self.progress.live.is_started:
             self.progress.start()
         if rec["kind"] == "eval":
-            self.last["eval"] = f"eval return {rec['return_mean']:.2f} success {rec['success_rate']:.0%}"
+            from uges_cli.evaluation import success_text
+
+            self.last["eval"] = f"eval return {rec['return_mean']:.2f} success {success_text(rec.get('success_rate'))}"
         else:
             self.last["train"] = (f"loss {rec['loss']:.3f} sigma {rec['sigma']:.3g} "
                                   f"expert {rec['expert_share']:.0%} {rec['steps_per_s']:.0f} steps/s")
@@ -294,25 +296,29 @@ class TrainProgress:
 
 
 def print_trained(result) -> None:
+    from uges_cli.evaluation import success_text
+
     t = Table(title=f"trained {result.path.name}")
     for col in ("", "return", "success", "normalized"):
         t.add_column(col, justify="right")
     for label, ev in (("start", result.first_eval), ("end", result.final_eval)):
         if ev:
             ns = ev.get("normalized_score")
-            t.add_row(f"{label} (step {ev['step']})", f"{ev['return_mean']:.3f}", f"{ev['success_rate']:.0%}",
+            t.add_row(f"{label} (step {ev['step']})", f"{ev['return_mean']:.3f}", success_text(ev.get("success_rate")),
                       "-" if ns is None else f"{ns:.1f}")
     err.print(t)
     err.print(f"{result.steps_per_s:,.1f} gradient steps/s")
 
 
 def print_evaluated(outs, episodes: int) -> None:
+    from uges_cli.evaluation import success_text
+
     t = Table(title=f"evaluation, {episodes} episodes each")
     for col in ("training run", "step", "return", "success", "length", "normalized"):
         t.add_column(col, justify="left" if col == "training run" else "right")
     for o in outs:
         r = o.result
-        t.add_row(o.train_name, str(o.step), f"{r.return_mean:.3f} ± {r.return_std:.3f}", f"{r.success_rate:.0%}",
+        t.add_row(o.train_name, str(o.step), f"{r.return_mean:.3f} ± {r.return_std:.3f}", success_text(r.success_rate),
                   f"{r.length_mean:.1f}", "-" if r.normalized_score is None else f"{r.normalized_score:.1f}")
     err.print(t)
     for o in outs:
@@ -348,7 +354,9 @@ class RecipeProgress:
             self.tasks[name] = self.progress.add_task(f"train {name}", total=cfg.steps, detail="")
         detail = ""
         if rec.get("kind") == "eval":
-            detail = f"eval return {rec['return_mean']:.2f}, success {rec['success_rate']:.0%}"
+            from uges_cli.evaluation import success_text
+
+            detail = f"eval return {rec['return_mean']:.2f}, success {success_text(rec.get('success_rate'))}"
         elif rec.get("kind") == "train":
             detail = f"{rec.get('steps_per_s', 0):.0f} steps/s, expert share {rec.get('expert_share', 0):.2f}"
         self.progress.update(self.tasks[name], completed=rec.get("step", 0), **({"detail": detail} if detail else {}))

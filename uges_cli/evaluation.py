@@ -35,12 +35,13 @@ class EvalResult:
     episodes: int
     return_mean: float
     return_std: float
-    success_rate: float
+    success_rate: float | None
+    """Share of successful episodes; None where success is not defined (a dense task without a threshold)."""
     length_mean: float
     normalized_score: float | None
     returns: list[float]
     lengths: list[int]
-    successes: list[bool]
+    successes: list[bool | None]
 
     def to_dict(self, with_episodes: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -50,11 +51,27 @@ class EvalResult:
         return d
 
 
-def _outcome(rule: SuccessRule) -> Callable[[EpisodeRecorder], tuple[float, int, bool]]:
-    """(return, length, success) of a finished evaluation episode."""
-    def finish(rec: EpisodeRecorder) -> tuple[float, int, bool]:
-        return rec.running_return, rec.t, bool(rule(rec.running_return, rec.last_info, rec.complete))
+def _outcome(rule: SuccessRule) -> Callable[[EpisodeRecorder], tuple[float, int, bool | None]]:
+    """(return, length, success) of a finished evaluation episode; success None where the rule defines none."""
+    def finish(rec: EpisodeRecorder) -> tuple[float, int, bool | None]:
+        ok = rule(rec.running_return, rec.last_info, rec.complete)
+        return rec.running_return, rec.t, None if ok is None else bool(ok)
     return finish
+
+
+def success_rate_of(successes: list[bool | None]) -> float | None:
+    """The share of successes (an undefined one counts as none); None when no episode's success is defined.
+
+    The same rule as a dataset's (:class:`uges_cli.data.dataset_stats.DatasetStats`).
+    """
+    if all(s is None for s in successes):
+        return None
+    return float(np.array([bool(s) for s in successes], dtype=bool).mean())
+
+
+def success_text(rate: float | None, digits: int = 0) -> str:
+    """A success rate as printed: a percentage, or ``n/a`` where success is not defined."""
+    return "n/a" if rate is None else f"{rate:.{digits}%}"
 
 
 def evaluate(
@@ -85,7 +102,7 @@ def evaluate(
     envs = envs if envs is not None else [make_env(env_id, **env_options) for _ in range(episodes)]
     try:
         # All episodes start at once, one per env copy: the policy sees one batch per step.
-        done = list(run_episodes(envs[:episodes], BatchFunction(act), _outcome(rule), lambda o: o[2],
+        done = list(run_episodes(envs[:episodes], BatchFunction(act), _outcome(rule), lambda o: bool(o[2]),
                                  seed=seed, episodes=episodes))
     finally:
         if own:
@@ -93,17 +110,17 @@ def evaluate(
                 e.close()
     returns = np.array([o[0] for o in done], dtype=np.float64)
     lengths = np.array([o[1] for o in done], dtype=np.int64)
-    success = np.array([o[2] for o in done], dtype=bool)
+    success = [o[2] for o in done]
     refs = refs if refs is not None else reference_scores(env_id)
     mean = float(returns.mean())
     return EvalResult(
         episodes=episodes,
         return_mean=mean,
         return_std=float(returns.std()),
-        success_rate=float(success.mean()),
+        success_rate=success_rate_of(success),
         length_mean=float(lengths.mean()),
         normalized_score=refs.normalize(mean) if refs else None,
         returns=returns.tolist(),
         lengths=lengths.tolist(),
-        successes=success.tolist(),
+        successes=success,
     )

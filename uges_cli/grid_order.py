@@ -1,18 +1,22 @@
-"""The order of a recipe's cells: matched controls train after the run they are matched to.
+"""The order of a recipe's steps: every task after what it reads, the longest chains first.
 
 A ``ratio`` cell with ``expert_ratio = "match:<sampler>"`` and a ``shuffled``
 cell (matched to ``train.match``, UGES by default) read the decisions log of
-another cell of the grid: the same dataset and seed, that sampler. So the grid
-runs in *waves*: every cell that reads no other first, then the cells that read
-those. Each wave goes to the executor whole, so a parallel executor runs as many
-cells at a time as it likes and still never starts a control before its run is
-complete. A control whose run failed is not started: it fails with a line
-naming that run (a rerun trains both).
+another cell of the grid: the same dataset and seed, that sampler; every cell
+reads its dataset, and every mix reads the collections it draws from.
+:func:`waves` checks those matches when a recipe is loaded. :class:`TaskGraph`
+hands the tasks of a run to an executor one at a time, each as soon as what it
+reads is complete (not wave by wave, so a worker never waits for a whole wave
+to end), and among the ready ones the task with the longest chain of work
+behind it first (the critical path: a UGES run before the naive run of the
+same seed, because its controls wait for it). A task whose input failed is
+not started: it fails with a line naming that input (a rerun makes both).
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+import heapq
 from typing import Any, Callable, Sequence
 
 from uges_cli.errors import UsageError
@@ -67,33 +71,108 @@ def waves(configs: Sequence[Any]) -> list[list[int]]:
     return [[i for i in range(len(configs)) if depth[i] == d] for d in range(max(depth.values(), default=-1) + 1)]
 
 
-def run_in_waves(tasks: Sequence[Any], run_wave: Callable[[list[Any]], list[Any]],
-                 blocked: Callable[[Any, str], Any]) -> list[Any]:
-    """Run ``tasks`` (cells with ``.index``, ``.name`` and ``.config``) wave after wave.
+class TaskGraph:
+    """The tasks of one run, with what each reads, handed out in priority order as they become ready.
 
     Args:
-        run_wave: runs a list of tasks, returns their outcomes in that order (each with ``.ok``).
-        blocked: ``(task, why) -> outcome`` for a cell not started because the run it
-            is matched to failed.
-
-    Returns:
-        The outcomes in the order of ``tasks``.
+        tasks: objects with a unique ``.index`` and a ``.name``.
+        deps: ``index -> indices`` of the tasks it reads (each must be in ``tasks``).
+        cost: ``index -> work`` (any unit, e.g. training steps); the priority of a
+            task is its cost plus the largest priority among the tasks that read it.
+        blocked: ``(task, why) -> outcome`` for a task not started because a task
+            it reads failed; the outcome is recorded like a finished one.
+        in_order: hand out the ready tasks by index instead (the serial run keeps
+            the recipe's order).
+        fatal: tasks whose failure stops the run (the datasets): then nothing more
+            is handed out and nothing is blocked.
     """
-    by_index = {t.index: t for t in tasks}
-    outcomes: dict[int, Any] = {}
-    ok_runs: set[str] = set()
-    for wave in waves([t.config for t in tasks]):
-        todo = []
-        for i in wave:
-            task = tasks[i]
-            target = matched_run(task.config)
-            if target is not None and target not in ok_runs:
-                outcomes[task.index] = blocked(task, f"not started: the run it is matched to, {target}, did not "
-                                                     f"finish; rerun to train both")
-            else:
-                todo.append(task)
-        for task, out in zip(todo, run_wave(todo) if todo else []):
-            outcomes[task.index] = out
-            if out.ok:
-                ok_runs.add(task.name)
-    return [outcomes[t.index] for t in by_index.values()]
+
+    def __init__(self, tasks: Sequence[Any], deps: dict[int, list[int]], cost: dict[int, float],
+                 blocked: Callable[[Any, str], Any], in_order: bool = False, fatal: Sequence[int] = ()):
+        self.tasks = {t.index: t for t in tasks}
+        self.deps = {i: sorted(set(deps.get(i, ()))) for i in self.tasks}
+        self.readers: dict[int, list[int]] = {i: [] for i in self.tasks}
+        for i, ds in self.deps.items():
+            for d in ds:
+                self.readers[d].append(i)
+        self._blocked = blocked
+        self._fatal = set(fatal)
+        self.outcomes: dict[int, Any] = {}
+        self.running: set[int] = set()
+        self.stopped = False
+        self._waiting_on = {i: len(ds) for i, ds in self.deps.items()}
+        prio: dict[int, float] = {}
+        for i in self._reverse_topological():
+            prio[i] = cost.get(i, 0.0) + max((prio[r] for r in self.readers[i]), default=0.0)
+        self._key = {i: (i,) if in_order else (-prio[i], i) for i in self.tasks}
+        self._ready = [self._key[i] for i, n in self._waiting_on.items() if n == 0]
+        heapq.heapify(self._ready)
+
+    def _reverse_topological(self) -> list[int]:
+        order, seen = [], set()
+
+        def visit(i: int) -> None:  # depth first over the readers: a task after everything that reads it
+            if i in seen:
+                return
+            seen.add(i)
+            for r in self.readers[i]:
+                visit(r)
+            order.append(i)
+
+        for i in sorted(self.tasks):
+            visit(i)
+        return order
+
+    @property
+    def done(self) -> bool:
+        """Nothing left to hand out or to wait for (or :meth:`stop` was called and nothing runs)."""
+        if self.stopped:
+            return not self.running
+        return len(self.outcomes) == len(self.tasks)
+
+    def peek_ready(self) -> Any | None:
+        """The task :meth:`next_ready` would hand out next, left in place (None when none is ready)."""
+        while self._ready and not self.stopped:
+            i = self._ready[0][-1]
+            if i not in self.outcomes:
+                return self.tasks[i]
+            heapq.heappop(self._ready)
+        return None
+
+    def next_ready(self) -> Any | None:
+        """The ready task of highest priority (now counted as running), or None when none is ready."""
+        while self._ready and not self.stopped:
+            i = heapq.heappop(self._ready)[-1]
+            if i in self.outcomes:  # finished without a worker (complete on disk) after it became ready
+                continue
+            self.running.add(i)
+            return self.tasks[i]
+        return None
+
+    def finish(self, index: int, outcome: Any) -> None:
+        """Record a handed-out task's outcome (``.ok``); readers become ready, or blocked when it failed."""
+        self.running.discard(index)
+        self.outcomes[index] = outcome
+        if not outcome.ok and index in self._fatal:
+            self.stop()
+            return
+        failed = [] if outcome.ok else [(index, self.tasks[index].name)]
+        for r in self.readers[index]:
+            self._waiting_on[r] -= 1
+        for r in self.readers[index]:
+            if failed:
+                self._block(r, failed[0][1])
+            elif self._waiting_on[r] == 0 and r not in self.outcomes:
+                heapq.heappush(self._ready, self._key[r])
+
+    def _block(self, index: int, failed_name: str) -> None:
+        if index in self.outcomes:
+            return
+        task = self.tasks[index]
+        self.outcomes[index] = self._blocked(task, failed_name)
+        for r in self.readers[index]:
+            self._block(r, task.name)
+
+    def stop(self) -> None:
+        """Hand out nothing more (a dataset failed: the run stops)."""
+        self.stopped = True

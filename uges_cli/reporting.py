@@ -319,7 +319,8 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
         ref_max_score: the reference optimum's mean return (for the ``return`` metric).
 
     Raises:
-        UsageError: no runs, runs on different envs, or no threshold can be set.
+        UsageError: no runs, runs on different envs, no run records the metric, or no
+            threshold can be set.
     """
     opts.validate()
     if not runs:
@@ -328,6 +329,11 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
     if len(envs) > 1:
         by_env = "; ".join(f"{e}: {next(r.path for r in runs if r.env_id == e)}" for e in envs)
         raise UsageError(f"runs on different envs cannot be compared ({by_env})")
+    if not any(np.isfinite(r.curve(opts.metric)[1]).any() for r in runs):
+        # e.g. --metric success on a dense task: every curve would be NaN, every verdict empty
+        why = " (success is not defined on this task)" if opts.metric == "success" else ""
+        raise UsageError(f"no evaluation of these runs records --metric {opts.metric}{why}; "
+                         "use --metric return")
     notes = []
     optimum = metric_optimum(opts.metric, ref_max_score)
     if opts.threshold is not None:

@@ -11,7 +11,8 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from uges_cli.data.minari_io import base_name, read_raw_metadata
+from uges_cli.data.minari_ids import base_name
+from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.reporting import RunRecord
 from uges_cli.runs import DATASETS, EVAL, TRAIN

@@ -5,13 +5,19 @@ from __future__ import annotations
 import csv
 import io
 import math
-from pathlib import PurePath
+import shlex
+from dataclasses import fields
+from pathlib import Path, PurePath
 from typing import Any, Sequence
 
+from uges_cli.config.report import ReportOptions, parse_formats
+from uges_cli.config.schema import default_of, flag_of, meta_of
 from uges_cli.reporting import METRIC_LABELS, Report
 
 #: Figure formats a markdown viewer shows inline, in order of preference.
 EMBEDDABLE = (".png", ".svg")
+#: Report options the regenerating command states even at their defaults (what a reader looks for first).
+STATED_OPTIONS = ("metric", "target", "match", "tolerance")
 
 
 def fmt(v: float | None, digits: int = 3) -> str:
@@ -133,3 +139,35 @@ def summary_md(rep: Report, rows: list[dict[str, Any]], figures: Sequence[str], 
         out += ["", "## Notes", ""] + [f"- {n}" for n in rep.notes]
     out += ["", "## Regenerate", "", "    " + command, ""]
     return "\n".join(out)
+
+
+def _cli_value(value: Any) -> str:
+    """An option's value as typed: floats in their shortest exact form, so the command gives the same numbers."""
+    return repr(float(value)) if isinstance(value, float) else str(value)
+
+
+def regenerate_command(paths: Sequence[Path], opts: ReportOptions, out: Path) -> str:
+    """The ``uges report`` command line that writes this report again, into ``out``.
+
+    Every option that is not at its default is on it (the main ones always), so
+    running it gives the same numbers, whether the report came from the command
+    line, a ``--config`` file or a recipe's ``[report]`` table.
+
+    Raises:
+        ValueError: an option that the command line cannot set differs from its default
+            (a new option declared with ``cli=False``: it needs a flag before it can be stated).
+    """
+    args = ["uges", "report", *map(str, paths)]
+    for f in fields(ReportOptions):
+        value, default = getattr(opts, f.name), default_of(f)
+        if f.name == "formats":
+            value, default = parse_formats(value), parse_formats(default)
+            if value != default:
+                args.append(f"{flag_of(f)}={','.join(value)}")
+            continue
+        if value is None or (value == default and f.name not in STATED_OPTIONS):
+            continue
+        if not meta_of(f).cli:
+            raise ValueError(f"report option {f.name} = {value!r} has no command-line flag to regenerate it with")
+        args += [flag_of(f), _cli_value(value)]
+    return shlex.join(args + ["--out", str(out), "--force"])

@@ -35,8 +35,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Iterator
 
-from uges_cli.data.minari_io import (base_name, dataset_id_for, find_in_minari_root, is_dataset_dir,
-                                    minari_local_path, version_of)
+from uges_cli.data.minari_ids import (base_name, dataset_id_for, find_in_minari_root, is_dataset_dir,
+                                     minari_local_path, version_of)
 from uges_cli.errors import UgesError
 from uges_cli.fsutil import atomic_write_json, clean_stale_temps
 from uges_cli.names import check_name, safe_child  # noqa: F401  (names that become paths)

@@ -18,7 +18,7 @@ Keys:
 An episode that ends (monolith reached, arena left, or the 100-step limit) is
 kept, successful or not, as ``Episode(source="human", extra={"operator": ...})``.
 Kept episodes are yielded one at a time, so they stream into
-:func:`uges_cli.data.minari_io.write_dataset`, and quitting writes what was kept.
+:func:`uges_cli.data.minari_write.write_dataset`, and quitting writes what was kept.
 
 Why not ``gymnasium.utils.play``: its ``play()`` steps once per *frame* while a
 key is held (with a no-op when none is), resets by itself at the end of an

@@ -65,13 +65,18 @@ def video_path(path: Path | str, episode: int = 0) -> Path:
     return p
 
 
+def mp4_available() -> bool:
+    """Whether MP4 can be written here (the ``[video]`` extra: imageio-ffmpeg)."""
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
+
+
 def check_writable(path: Path) -> None:
     """Fail before any episode runs when ``path``'s format cannot be written here.
 
     Raises:
         UgesError: MP4 without the ``[video]`` extra (one line naming it).
     """
-    if Path(path).suffix.lower() == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
+    if Path(path).suffix.lower() == ".mp4" and not mp4_available():
         raise UgesError("MP4 video needs the imageio-ffmpeg package: pip install 'uges[video]' (or give a .gif path)")
 
 

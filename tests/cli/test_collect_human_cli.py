@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from uges_cli import teleop
 from uges_cli.cli import app
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, RIGHT
 from uges_cli.envs.monolith_expert import expert_action
 
@@ -123,35 +123,7 @@ def test_bad_human_input(tmp_path, args, message):
 XDOTOOL_KEYS = {LEFT: "Left", RIGHT: "Right", FORWARD: "Up", BACKWARD: "Down"}
 
 
-def start_xvfb():
-    """Start Xvfb on a free display number; returns (process, ':N'), or skips when Xvfb is absent."""
-    import os
-    import select
-    import shutil
-    import subprocess
-
-    if shutil.which("Xvfb") is None:
-        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
-    r, w = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
-                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(w)
-    number = b""
-    while not number.endswith(b"\n") and select.select([r], [], [], 30)[0]:  # Xvfb writes it once listening
-        chunk = os.read(r, 64)
-        if not chunk:
-            break
-        number += chunk
-    os.close(r)
-    number = number.decode().strip()
-    if not number:
-        proc.kill()
-        raise RuntimeError("Xvfb did not start")
-    return proc, f":{number}"
-
-
-def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path):
-    import os
+def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
     import shutil
     import subprocess
     import sys
@@ -161,9 +133,7 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path):
 
     from uges_cli.rollout import episode_seed
 
-    xvfb, display = start_xvfb()
     if shutil.which("xdotool") is None:
-        xvfb.kill()
         pytest.skip("xdotool is not installed (Debian: apt-get install xdotool); CI installs it")
     # The keys: the scripted expert's actions from the first start pose of --seed 4.
     env = gym.make("uges/Monolith-v0")
@@ -173,8 +143,7 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path):
         actions.append(expert_action(*env.unwrapped.robot_pose()))
         done = any(env.step(actions[-1])[2:4])
     env.close()
-    child_env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
-    child_env.update(DISPLAY=display, MUJOCO_GL="egl")
+    child_env = xvfb_env
     uges = [sys.executable, "-c", "import sys; from uges_cli.cli import main; sys.argv[0] = 'uges'; main()"]
     cmd = [*uges, "collect", "--policy", "human", "--episodes", "1", "--seed", "4", "--operator", "xvfb",
            "--window-scale", "0.5", "--run-dir", str(tmp_path / "run")]
@@ -196,8 +165,7 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path):
     finally:
         if child.poll() is None:
             child.kill()
-        xvfb.kill()
-        xvfb.wait()
+            child.wait()
     assert child.returncode == 0 and "X Error" not in err, err[-2000:]
     ds = open_dataset(out.strip().splitlines()[-1])
     ep = next(ds.iter_episodes())

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from uges_cli import __version__
 from uges_cli.cli import app
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 
 runner = CliRunner()
 

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 import uges_cli.agents.sac_online as sac_online
 from uges_cli.cli import app
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 
 runner = CliRunner()
 ENV = "HalfCheetah-v5"
@@ -268,3 +268,31 @@ def test_dense_task_success_is_undefined_until_a_threshold_defines_it(tmp_path):
     assert r.exit_code == 0, r.output
     st = open_dataset(rd / "datasets" / "defined-v0").stats()
     assert st.successful == 2 and st.success_undefined == 0 and st.success_rate == 1.0
+
+
+@pytest.mark.parametrize("env, policy", [(ENV, "random"), (ENV, "soa"), ("Ant-v5", "expert"),
+                                         ("CartPole-v1", "random")])  # CartPole: not a known env, probed
+def test_successful_on_a_dense_task_needs_success_return(env, policy, tmp_path):
+    """No episode of a dense task counts as successful: refused before anything is trained or written."""
+    rd = tmp_path / "run"
+    r = run("collect", "--env", env, "--policy", policy, "--successful", "2", "--run-dir", rd)
+    assert r.exit_code == 2, r.output
+    assert r.output.count("error:") == 1 and "Traceback" not in r.output
+    assert f"{env} reports no success" in " ".join(r.output.split()) and "--success-return" in r.output
+    assert not rd.exists()
+
+
+def test_a_recipe_asking_for_successful_dense_episodes_is_refused_on_loading(tmp_path):
+    recipe = tmp_path / "dense.toml"
+    recipe.write_text('[recipe]\nname = "dense"\n[env]\nid = "HalfCheetah-v5"\n'
+                      '[collect.soa]\npolicy = "random"\nsuccessful = 2\n')
+    rd = tmp_path / "run"
+    r = run("run", recipe, "--run-dir", rd)
+    assert r.exit_code == 2, r.output
+    out = " ".join(r.output.split())
+    assert "[collect.soa]" in out and "--success-return" in out and r.output.count("error:") == 1
+    assert not rd.exists()
+    # with a threshold the collect table passes (this recipe is refused next for having no train matrix)
+    recipe.write_text(recipe.read_text() + "success_return = -1e9\n")
+    r = run("run", recipe, "--run-dir", rd)
+    assert r.exit_code == 2 and "[collect.soa]" not in r.output and "train.samplers" in r.output

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 import uges_cli.agents.qrdqn_online as qrdqn_online
 from uges_cli.cli import app
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 
 runner = CliRunner()
 

@@ -126,7 +126,7 @@ def test_eval_bad_input(run_copy, tmp_path):
 
 
 def test_eval_mp4_needs_an_ffmpeg_backend(run_copy, tmp_path):
-    from uges_cli.rollout_video import mp4_available
+    from uges_cli.video import mp4_available
 
     mp4 = tmp_path / "x.mp4"
     r = invoke("eval", run_copy / "train" / "mix-naive-s0", "--episodes", 1, "--video", mp4)

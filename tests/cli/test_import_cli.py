@@ -16,7 +16,7 @@ from minari.dataset.minari_storage import MinariStorage
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 
 runner = CliRunner()
 LENGTHS = (5, 8, 6, 4)

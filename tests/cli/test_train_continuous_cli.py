@@ -12,7 +12,7 @@ from uges_cli.cli import app
 from uges_cli.commands.train import TrainConfig, train
 from uges_cli.metrics_log import read_metrics
 from uges_cli.data.episodes import Episode
-from uges_cli.data.minari_io import write_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.runs import RunDir
 
 runner = CliRunner()

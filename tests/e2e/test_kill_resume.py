@@ -33,10 +33,7 @@ SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 #: Keys whose values differ between runs by nature (clocks, paths, the command line).
 VOLATILE = {"time", "steps_per_s", "created", "date", "elapsed_s", "wall_s", "path", "run_dir", "seconds",
             "started", "finished", "duration_s", "argv", "dataset_path", "train_dir", "git_commit",
-            "train_seconds",
-            # the agent file's hash: its bytes include the training's wall-clock timings
-            # (the agent's tensors themselves are compared exactly)
-            "sha256"}
+            "train_seconds"}
 SEED = 14
 
 
@@ -215,6 +212,9 @@ def test_collect_soa_killed_during_agent_training_then_rerun(tmp_path):
     uges(*SOA, "--run-dir", str(run))
     assert _temps(run) == []
     assert_same_run(ref, run)
+    # agent.pt holds no timings: the same bytes (the sha256 recorded with the dataset is compared above)
+    agent = Path("agents") / "soa" / "agent.pt"
+    assert (ref / agent).read_bytes() == (run / agent).read_bytes()
 
 
 RUN_SET = ["--set", "train.steps=60", "--set", "train.samplers=[\"uges\"]", "--set", "mix.expert_trajectories=[1]",

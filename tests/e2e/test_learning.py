@@ -12,7 +12,7 @@ from uges_cli.commands.collect import CollectConfig, collect
 from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.commands.train import TrainConfig, train
 from uges_cli.metrics_log import read_metrics
-from uges_cli.data.minari_io import write_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.rollout import SuccessRule, collect_episodes
 from uges_cli.runs import RunDir
 

@@ -24,7 +24,8 @@ from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
-from uges_cli.commands.executors import ProcessExecutor
+from uges_cli.commands.executors import ProcessExecutor, make_executor
+from uges_cli.commands.executors.cell import worker_label
 from uges_cli.recipes import load_recipe
 from uges_cli.runs import RunDir
 
@@ -92,6 +93,32 @@ def _invoke(*args: str):
     return r
 
 
+class Timeline:
+    """``on_event`` that records when each task (a dataset, or a cell's training and evaluation) runs, and where."""
+
+    def __init__(self):
+        self.events, self.workers = [], set()
+
+    def __call__(self, ev):
+        if ev.kind != "report":
+            self.events.append((ev.kind, ev.label, ev.status))
+        if ev.worker:
+            self.workers.add(ev.worker)
+
+    def most_at_once(self) -> int:
+        running, most = set(), 0
+        for kind, label, status in self.events:
+            if status in ("start", "resumed") and kind != "eval":
+                running.add(label)
+            elif kind in ("collect", "mix", "eval") or status == "failed":
+                running.discard(label)
+            most = max(most, len(running))
+        return most
+
+    def order(self, status: str) -> list[tuple[str, str]]:
+        return [(k, label) for k, label, st in self.events if st == status]
+
+
 # --------------------------------------------------------------------------- the runs
 
 
@@ -122,10 +149,28 @@ def test_two_worker_processes_give_the_serial_result(serial, tmp_path):
     assert "2 at a time in worker processes" in r.output
     assert differences(serial, tmp_path / "run") == []
     entries = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"]
-    cells = len(load_recipe(SMOKE).train_configs())
+    recipe = load_recipe(SMOKE)
+    cells = len(recipe.train_configs())
     assert sum(e["command"] == "train" for e in entries) == cells
     assert sum(e["command"] == "eval" for e in entries) == cells
+    assert sum(e["command"] == "collect" for e in entries) == len(recipe.collect)
+    assert sum(e["command"] == "mix" for e in entries) == len(recipe.mix_configs())
     assert not list((tmp_path / "run").glob(".uges-storage-check-*"))
+
+
+def test_the_pool_runs_datasets_and_cells_two_at_a_time_in_two_processes(serial, tmp_path):
+    timeline = Timeline()
+    recipe = load_recipe(SMOKE, ["train.checkpoint_every=20"])
+    out = run_recipe(recipe, RunDir(tmp_path / "run"), on_event=timeline, executor=ProcessExecutor(2, 1))
+    assert not out.failures
+    assert timeline.most_at_once() == 2
+    # The first collection starts in this process while the pool starts; each worker then runs one
+    # task after another (warm).
+    here = worker_label()
+    assert here in timeline.workers and len(timeline.workers - {here}) == 2
+    started = timeline.order("start")
+    assert {started[0], started[1]} == {("collect", "soa"), ("collect", "expert")}  # side by side
+    assert differences(serial, tmp_path / "run") == []
 
 
 def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
@@ -135,15 +180,34 @@ def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    timeline = Timeline()
     try:
         with RayExecutor(2, 1) as ex, pytest.raises(UgesError, match="not shared with the worker"):
             ex.check_storage((str(tmp_path / "elsewhere" / "token"), "x"))  # a path the workers do not see
-        r = _invoke("--run-dir", str(tmp_path / "run"), "--executor", "ray", "--jobs", "2")
+        executor = make_executor("ray", 2, 1)
+        assert "Ray tasks of 1 CPU(s) each" in executor.describe_plan()
+        out = run_recipe(load_recipe(SMOKE, ["train.checkpoint_every=20"]), RunDir(tmp_path / "run"),
+                         on_event=timeline, executor=executor)
     finally:
         ray.shutdown()
-    assert r.exit_code == 0, r.output
-    assert "Ray tasks of 1 CPU(s) each" in r.output
+    assert not out.failures
+    # A task that waited on Ray would lend its CPU to a third task (and a fresh worker process).
+    assert timeline.most_at_once() <= 2 and len(timeline.workers - {worker_label()}) <= 2
     assert differences(serial, tmp_path / "run") == []
+
+
+def test_uges_run_starts_and_stops_its_own_ray_instance(serial, tmp_path):
+    ray = pytest.importorskip("ray")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    assert not ray.is_initialized()
+    # The command's own instance (2 CPUs, no dashboard) starts while the first collection runs here.
+    r = _invoke("--run-dir", str(tmp_path / "run"), "--executor", "ray", "--jobs", "2")
+    assert r.exit_code == 0, r.output
+    assert "Ray tasks of 1 CPU(s) each on a local Ray instance of 2 CPUs" in r.output
+    assert not ray.is_initialized()
+    assert differences(serial, tmp_path / "run") == []
+    entry = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"][-1]
+    assert entry["command"] == "run" and "2 CPUs seen" in entry["executor"]
 
 
 def test_a_killed_cell_resumes_to_the_same_result(serial, tmp_path):
@@ -188,6 +252,19 @@ def test_a_failing_cell_is_listed_and_the_others_finish(serial, tmp_path):
     assert not (run.path / "report").exists()
     entry = json.loads((run.path / "manifest.json").read_text())["entries"][-1]
     assert entry["command"] == "run" and [f["name"] for f in entry["failures"]] == ["soa-uges-s0"]
+
+
+def test_a_failing_dataset_stops_the_run_with_its_error(tmp_path):
+    # The scripted expert collects 2 successful trajectories: a mix of 5 cannot be drawn.
+    r = runner.invoke(app, ["run", str(SMOKE), "--run-dir", str(tmp_path / "run"), "--jobs", "2",
+                            "--set", "mix.expert_trajectories=[1,5]"])
+    assert r.exit_code != 0 and "error:" in r.output and "Traceback" not in r.output, r.output
+    assert "mix mix-e5: failed" in r.output
+    run = RunDir(tmp_path / "run")
+    assert not run.train_dir("mix-e5-naive-s0").exists() and not (run.path / "report").exists()
+    entries = json.loads((run.path / "manifest.json").read_text())["entries"]
+    assert "run" not in {e["command"] for e in entries}  # what was made is recorded, the run is not complete
+    assert not [p for p in (tmp_path / "run").rglob("*") if p.name.endswith((".tmp", ".old"))]
 
 
 @pytest.mark.parametrize("args, code, message", [

@@ -199,12 +199,13 @@ def test_alpha_rises_when_the_gap_is_above_threshold():
     assert m["alpha"] > 1.0
 
 
-def test_state_dict_round_trip_continues_identically():
+@pytest.mark.parametrize("sampled_pass", ["autograd", "chunked"])
+def test_state_dict_round_trip_continues_identically(sampled_pass):
     torch.manual_seed(0)
-    a = _learner()
+    a = _learner(sampled_pass=sampled_pass)
     for i in range(3):
         a.update(_batch(torch.Generator().manual_seed(i)))
-    b = _learner(seed=5)
+    b = _learner(seed=5, sampled_pass=sampled_pass)
     # a copy, as from disk: optimizers load state tensors without copying them
     b.load_state_dict(copy.deepcopy(a.state_dict()))
     rng = torch.get_rng_state()

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import pytest
 
 from uges_cli.errors import UsageError
-from uges_cli.grid_order import run_in_waves, waves
+from uges_cli.grid_order import TaskGraph, matched_run, waves
 from uges_cli.recipes import loads_recipe
 
 RECIPE = """
@@ -52,17 +52,70 @@ def test_a_control_without_its_run_is_refused():
     loads_recipe(RECIPE.replace('"uges", ', "").replace('"shuffled", ', "").replace('"match:uges"', "0.3"), "r.toml")
 
 
+def _graph(cfgs, in_order=False):
+    tasks = [SimpleNamespace(index=i, config=c, name=c.run_name(c.dataset)) for i, c in enumerate(cfgs)]
+    index = {t.name: t.index for t in tasks}
+    deps = {t.index: [index[matched_run(t.config)]] for t in tasks if matched_run(t.config)}
+    cost = {t.index: float(t.config.steps) for t in tasks}
+    graph = TaskGraph(tasks, deps, cost, lambda t, failed: SimpleNamespace(ok=False, why=f"{failed} did not finish"),
+                      in_order=in_order)
+    return tasks, graph
+
+
 def test_a_control_of_a_failed_run_is_not_started():
     cfgs = loads_recipe(RECIPE, "r.toml").train_configs()
-    tasks = [SimpleNamespace(index=i, config=c, name=c.run_name(c.dataset)) for i, c in enumerate(cfgs)]
+    tasks, graph = _graph(cfgs)
     started = []
-
-    def run_wave(wave):
-        started.extend(t.index for t in wave)
-        return [SimpleNamespace(ok=not (t.config.sampler == "uges" and t.config.seed == 1)) for t in wave]
-
-    outcomes = run_in_waves(tasks, run_wave, lambda t, why: SimpleNamespace(ok=False, why=why))
-    blocked = [t for t, o in zip(tasks, outcomes) if hasattr(o, "why")]
+    while (t := graph.next_ready()) is not None:
+        started.append(t.index)
+        graph.finish(t.index, SimpleNamespace(ok=not (t.config.sampler == "uges" and t.config.seed == 1)))
+    assert graph.done
+    blocked = [t for t in tasks if hasattr(graph.outcomes[t.index], "why")]
     assert {(t.config.sampler, t.config.seed) for t in blocked} == {("ratio", 1), ("shuffled", 1)}
     assert all(t.index not in started for t in blocked) and len(started) == len(tasks) - len(blocked)
-    assert "did not finish" in outcomes[blocked[0].index].why
+    assert "uges-s1 did not finish" in graph.outcomes[blocked[0].index].why
+
+
+def test_controls_start_as_soon_as_their_run_is_done_and_runs_with_controls_go_first():
+    cfgs = loads_recipe(RECIPE, "r.toml").train_configs()
+    tasks, graph = _graph(cfgs)
+    first, second = graph.next_ready(), graph.next_ready()
+    # The runs that controls wait for are the longest chains: both workers start on one.
+    assert first.config.sampler == second.config.sampler == "uges"
+    graph.finish(first.index, SimpleNamespace(ok=True))
+    third = graph.next_ready()
+    assert third.config.sampler == "uges"  # still the longer chain, before any control or naive run
+    ready_after = {(t.config.sampler, t.config.seed, t.config.dataset) for t in iter(graph.next_ready, None)}
+    me = (first.config.seed, first.config.dataset)
+    assert ("ratio",) + me in ready_after and ("shuffled",) + me in ready_after  # no wave barrier
+    assert not any(s in ("ratio", "shuffled") and (seed, ds) != me for s, seed, ds in ready_after)
+
+
+def test_in_order_hands_out_the_lowest_ready_index():
+    cfgs = loads_recipe(RECIPE, "r.toml").train_configs()
+    _, graph = _graph(cfgs, in_order=True)
+    order = []
+    while (t := graph.next_ready()) is not None:
+        order.append(t.index)
+        graph.finish(t.index, SimpleNamespace(ok=True))
+    # 0 and 4 (ratio, shuffled of seed 0, e1) read 2 (its uges run): each as soon as that is done.
+    assert order == [2, 0, 3, 1, 4, 5, 6, 7, 10, 8, 11, 9, 12, 13, 14, 15]
+
+
+def test_a_fatal_failure_stops_handing_out_and_blocks_nothing():
+    tasks = [SimpleNamespace(index=i, name=n) for i, n in enumerate(["data", "cell", "other"])]
+    graph = TaskGraph(tasks, {1: [0]}, {1: 10.0, 2: 5.0}, lambda t, f: pytest.fail("blocked"), fatal=[0])
+    data, other = graph.next_ready(), graph.next_ready()
+    assert (data.name, other.name) == ("data", "other")  # the longer chain first
+    graph.finish(0, SimpleNamespace(ok=False))
+    assert graph.stopped and graph.next_ready() is None and not graph.done  # "other" still runs
+    graph.finish(2, SimpleNamespace(ok=True))
+    assert graph.done and 1 not in graph.outcomes
+
+
+def test_a_task_finished_without_a_worker_is_not_handed_out_again():
+    tasks = [SimpleNamespace(index=i, name=n) for i, n in enumerate(["data", "cell"])]
+    graph = TaskGraph(tasks, {1: [0]}, {}, lambda t, f: None)
+    graph.finish(0, SimpleNamespace(ok=True))  # complete on disk: the driver skips it
+    graph.finish(1, SimpleNamespace(ok=True))
+    assert graph.next_ready() is None and graph.done

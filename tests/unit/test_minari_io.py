@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from conftest import make_episode, write_synthetic
 
-from uges_cli.data.minari_io import dataset_id_for, open_dataset
+from uges_cli.data.minari_ids import dataset_id_for
+from uges_cli.data.minari_read import open_dataset
 from uges_cli.errors import UgesError
 
 

@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 from uges_cli.errors import UgesError
 
 from conftest import make_episode, write_synthetic  # noqa: E402  (tests/ is on sys.path via its conftest)

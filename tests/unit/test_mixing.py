@@ -17,7 +17,8 @@ import pytest
 import uges_cli.envs  # noqa: F401  (registers uges/Monolith-v0)
 from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.data.episodes import Episode
-from uges_cli.data.minari_io import open_dataset, write_dataset
+from uges_cli.data.minari_read import open_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.data.mixing import (
     MixSize,
     Ratio,

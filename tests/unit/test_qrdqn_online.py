@@ -233,3 +233,57 @@ def test_folded_head_acts_like_the_learner(trained):
         make_env(ENV, obs="state"), make_policy("random", make_env(ENV)), seed=3, source="random",
         success_rule=SuccessRule(), episodes=20)])
     np.testing.assert_array_equal(fast(states), agent.learner.act(torch.from_numpy(states)).numpy())
+
+
+# --------------------------------------------------------------------------- the agent file's bytes
+
+
+def _quick_config() -> SOAConfig:
+    """A SOA accepted at its first evaluation: any mean return from 0.05 x optimal up is in the band."""
+    return tiny_config(agent_steps=3_000, eval_every=300, min_updates=20, eval_episodes=20, confirm_episodes=20,
+                       target=0.05, tolerance=0.95)
+
+
+def test_same_seed_gives_a_byte_identical_agent_file(tmp_path):
+    import hashlib
+    import time
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    train_soa(_quick_config(), a)
+    time.sleep(0.05)  # another wall time for the second training, whatever the clock's resolution
+    train_soa(_quick_config(), b)
+    assert (a / AGENT_FILE).read_bytes() == (b / AGENT_FILE).read_bytes()
+    assert hashlib.sha256((a / AGENT_FILE).read_bytes()).hexdigest() == hashlib.sha256(
+        (b / AGENT_FILE).read_bytes()).hexdigest()
+    # The clock's facts are in the sidecar, and the loaded agent still has them.
+    state = torch.load(a / AGENT_FILE, weights_only=True)
+    assert "train_seconds" not in state and "seconds" not in state
+    side = json.loads((a / CONFIG_FILE).read_text())
+    assert side["train_seconds"] > 0
+    assert load_agent(a).meta["train_seconds"] == side["train_seconds"]
+
+
+def test_an_older_agent_file_with_its_timings_inside_still_loads(tmp_path):
+    from uges_cli.agents.prepare import prepare_soa_agent
+    from uges_cli.config.collect import CollectConfig
+    from uges_cli.fsutil import file_sha256
+    from uges_cli.runs import RunDir
+
+    new = tmp_path / "new"
+    train_soa(_quick_config(), new)
+    state = torch.load(new / AGENT_FILE, weights_only=True)
+    old = tmp_path / "old"
+    old.mkdir()
+    torch.save({**state, "train_seconds": 12.5}, old / AGENT_FILE)  # as uges wrote it before, no sidecar
+    agent = load_agent(old)
+    assert agent.meta["train_seconds"] == 12.5 and agent.meta["measured_success"] == state["measured_success"]
+    env = make_env(ENV, obs="state")
+    try:
+        _, facts, _ = prepare_soa_agent(CollectConfig(policy="soa", episodes=1, agent=str(old)),
+                                        RunDir(tmp_path / "run"), env)
+        assert facts["train_seconds"] == 12.5 and facts["sha256"] == file_sha256(old / AGENT_FILE)
+        _, facts, _ = prepare_soa_agent(CollectConfig(policy="soa", episodes=1, agent=str(new)),
+                                        RunDir(tmp_path / "run"), env)
+        assert facts["train_seconds"] == json.loads((new / CONFIG_FILE).read_text())["train_seconds"]
+    finally:
+        env.close()

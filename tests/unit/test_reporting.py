@@ -264,3 +264,48 @@ def test_a_damaged_log_is_an_error_but_a_cut_last_line_is_not(tmp_path):
     log.write_text('{"kind": "eval", "step": 0}\nnot json\n{"kind": "eval", "step": 1}\n')
     with pytest.raises(UgesError, match="line 2 is not JSON"):
         read_jsonl(log)
+
+
+def test_the_printed_command_regenerates_the_same_report(tmp_path):
+    """summary.md's Regenerate line states every option that is not at its default: running it gives the same files."""
+    import shlex
+    from dataclasses import fields
+
+    from typer.testing import CliRunner
+
+    from uges_cli.cli import app
+    from uges_cli.config.schema import meta_of
+
+    assert all(meta_of(f).cli for f in fields(ReportOptions))  # each option can be stated on the command line
+    run = tmp_path / "m"
+    for s in range(3):
+        write_train_run(run, f"mix-naive-s{s}", "naive", s, ramp(10_000, 0.03 * (s - 1)))
+        write_train_run(run, f"mix-uges-s{s}", "uges", s, ramp(5_000, 0.03 * (s - 1)))
+    opts = ReportOptions(n_boot=37, ci=0.8, seed=5, tolerance=0.125, target=0.7, match="final")
+    res = report([run], opts, out=tmp_path / "r")
+    first = {n: (res.out / n).read_bytes() for n in ("report.json", "stats.json", "scores.csv", "summary.md")}
+    command = json.loads(first["report.json"])["command"]
+    assert f"    {command}\n" in first["summary.md"].decode()
+    argv = shlex.split(command)
+    assert argv[:2] == ["uges", "report"]
+    for flag in ("--n-boot", "--ci", "--seed", "--tolerance", "--target", "--match"):
+        assert flag in argv, flag
+    r = CliRunner().invoke(app, argv[1:])
+    assert r.exit_code == 0, r.output
+    for name, data in first.items():
+        assert (res.out / name).read_bytes() == data, name
+    # a default stays off the line, except the main ones
+    report([run], ReportOptions(n_boot=37), out=tmp_path / "p")
+    plain = json.loads((tmp_path / "p" / "report.json").read_text())["command"]
+    assert "--ci" not in plain and "--seed" not in plain and "--metric return" in plain and "--n-boot 37" in plain
+
+
+def test_a_metric_no_run_records_is_refused_in_one_line():
+    """--metric success on a dense task (success null everywhere) must not report NaN curves."""
+    runs = [record(s, seed, ramp(4000)) for s in ("uges", "naive") for seed in (0, 1)]
+    for r in runs:
+        for e in r.evals:
+            e["success_rate"] = None
+    with pytest.raises(UsageError, match="records --metric success .*not defined"):
+        build_report(runs, ReportOptions(metric="success", n_boot=50), ref_max_score=1.0)
+    assert build_report(runs, ReportOptions(metric="return", n_boot=50), ref_max_score=1.0).groups

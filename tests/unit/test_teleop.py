@@ -254,33 +254,6 @@ print("driver:", seen["driver"], "actions:", ",".join(str(int(a)) for a in eps[0
 '''
 
 
-def start_xvfb():
-    """Start Xvfb on a free display number; returns (process, ':N'), or skips when Xvfb is absent."""
-    import os
-    import select
-    import shutil
-    import subprocess
-
-    if shutil.which("Xvfb") is None:
-        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
-    r, w = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
-                            pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.close(w)
-    number = b""
-    while not number.endswith(b"\n") and select.select([r], [], [], 30)[0]:  # Xvfb writes it once listening
-        chunk = os.read(r, 64)
-        if not chunk:
-            break
-        number += chunk
-    os.close(r)
-    number = number.decode().strip()
-    if not number:
-        proc.kill()
-        raise RuntimeError("Xvfb did not start")
-    return proc, f":{number}"
-
-
 def expert_keys(seed):
     """The pygame keys of the scripted expert's episode from ``seed``'s first start pose."""
     env = gym.make("uges/Monolith-v0")
@@ -298,22 +271,14 @@ def expert_keys(seed):
         env.close()
 
 
-def test_recorder_on_an_x_server_with_mesa_reads_the_keyboard_queue():
+def test_recorder_on_an_x_server_with_mesa_reads_the_keyboard_queue(xvfb_env):
     # Before the fix this died at the first frame with "BadAccess ... X_GLXMakeCurrent" (exit 1).
-    import os
     import subprocess
     import sys
 
-    proc, display = start_xvfb()
-    try:
-        keys, actions = expert_keys(3)
-        env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
-        env.update(DISPLAY=display, MUJOCO_GL="egl")
-        r = subprocess.run([sys.executable, "-c", _XVFB_DRIVER, ",".join(map(str, keys))], env=env,
-                           capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr[-2000:]
-        assert "X Error" not in r.stderr
-        assert f"driver: x11 actions: {','.join(map(str, actions))} success: True" in r.stdout
-    finally:
-        proc.kill()
-        proc.wait()
+    keys, actions = expert_keys(3)
+    r = subprocess.run([sys.executable, "-c", _XVFB_DRIVER, ",".join(map(str, keys))], env=xvfb_env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "X Error" not in r.stderr
+    assert f"driver: x11 actions: {','.join(map(str, actions))} success: True" in r.stdout

@@ -50,7 +50,7 @@ def test_flatten_nothing_is_an_error():
 def _read_back(tmp_path, eps, **kw):
     from conftest import write_synthetic
 
-    from uges_cli.data.minari_io import open_dataset
+    from uges_cli.data.minari_read import open_dataset
     from uges_cli.data.transitions import read_transitions
 
     write_synthetic(tmp_path / "d-v0", eps, **kw)

@@ -3,11 +3,16 @@
 ``agent.pt`` holds the accepted QR-DQN learner's weights, its config and the facts
 of its training (env, observation mode, measured success, target, band, optimal);
 :func:`uges_cli.agents.qrdqn_online.train_soa` writes it and every file loads with
-``torch.load(weights_only=True)``.
+``torch.load(weights_only=True)``. It holds nothing that depends on the clock, so
+the same seed gives the same bytes (the sha256 a dataset records of its agent is
+reproducible); the training's wall time is in the sidecar ``config.json``
+(:data:`TIMING_FACTS`), and :func:`load_agent` reads it from there (or, for files
+written before, from ``agent.pt`` itself).
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Callable
 
@@ -22,6 +27,11 @@ from uges_cli.errors import UgesError
 AGENT_FORMAT = "uges-soa-agent"
 AGENT_VERSION = 1
 AGENT_FILE = "agent.pt"
+#: The agent's JSON sidecar, next to ``agent.pt`` (written by ``train_soa``).
+CONFIG_FILE = "config.json"
+#: Facts measured by the clock: kept in ``config.json``, never in ``agent.pt`` (older files have them there).
+TIMING_FACTS = ("train_seconds",)
+
 
 def describe_env(env_id: str, env_options: dict[str, Any]) -> str:
     opts = ", ".join(f"{k}={v}" for k, v in sorted(env_options.items()))
@@ -157,7 +167,7 @@ def load_agent(path: Path | str, device: str = "cpu") -> SOAAgent:
         raise UgesError(f"{p} is not a uges SOA agent file (made by `uges collect --policy soa`)")
     if int(state.get("version", 0)) > AGENT_VERSION:
         raise UgesError(f"{p} is agent format {state.get('version')}; this uges reads up to {AGENT_VERSION}")
-    meta = {k: v for k, v in state.items() if k != "learner"}
+    meta = {**{k: v for k, v in state.items() if k != "learner"}, **_timing_facts(p.parent / CONFIG_FILE)}
     lcfg = DiscreteCQLConfig(**{**state["learner_config"], "device": device})
     learner = DiscreteCQLLearner(tuple(state["obs_shape"]), int(state["n_actions"]), lcfg)
     try:
@@ -167,3 +177,17 @@ def load_agent(path: Path | str, device: str = "cpu") -> SOAAgent:
     learner.critic.eval()
     return SOAAgent(learner, meta, p)
 
+
+
+def _timing_facts(sidecar: Path) -> dict[str, Any]:
+    """The :data:`TIMING_FACTS` recorded in the agent's ``config.json`` (none if it is missing or unreadable).
+
+    A copied ``agent.pt`` without its sidecar still loads; it just has no timings.
+    """
+    try:
+        config = json.loads(sidecar.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(config, dict):
+        return {}
+    return {k: config[k] for k in TIMING_FACTS if k in config}

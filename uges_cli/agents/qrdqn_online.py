@@ -58,9 +58,11 @@ images (``uges_cli.nets``) with an FC-64 head. Changed, and why:
 Files, in ``RUN/agents/<name>/`` (all written atomically)::
 
     config.json    the resolved training config, what optimal means, the band,
-                   the selection rule, the evaluation history and the outcome
+                   the selection rule, the evaluation history, the outcome and
+                   the wall time of training (``train_seconds``)
     agent.pt       the accepted agent (see :func:`uges_cli.agents.qrdqn_agent.load_agent`);
-                   its presence marks a finished agent
+                   its presence marks a finished agent; no timings, so the same
+                   seed gives the same bytes
     training.pt    the training state while training (learner, replay buffer,
                    RNG, counters, history), every ``checkpoint_every`` env steps,
                    on Ctrl-C and when the budget runs out; removed once agent.pt
@@ -90,7 +92,7 @@ import numpy as np
 import torch
 
 from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
-from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, SOAAgent, env_facts
+from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
 from uges_cli.agents.storage import atomic_torch_save, torch_load
@@ -103,7 +105,6 @@ from uges_cli.rollout import episode_seed
 
 TRAINING_FORMAT = "uges-soa-training"
 TRAINING_FILE = "training.pt"
-CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 #: Base seed of training episodes (kept apart from collection seeds, which start at 0).
 TRAIN_SEED = 2_000_003
@@ -362,12 +363,12 @@ class _SOATrainer(OnlineTrainer):
             "train_env_steps": self.step,
             "train_episodes": self.episode,
             "train_updates": int(learner_state["num_updates"]),
-            "train_seconds": self.seconds,
             "seed": cfg.seed,
         }
         config = {"soa_config": _config_dict(cfg), "eps_decay_steps": self.eps.steps,
                   "learner_config": {**asdict(self.lcfg), "hidden_sizes": list(self.lcfg.hidden_sizes)},
-                  **facts, "selection_rule": selection_rule(), "history": self.history}
+                  **facts, "train_seconds": self.seconds,  # the clock's facts: here, never in agent.pt
+                  "selection_rule": selection_rule(), "history": self.history}
         atomic_write_json(self.dir / CONFIG_FILE, config)
         state = {"format": AGENT_FORMAT, "version": AGENT_VERSION, **facts,
                  "learner_config": config["learner_config"], "learner": learner_state}

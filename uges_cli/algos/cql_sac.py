@@ -29,6 +29,10 @@ entropy of ``-A``.
 Structure: the conservative term's ``3 n B`` sampled-action rows go through the
 critics in one forward pass (d3rlpy: three), and ``Q(s, a_data)`` is computed
 once and shared by the TD and conservative terms (d3rlpy computes it twice).
+On CPU the sampled-action pass runs chunk by chunk with a hand-written backward
+(``nets.chunked``, ``sampled_pass``): the step's matmuls are unchanged, but the
+elementwise work around them (ReLU and its backward, bias sums, casts) touches
+cache-resident blocks instead of the whole ``[M, 3nB, 256]`` activations.
 
 Arithmetic (``precision``): with ``bf16`` the hidden layers of that sampled-action
 pass, 30/31 of the critic work at n=10, run in bfloat16 (CPUs with
@@ -48,6 +52,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from uges_cli.nets.chunked import chunked_ensemble_mlp, default_chunk_rows
 from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor
 from uges_cli.nets.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
 from uges_cli.nets.sigma import ensemble_sigma
@@ -56,6 +61,7 @@ __all__ = ["CQLSACConfig", "CQLSACLearner", "continuous_cql_gap", "reduce_ensemb
            "cpu_has_fast_bf16", "policy_from_state"]
 
 REDUCTIONS = ("min", "mean")
+SAMPLED_PASSES = ("auto", "chunked", "autograd")
 
 
 def reduce_ensemble(q: Tensor, how: str) -> Tensor:
@@ -124,6 +130,13 @@ class CQLSACConfig:
     """``auto`` | ``fp32`` | ``bf16``: arithmetic of the sampled-action pass (module docstring)."""
     impl: str = "auto"
     """How member MLPs are computed (``nets.ensemble``): ``auto``, ``batched``, ``loop``."""
+    sampled_pass: str = "auto"
+    """How the conservative term's sampled-action rows go through the critics:
+    ``chunked`` (``nets.chunked``: cache-sized row chunks, hand-written backward),
+    ``autograd`` (``VectorizedMLP.forward`` under autograd, the reference), or
+    ``auto`` (chunked on CPU when the activations outgrow one chunk, autograd elsewhere:
+    on GPUs the chunk loop would only add kernel launches; see
+    ``CQLSACLearner.uses_chunked_pass``). Same function and gradients up to float32 rounding."""
     seed: int = 0
     device: str = "cpu"
 
@@ -133,6 +146,8 @@ class CQLSACConfig:
             raise ValueError("n_critics and n_action_samples must be >= 1")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.sampled_pass not in SAMPLED_PASSES:
+            raise ValueError(f"sampled_pass must be one of {SAMPLED_PASSES}, got {self.sampled_pass!r}")
         if self.target_reduction not in ("min", "member"):
             raise ValueError(f"target_reduction must be 'min' or 'member', got {self.target_reduction!r}")
         if self.actor_reduction not in REDUCTIONS:
@@ -190,6 +205,31 @@ class CQLSACLearner:
         self.num_updates = 0
 
     # ------------------------------------------------------------------ training
+    def uses_chunked_pass(self, rows: int) -> bool:
+        """Whether ``rows`` sampled-action rows per member go through ``nets.chunked``.
+
+        ``auto``: on CPU, when one member's activations are larger than one chunk (below
+        that they already stay in cache, and autograd's few batched calls cost less than
+        the chunk loop's per-member calls); never on other devices.
+        """
+        how = self.config.sampled_pass
+        if how != "auto":
+            return how == "chunked"
+        width = max(self.config.hidden_sizes, default=0)
+        return (self.device.type == "cpu" and width > 0
+                and rows > default_chunk_rows(width, self.compute_dtype))
+
+    def _sampled_q(self, obs: Tensor, sampled: Tensor) -> Tensor:
+        """Every member's Q of ``obs`` ``[B, D]`` repeated for ``sampled`` ``[k B, A]`` actions: ``[M, k B]``."""
+        k = sampled.shape[0] // obs.shape[0]
+        if not self.uses_chunked_pass(sampled.shape[0]):
+            return self.critic(obs.repeat(k, 1), sampled, self.compute_dtype)
+        # one [k, B, D + A] input written in place, instead of a repeat and a cat
+        x = torch.empty(k, obs.shape[0], self.obs_dim + self.act_dim, device=obs.device)
+        x[..., :self.obs_dim] = obs
+        x[..., self.obs_dim:] = sampled.view(k, obs.shape[0], self.act_dim)
+        return chunked_ensemble_mlp(self.critic.mlp, x.view(-1, x.shape[-1]), self.compute_dtype)[..., 0]
+
     def _target(self, next_obs: Tensor, rewards: Tensor, terminated: Tensor, discount, mu_tp1: Tensor,
                 log_std_tp1: Tensor) -> Tensor:
         """TD targets, ``[B]`` (one for all members) or ``[M, B]`` (``member``)."""
@@ -245,7 +285,7 @@ class CQLSACLearner:
                 pi_tp1, logp_tp1 = self.actor.sample_from(mu_tp1, log_std_tp1, n)
                 rand = torch.empty(n, B, self.act_dim, device=dev).uniform_(-1.0, 1.0)
                 sampled = torch.cat([pi_t, pi_tp1, rand]).reshape(3 * n * B, self.act_dim)
-            q_s = self.critic(obs.repeat(3 * n, 1), sampled, self.compute_dtype).view(M, 3 * n, B)
+            q_s = self._sampled_q(obs, sampled).view(M, 3 * n, B)
             gap = continuous_cql_gap(q_data, q_s[:, :n], logp_t, q_s[:, n:2 * n], logp_tp1, q_s[:, 2 * n:],
                                      self.act_dim)  # [M]
             penalty = cfg.conservative_weight * (gap - cfg.alpha_threshold)

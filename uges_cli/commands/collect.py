@@ -30,7 +30,8 @@ import gymnasium as gym
 
 from uges_cli.agents.online import torch_threads
 from uges_cli.agents.prepare import prepare_agent
-from uges_cli.data.minari_io import DatasetStats, write_dataset
+from uges_cli.data.dataset_stats import DatasetStats
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.data.validate import checked
 from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import reference_scores
@@ -39,7 +40,8 @@ from uges_cli.policies import COLLECT_POLICIES, check_policy_env, make_policy
 from uges_cli.rollout import SuccessRule, collect_episodes
 from uges_cli.runs import RunDir, default_author
 
-from uges_cli.config.collect import CollectConfig, ImportConfig  # noqa: E402  (the options live in uges_cli.config)
+from uges_cli.config.collect import (  # noqa: E402  (the options live in uges_cli.config)
+    KNOWN_REPORTS_SUCCESS, CollectConfig, ImportConfig)
 
 
 @dataclass
@@ -109,6 +111,7 @@ def collect(
             budget, or no snapshot in the band.
     """
     cfg.validate()
+    _check_success_defined(cfg)
     name = cfg.name or cfg.policy
     dest = run.dataset_path(name)
     run.prepare_to_write()  # a damaged manifest is refused before anything is collected
@@ -209,6 +212,25 @@ def collect(
         **facts,
     )
     return CollectResult(dest, digest, stats, seconds, notes)
+
+
+def _check_success_defined(cfg: CollectConfig) -> None:
+    """``--successful N`` without ``--success-return`` on an env not known to report success: probe it.
+
+    A copy of the env is reset and stepped once (seeded, so nothing else changes)
+    and counts as reporting success when ``is_success`` is in either info; the
+    known envs were checked by ``cfg.validate()`` without making one.
+    """
+    if cfg.successful is None or cfg.success_return is not None or cfg.env in KNOWN_REPORTS_SUCCESS:
+        return
+    probe = make_env(cfg.env, **cfg.env_options)
+    try:
+        _, info = probe.reset(seed=0)
+        probe.action_space.seed(0)
+        step_info = {} if "is_success" in info else probe.step(probe.action_space.sample())[4]
+        cfg.check_success_defined(reports_success="is_success" in info or "is_success" in step_info)
+    finally:
+        probe.close()
 
 
 def _with_greedy(policy: Any, cfg: CollectConfig, prepared: Any, description: str, notes: list[str]) -> str:

@@ -170,7 +170,7 @@ def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
     unreadable is an error rather than a silent change of scale.
     """
     from uges_cli.scoring import dataset_reference_scores
-    from uges_cli.data.minari_io import open_dataset
+    from uges_cli.data.minari_read import open_dataset
     from uges_cli.envs.reference import reference_scores
 
     recorded = Path(str(saved.get("dataset_path", "")))

@@ -6,7 +6,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from uges_cli.data.minari_io import DatasetStats, is_dataset_dir, open_dataset
+from uges_cli.data.dataset_stats import DatasetStats
+from uges_cli.data.minari_ids import is_dataset_dir
+from uges_cli.data.minari_read import open_dataset
 from uges_cli.errors import UgesError
 from uges_cli.runs import RunDir, resolve_dataset
 

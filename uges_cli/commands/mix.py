@@ -32,7 +32,10 @@ import numpy as np
 
 from uges_cli.data.episodes import Episode
 from uges_cli.data.validate import check_episode
-from uges_cli.data.minari_io import DatasetReader, DatasetStats, dataset_id_for, open_dataset, write_dataset
+from uges_cli.data.dataset_stats import DatasetStats
+from uges_cli.data.minari_ids import dataset_id_for
+from uges_cli.data.minari_read import DatasetReader, open_dataset
+from uges_cli.data.minari_write import write_dataset
 from uges_cli.data.mixing import (
     DEFAULT_RATIO,
     MixSize,

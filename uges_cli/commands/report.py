@@ -28,7 +28,6 @@ Figures are PNG unless ``formats`` asks for SVG and/or PDF too (or instead).
 
 from __future__ import annotations
 
-import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -39,7 +38,7 @@ from uges_cli.reporting import _finite as finite_json
 from uges_cli.reporting_verdicts import build_section, profiles_figure, timing_figure
 from uges_cli.reporting_figures import report_figures, save_figure
 from uges_cli.reporting_runs import REPORT_DIR, default_out, load_runs
-from uges_cli.reporting_text import csv_text, headline, score_rows, summary_md
+from uges_cli.reporting_text import csv_text, headline, regenerate_command, score_rows, summary_md
 
 
 @dataclass
@@ -56,17 +55,6 @@ class ReportResult:
     def plot(self) -> Path:
         """The overview figure (``curves.png``, or the first format asked for)."""
         return next(p for p in self.files if p.stem == "curves")
-
-
-def regenerate_command(paths: Sequence[Path], opts: ReportOptions, out: Path, formats: Sequence[str]) -> str:
-    """The ``uges report`` command line that writes this report again."""
-    return shlex.join(["uges", "report", *map(str, paths), "--metric", opts.metric,
-                       "--target", f"{opts.target:g}", "--match", opts.match,
-                       "--tolerance", f"{opts.tolerance:g}"]
-                      + (["--threshold", f"{opts.threshold:g}"] if opts.threshold is not None else [])
-                      + (["--uges-expert", str(opts.uges_expert)] if opts.uges_expert is not None else [])
-                      + ([f"--format={','.join(formats)}"] if list(formats) != ["png"] else [])
-                      + ["--out", str(out), "--force"])
 
 
 def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, force: bool = False) -> ReportResult:
@@ -89,7 +77,7 @@ def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, 
     rep = build_report(runs, opts, ref_max)
     out = Path(out) if out is not None else default_out(paths)
     rows = score_rows(rep)
-    command = regenerate_command(paths, opts, out, formats)
+    command = regenerate_command(paths, opts, out)
     figures = report_figures(rep)  # built before the folder is touched: a failure leaves nothing behind
     section = build_section(rep, runs, reps=opts.n_boot)
     profiles, profile_data = profiles_figure(rep, runs, reps=min(opts.n_boot, 500))

@@ -1,10 +1,15 @@
 """``uges run``: execute a recipe into one run directory, step by step, resumably.
 
-A recipe is a grid. Its datasets are made first, one after another in this
-process (collect, then mix); then its *cells*, one per dataset x sampler x seed
-(a training run and its final evaluation), go to an executor that runs them one
-at a time, in worker processes or as Ray tasks (:mod:`uges_cli.commands.executors`);
-then the report. Each step first checks whether its output is already there:
+A recipe is a grid: its datasets (each ``[collect.*]`` entry, each output of the
+mix), then its *cells*, one per dataset x sampler x seed (a training run and its
+final evaluation), then the report. The datasets and cells are tasks of one
+graph (:class:`uges_cli.grid_order.TaskGraph`: a mix after the collections it
+draws from, a cell after its dataset, a matched control after its run) that an
+executor runs one at a time in this process, or several at a time in worker
+processes or as Ray tasks (:mod:`uges_cli.commands.executors`), each as soon as
+what it reads is complete. A human-teleoperated collection runs in this process
+first (it needs the terminal). Each step first checks whether its output is
+already there:
 
 - a dataset is skipped when it exists and the manifest's entry for it records the
   same config (an existing dataset made with another config is an error: the run
@@ -26,31 +31,28 @@ anything is written, so a refused run leaves the run directory as it was. Then
 the resolved recipe (after ``--set`` overrides) is saved as ``RUN/recipe.json``.
 A cell that fails does not stop the others: the outcome lists each failure with
 its one-line error, and a rerun redoes only what is missing. The run is recorded
-in the manifest with what each step did.
+in the manifest with what each step did. A dataset that fails stops the run
+(the tasks still running are stopped; everything complete stays complete).
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from uges_cli.commands.collect import CollectConfig, collect
-from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.commands.report import ReportResult, report
 from uges_cli.commands.train import TrainConfig
-from uges_cli.data.minari_io import dataset_id_for
-from uges_cli.errors import UgesError
-from uges_cli.commands.executors import (CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor,
-                                         train_status)
+from uges_cli.errors import UgesError, UsageError
+from uges_cli.commands.executors import CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor, train_status
 from uges_cli.commands.executors.cell import complete_outcome
 from uges_cli.commands.executors.storage import storage_token
-from uges_cli.fsutil import atomic_write_json, to_json
-from uges_cli.grid_order import run_in_waves, waves
+from uges_cli.commands.executors.tasks import DatasetTask, dataset_status, run_task
+from uges_cli.fsutil import atomic_write_json
+from uges_cli.grid_order import TaskGraph, matched_run, waves
 from uges_cli.recipes import Recipe
 from uges_cli.runs import RunDir
 
@@ -110,46 +112,6 @@ EventFn = Callable[[StepEvent], None]
 TrainProgressFn = Callable[[TrainConfig, dict[str, Any]], None]
 
 
-def _plain(d: Any) -> Any:
-    """JSON round trip: what a manifest entry holds for the same data."""
-    return json.loads(to_json(d))
-
-
-def _manifest_config(run: RunDir, command: str, dataset_dir: str) -> dict[str, Any] | None:
-    """The config of the latest manifest entry of ``command`` that wrote ``dataset_dir``."""
-    found = None
-    for e in run.manifest().get("entries", []):
-        if e.get("command") == command and (e.get("outputs") or {}).get("dataset") == dataset_dir:
-            found = e.get("config")
-    return found
-
-
-def _diff(a: dict[str, Any], b: dict[str, Any], ignore: tuple[str, ...]) -> list[str]:
-    return sorted(k for k in set(a) | set(b) if k not in ignore and a.get(k) != b.get(k))
-
-
-def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None:
-    """``"done"`` if the dataset exists with this config, None if it does not exist.
-
-    Raises:
-        UgesError: it exists but was made with another config (or outside this run).
-    """
-    rel = f"datasets/{dataset_id_for(name)}"
-    if not (run.path / rel).exists():
-        return None
-    recorded = _manifest_config(run, command, rel)
-    want = _plain(asdict(cfg))
-    if recorded is None:
-        raise UgesError(f"dataset {run.path / rel} exists but this run's manifest has no {command} entry for it; "
-                        f"use another --run-dir")
-    diff = _diff(recorded, want, ("force", "author"))
-    if diff:
-        detail = ", ".join(f"{k}: {recorded.get(k)!r} -> {want.get(k)!r}" for k in diff)
-        raise UgesError(f"dataset {run.path / rel} was made with another config ({detail}); "
-                        f"use another --run-dir or remove it")
-    return "done"
-
-
 def check_run(recipe: Recipe, run: RunDir) -> None:
     """Everything that refuses ``recipe`` in ``run``, checked before anything is written.
 
@@ -180,42 +142,34 @@ def run_recipe(
         run: the run directory.
         on_event: called at the start and end of every step, in this thread.
         on_train_progress: called with each training run's metrics records, in this thread.
-        executor: runs the cells; default one after another in this process, at
-            this process's torch thread count.
+        executor: runs the datasets and cells; default one after another in this
+            process, at this process's torch thread count.
 
     Returns:
         What was done; ``failures`` lists the cells that failed (then the report
         is not rebuilt).
 
     Raises:
-        UgesError, UsageError: the run is refused (nothing written), or a dataset
-            step failed; completed steps stay complete.
+        UgesError, UsageError: the run is refused (nothing written), a dataset
+            step failed, or the executor's local Ray instance did not start
+            (it starts while the first dataset is made); completed steps stay
+            complete.
     """
     import torch
 
     t_start = time.perf_counter()
     run = RunDir(os.path.abspath(run.path))  # every worker names it the same way, whatever its cwd
     outcome = RunOutcome(run.path)
-    mixes = recipe.mix_configs()
     trains = recipe.train_configs()
-    total = len(recipe.collect) + len(mixes) + 2 * len(trains) + 1
     outcome.cells = len(trains)
     check_run(recipe, run)
     executor = executor or InProcessExecutor(torch.get_num_threads())
-    counter = [0]
 
     def emit(ev: StepEvent) -> None:
         if ev.status not in ("start", "resumed"):
             outcome.steps.append(ev)
         if on_event:
             on_event(ev)
-
-    def step(kind: str, label: str, fn: Callable[[], tuple[str, str]]) -> None:
-        counter[0] += 1
-        emit(StepEvent(counter[0], total, kind, label, "start"))
-        t0 = time.perf_counter()
-        status, detail = fn()
-        emit(StepEvent(counter[0], total, kind, label, status, detail, time.perf_counter() - t0))
 
     created = not run.path.exists()
     with executor:
@@ -227,29 +181,34 @@ def run_recipe(
                 if shared:
                     executor.check_storage(token)
                 atomic_write_json(run.path / RECIPE_FILE, recipe.resolved())
-                _make_datasets(recipe, run, step)
-                first_cell = counter[0] + 1
-                ev = recipe.eval
-                tasks = [CellTask(i, str(run.path), cfg, ev.episodes, ev.video, executor.threads, token)
-                         for i, cfg in enumerate(trains)]
-                # Matched controls (ratio at UGES's share, shuffled timing) wait for their run.
-                results = run_in_waves(
-                    tasks, lambda wave: _run_cells(executor, wave, first_cell, total, emit, on_train_progress),
-                    lambda task, why: _blocked(task, why, first_cell, total, emit))
+                plan = _Plan(recipe, run, executor.threads, token)
+                total = plan.steps + 1
+                on_message = _messages(plan, total, emit, on_train_progress)
+                graph = TaskGraph(plan.tasks, plan.deps, plan.cost,
+                                  lambda task, failed: _blocked(plan, task, failed, total, emit),
+                                  in_order=executor.jobs == 1, fatal=[t.index for t in plan.datasets])
+                _finish_without_workers(plan, graph, on_message)
+                if not graph.done:
+                    executor.run(graph, on_message)
+                _raise_dataset_failure(plan, graph)
         except BaseException:
             if created and run.path.is_dir() and not any(run.path.iterdir()):
                 run.path.rmdir()  # refused before anything was made: leave no empty folder behind
             raise
-    counter[0] += 2 * len(tasks)
-    outcome.failures = [CellFailure(tasks[r.cell].name, r.failed_step, r.error or "") for r in results if not r.ok]
+    cells = plan.cells
+    outcome.failures = [CellFailure(t.name, r.failed_step, r.error or "")
+                        for t in cells if not (r := graph.outcomes[t.index]).ok]
 
     def do_report() -> tuple[str, str]:
         if outcome.failures:
-            return "skipped", f"{len(outcome.failures)} of {len(tasks)} cells failed; rerun to finish them"
+            return "skipped", f"{len(outcome.failures)} of {len(cells)} cells failed; rerun to finish them"
         outcome.report = report([run.path], recipe.report, force=True)
         return "done", str(outcome.report.out)
 
-    step("report", "report", do_report)
+    emit(StepEvent(total, total, "report", "report", "start"))
+    t0 = time.perf_counter()
+    status, detail = do_report()
+    emit(StepEvent(total, total, "report", "report", status, detail, time.perf_counter() - t0))
     outcome.seconds = time.perf_counter() - t_start
     run.record("run", recipe=recipe.resolved(), executor=executor.describe(),
                steps=[{"kind": s.kind, "label": s.label, "status": s.status, "seconds": round(s.seconds, 2)}
@@ -259,62 +218,110 @@ def run_recipe(
     return outcome
 
 
-def _make_datasets(recipe: Recipe, run: RunDir, step: Callable[..., None]) -> None:
-    """The collect and mix steps, in order (each cell reads their outputs)."""
-    for name, ccfg in recipe.collect.items():
-        def do_collect(ccfg: CollectConfig = ccfg) -> tuple[str, str]:
-            if dataset_status(run, "collect", ccfg.name, ccfg) == "done":
-                return "skipped", "exists with the same config"
-            s = collect(ccfg, run).stats
-            return "done", f"{s.episodes} episodes, {s.successful} successful, {s.steps} steps"
+class _Plan:
+    """The run's tasks: datasets first (collect entries, then mix outputs), then the cells in grid order.
 
-        step("collect", name, do_collect)
-
-    for mcfg in recipe.mix_configs():
-        def do_mix(mcfg: MixConfig = mcfg) -> tuple[str, str]:
-            if dataset_status(run, "mix", mcfg.name, mcfg) == "done":
-                return "skipped", "exists with the same config"
-            (res,) = mix(mcfg, run)
-            return "done", f"ratio {res.composition['ratio_achieved_counts']}, {res.stats.episodes} episodes"
-
-        step("mix", mcfg.name, do_mix)
-
-
-def _blocked(task: CellTask, why: str, first: int, total: int, emit: Callable[[StepEvent], None]) -> CellOutcome:
-    """The outcome of a cell not started (the run it is matched to failed), reported as its failed training."""
-    emit(StepEvent(first + 2 * task.index, total, "train", task.name, "failed", why))
-    return CellOutcome(task.index, why, "train", [CellMessage(task.index, "step", "train", "failed", why)])
-
-
-def _run_cells(executor: Executor, tasks: list[CellTask], first: int, total: int, emit: Callable[[StepEvent], None],
-               on_train_progress: TrainProgressFn | None) -> list[CellOutcome]:
-    """Hand the cells to ``executor``, turning their messages into step events.
-
-    Cell ``i`` is steps ``first + 2i`` (its training run) and ``first + 2i + 1``
-    (its evaluation), whatever order the cells finish in; ``tasks`` may be any
-    subset of the grid (one wave of :func:`uges_cli.grid_order.waves`).
+    ``deps`` says what each task reads; ``cost`` (in training steps, where the
+    work is) orders the ready tasks (see :class:`uges_cli.grid_order.TaskGraph`).
     """
-    by_cell = {t.index: t for t in tasks}
+
+    def __init__(self, recipe: Recipe, run: RunDir, threads: int, token: tuple[str, str] | None):
+        path = str(run.path)
+        collects = [DatasetTask(i, path, "collect", label, cfg, threads, token)
+                    for i, (label, cfg) in enumerate(recipe.collect.items())]
+        mixes = [DatasetTask(len(collects) + i, path, "mix", cfg.name, cfg, threads, token)
+                 for i, cfg in enumerate(recipe.mix_configs())]
+        self.datasets = collects + mixes
+        first = len(self.datasets)
+        ev = recipe.eval
+        self.cells = [CellTask(first + i, path, cfg, ev.episodes, ev.video, threads, token)
+                      for i, cfg in enumerate(recipe.train_configs())]
+        self.tasks: list[Any] = self.datasets + self.cells
+        self.steps = first + 2 * len(self.cells)
+        self.deps: dict[int, list[int]] = {}
+        made_by = {t.name: t.index for t in self.datasets}
+        agent_users: dict[Any, int] = {}
+        for t in collects:
+            cfg = t.config
+            if cfg.policy in ("soa", "expert") and cfg.agent is None:
+                # Collections that train (or reuse) the agent in the same RUN/agents folder, in recipe order.
+                key = cfg.agent_name
+                if key in agent_users:
+                    self.deps[t.index] = [agent_users[key]]
+                agent_users[key] = t.index
+        every_collect = [t.index for t in collects]
+        for t in mixes:
+            sources = [made_by.get(t.config.soa), made_by.get(t.config.expert)]
+            self.deps[t.index] = every_collect if None in sources else sources  # a path or id: wait for all
+        every_dataset = [t.index for t in self.datasets]
+        run_of = {t.name: t.index for t in self.cells}
+        for t in self.cells:
+            data = made_by.get(t.config.dataset)
+            self.deps[t.index] = every_dataset if data is None else [data]
+            target = matched_run(t.config)
+            if target is not None:
+                self.deps[t.index].append(run_of[target])  # checked by waves() in check_run
+        self.cost = {t.index: float(t.config.steps) for t in self.cells}
+        self.cost.update({t.index: 1.0 for t in self.datasets})
+        self.by_index = {t.index: t for t in self.tasks}
+
+    def step_of(self, task: Any, step: str) -> int:
+        """The step number of a task's step (a cell's training, then its evaluation)."""
+        if isinstance(task, DatasetTask):
+            return task.index + 1
+        first = len(self.datasets)
+        return first + 1 + 2 * (task.index - first) + (1 if step == "eval" else 0)
+
+
+def _messages(plan: _Plan, total: int, emit: Callable[[StepEvent], None],
+              on_train_progress: TrainProgressFn | None) -> Callable[[CellMessage], None]:
+    """The driver's handler of task messages: step events, and training records for ``on_train_progress``."""
 
     def on_message(msg: CellMessage) -> None:
-        task = by_cell[msg.cell]
+        task = plan.by_index[msg.cell]
         if msg.kind == "progress":
-            if on_train_progress and msg.record is not None:
+            if on_train_progress and msg.record is not None and isinstance(task, CellTask):
                 on_train_progress(task.config, msg.record)
             return
-        index = first + 2 * msg.cell + (1 if msg.step == "eval" else 0)
-        emit(StepEvent(index, total, msg.step, task.name, msg.status, msg.detail, msg.seconds, msg.worker))
+        label = task.label if isinstance(task, DatasetTask) else task.name
+        emit(StepEvent(plan.step_of(task, msg.step), total, msg.step, label, msg.status, msg.detail, msg.seconds,
+                       msg.worker))
 
-    outcomes: dict[int, CellOutcome] = {}
-    todo = []
-    for task in tasks:  # finished cells are skipped here, without a worker
-        done = complete_outcome(RunDir(task.run_path), task)
-        if done is None:
-            todo.append(task)
-            continue
-        outcomes[task.index] = done
-        for msg in done.steps:
+    return on_message
+
+
+def _finish_without_workers(plan: _Plan, graph: TaskGraph, on_message: Callable[[CellMessage], None]) -> None:
+    """What needs no worker: skip complete datasets and cells, and collect human demonstrations (a terminal)."""
+    run = RunDir(plan.tasks[0].run_path) if plan.tasks else None
+    for task in plan.datasets:
+        if task.kind == "collect" and task.config.policy == "human":
+            graph.finish(task.index, run_task(task, on_message))
+        elif dataset_status(run, task.kind, task.config.name, task.config) == "done":
+            msg = CellMessage(task.index, "step", task.kind, "skipped", "exists with the same config")
             on_message(msg)
-    for out in executor.run(todo, on_message) if todo else []:
-        outcomes[out.cell] = out
-    return [outcomes[t.index] for t in tasks]
+            graph.finish(task.index, CellOutcome(task.index, steps=[msg]))
+        if graph.stopped:
+            return
+    for task in plan.cells:
+        done = complete_outcome(run, task)
+        if done is not None:
+            for msg in done.steps:
+                on_message(msg)
+            graph.finish(task.index, done)
+
+
+def _raise_dataset_failure(plan: _Plan, graph: TaskGraph) -> None:
+    """A dataset that failed stops the run with its error (exit 2 when it is the user's input)."""
+    for task in plan.datasets:
+        out = graph.outcomes.get(task.index)
+        if out is not None and not out.ok:
+            raise (UsageError if out.usage else UgesError)(out.error or f"{task.kind} {task.label} failed")
+    if graph.stopped:
+        raise UgesError("the run stopped before its datasets were made; run it again")
+
+
+def _blocked(plan: _Plan, task: CellTask, failed: str, total: int, emit: Callable[[StepEvent], None]) -> CellOutcome:
+    """The outcome of a cell not started (the run it is matched to failed), reported as its failed training."""
+    why = f"not started: the run it is matched to, {failed}, did not finish; rerun to train both"
+    emit(StepEvent(plan.step_of(task, "train"), total, "train", task.name, "failed", why))
+    return CellOutcome(task.index, why, "train", [CellMessage(task.index, "step", "train", "failed", why)])

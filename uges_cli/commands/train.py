@@ -45,7 +45,7 @@ import torch
 from uges_cli.algos.factory import algo_for, make_learner
 from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
-from uges_cli.data.minari_io import base_name
+from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
 from uges_cli.config.train import (ALGOS, CONTINUOUS_ONLY, DISCRETE_ONLY, RESUMABLE_CHANGES, TrainConfig,
                                     algo_defaults)

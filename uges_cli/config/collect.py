@@ -22,6 +22,9 @@ AGENT_OPTIONS = ("target", "agent", "agent_steps", "optimal", "agent_name", "dev
 TRAIN_OPTIONS = ("agent_steps", "agent_name", "device")
 #: Env ids whose action space is known without making the env (True: Box, SAC; False: discrete, QR-DQN).
 KNOWN_CONTINUOUS = {MONOLITH_ID: False, "HalfCheetah-v5": True, "Ant-v5": True}
+#: Env ids whose success reporting is known without making the env (True: ``info["is_success"]``;
+#: False: a dense task, where only ``--success-return`` defines success). Others are probed.
+KNOWN_REPORTS_SUCCESS = {MONOLITH_ID: True, "HalfCheetah-v5": False, "Ant-v5": False}
 DEFAULT_TARGET = 0.6
 
 
@@ -42,12 +45,17 @@ def check_dataset_name(name: str | None, flag: str = "--name") -> None:
     """Raise UsageError for a dataset name Minari ids (and safe folder names) do not allow."""
     if name is None:
         return
-    from uges_cli.data.minari_io import dataset_id_for
+    from uges_cli.data.minari_ids import dataset_id_for
 
     try:
         dataset_id_for(name)
     except UgesError as exc:
         raise UsageError(f"{flag}: {exc}") from None
+
+
+def for_policy(policies: str, help: str, default: Any = None) -> Any:
+    """An option that only some policies take: its help starts with ``--policy POLICIES:``."""
+    return option(default, help=f"--policy {policies}: {help}")
 
 
 @dataclass
@@ -78,30 +86,26 @@ class CollectConfig:
         None, help="Dense tasks: an episode succeeds when its return reaches this.")
     author: str | None = option(None, help="Recorded in the dataset \\[default: your login; --import: the "
                                 "source's author].")
-    operator: str | None = option(
-        None, help="--policy human: who drives; stored with every episode and as the dataset's author "
-        "\\[default: your login].")
-    window_scale: float = option(
-        1.0, help="--policy human: size of the window's views, 1 = 256 pixels \\[default: 1].")
-    target: float | None = option(
-        None, help="--policy soa: train the agent to this fraction of optimal, in (0, 1]; accepted: "
-        "target..target+0.15 (MuJoCo: of the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].")
-    agent: str | None = option(
-        None, help="--policy soa|expert: collect with this trained agent (QR-DQN: agent.pt or its folder; SAC: "
-        "its folder); nothing is trained.")
-    agent_steps: int | None = option(
-        None, help="--policy soa|expert: training budget in env steps \\[default: 100000 for QR-DQN, 1000000 "
-        "for SAC].")
-    optimal: float | None = option(
-        None, help="--policy soa|expert: the optimal mean return \\[default: the env's reference; Monolith: the "
-        "scripted expert's measured success rate; MuJoCo: R_ref, e.g. a D4RL reference score, default the "
-        "trained expert's measured return].")
-    agent_name: str | None = option(
-        None, help="--policy soa|expert: the agent's folder RUN/agents/NAME, reused when it matches env, obs, "
-        "target and optimal (SAC: env, options, seed and --agent-steps) \\[default: soa; SAC: sac].")
-    device: str | None = option(
-        None, help="--policy soa|expert on MuJoCo: torch device of the SAC training, cpu or cuda "
-        "\\[default: cpu].")
+    operator: str | None = for_policy(
+        "human", "who drives; stored with every episode and as the dataset's author \\[default: your login].")
+    window_scale: float = for_policy("human", "size of the window's views, 1 = 256 pixels \\[default: 1].", 1.0)
+    target: float | None = for_policy(
+        "soa", "train the agent to this fraction of optimal, in (0, 1]; accepted: target..target+0.15 (MuJoCo: of "
+        "the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].")
+    agent: str | None = for_policy(
+        "soa|expert", "collect with this trained agent (QR-DQN: agent.pt or its folder; SAC: its folder); nothing "
+        "is trained.")
+    agent_steps: int | None = for_policy(
+        "soa|expert", "training budget in env steps \\[default: 100000 for QR-DQN, 1000000 for SAC].")
+    optimal: float | None = for_policy(
+        "soa|expert", "the optimal mean return \\[default: the env's reference; Monolith: the scripted expert's "
+        "measured success rate; MuJoCo: R_ref, e.g. a D4RL reference score, default the trained expert's measured "
+        "return].")
+    agent_name: str | None = for_policy(
+        "soa|expert", "the agent's folder RUN/agents/NAME, reused when it matches env, obs, target and optimal "
+        "(SAC: env, options, seed and --agent-steps) \\[default: soa; SAC: sac].")
+    device: str | None = for_policy(
+        "soa|expert on MuJoCo", "torch device of the SAC training, cpu or cuda \\[default: cpu].")
     lockstep_envs: int = option(16, cli=False)
 
     def validate(self) -> None:
@@ -118,6 +122,8 @@ class CollectConfig:
         check_bounds(self)
         check_env_options(self.env_options)
         check_dataset_name(self.name)
+        if KNOWN_REPORTS_SUCCESS.get(self.env) is False:
+            self.check_success_defined(reports_success=False)
         self._validate_agent()
         if self.policy != "human":
             if self.operator is not None:
@@ -172,6 +178,19 @@ class CollectConfig:
             raise UsageError(f"--agent-name must be a word of letters, digits, '-' or '_', got {self.agent_name!r}")
         if self.lockstep_envs < 1:
             raise UsageError(f"lockstep_envs must be >= 1, got {self.lockstep_envs}")
+
+    def check_success_defined(self, reports_success: bool) -> None:
+        """Refuse ``--successful N`` where no episode could count: a dense task without ``--success-return``.
+
+        Raises:
+            UsageError: ``successful`` given, ``success_return`` not, on an env that
+                reports no ``info["is_success"]`` (``reports_success`` False).
+        """
+        if self.successful is None or self.success_return is not None or reports_success:
+            return
+        raise UsageError(f"--successful counts successful episodes, but {self.env} reports no success (a dense "
+                         f"task): give --success-return X (an episode succeeds when its return reaches X), or "
+                         f"--episodes N")
 
     def check_agent_kind(self, continuous: bool) -> None:
         """The checks of ``soa``/``expert`` that depend on the agent: SAC (Box actions) or QR-DQN (discrete).

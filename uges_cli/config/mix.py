@@ -48,7 +48,7 @@ class MixConfig:
 
     def validate(self) -> None:
         """Raise UsageError on inconsistent options (before anything is read or written)."""
-        from uges_cli.data.minari_io import dataset_id_for
+        from uges_cli.data.minari_ids import dataset_id_for
         from uges_cli.data.mixing import parse_ratio
 
         if not self.soa or not self.expert:

@@ -47,8 +47,8 @@ class ReportOptions:
     ``metric``: ``return`` (eval return), ``success`` (success rate) or
     ``normalized`` (0 = random, 100 = reference optimum). ``tolerance``: naive
     "follows" UGES when its score is at least UGES's minus this share of the
-    reference optimum. ``ci`` and ``seed`` (recipes only): the confidence level
-    of bands and intervals, and the bootstrap's seed. ``formats`` is not part
+    reference optimum. ``ci`` and ``seed``: the confidence level of bands and
+    intervals, and the bootstrap's seed. ``formats`` is not part
     of the measurement, so report.json leaves it out.
     """
 
@@ -64,8 +64,8 @@ class ReportOptions:
         None, help="Expert trajectories of the UGES runs the multiplier starts from \\[default: each].",
         positive=True)
     n_boot: int = option(2000, help="Bootstrap resamples.", positive=True)
-    ci: float = option(0.95, cli=False, interval=(0, 1, "()"))
-    seed: int = option(0, cli=False)
+    ci: float = option(0.95, help="Confidence level of the bands and intervals, in (0, 1).", interval=(0, 1, "()"))
+    seed: int = option(0, help="Seed of the bootstrap resamples.")
     formats: list[str] = option(
         factory=lambda: ["png"], flag="--format", cli_type=list[str], cli_default=None, parse=parse_formats,
         help="Figure format: png | svg | pdf; repeat or comma-separate for several \\[default: png].")

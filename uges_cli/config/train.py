@@ -300,7 +300,7 @@ def resume_hint(cfg: TrainConfig, run) -> str | None:
     """``uges train --resume RUN/train/NAME`` once the run has a checkpoint to continue from, else None."""
     import shlex
 
-    from uges_cli.data.minari_io import base_name
+    from uges_cli.data.minari_ids import base_name
     from uges_cli.runs import resolve_dataset
 
     name = cfg.name or cfg.run_name(base_name(resolve_dataset(cfg.dataset, run).name))

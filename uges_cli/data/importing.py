@@ -3,7 +3,7 @@
 This is how D4RL-style datasets (``mujoco/halfcheetah/medium-v0``...) or
 demonstrations recorded elsewhere become uges datasets: every episode gets a
 ``source`` label and a ``success`` flag, and the copy is written with
-:func:`uges_cli.data.minari_io.write_dataset` (streaming, atomic).
+:func:`uges_cli.data.minari_write.write_dataset` (streaming, atomic).
 
 Finding the source: a path that exists is a dataset folder (the folder holding
 ``data/``, or ``data/`` itself); anything else must be a Minari dataset id, looked
@@ -19,7 +19,7 @@ Success of an imported episode, first rule that applies:
 4. otherwise success is not defined (a dense task: set ``--success-return``); a
    complete episode is not counted as a success just for ending.
 
-Reading goes through :class:`~uges_cli.data.minari_io.DatasetReader` (spaces,
+Reading goes through :class:`~uges_cli.data.minari_read.DatasetReader` (spaces,
 metadata, per-episode attributes) and, for the infos that it does not expose,
 through Minari's own ``MinariDataset.iterate_episodes``.
 """
@@ -37,7 +37,8 @@ import numpy as np
 
 from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, stored_infos  # success info keys, in order
 from uges_cli.data.episodes import Episode
-from uges_cli.data.minari_io import DatasetReader, episodes_with_infos, is_dataset_dir, minari_local_path, open_dataset
+from uges_cli.data.minari_ids import is_dataset_dir, minari_local_path
+from uges_cli.data.minari_read import DatasetReader, episodes_with_infos, open_dataset
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout import SuccessRule

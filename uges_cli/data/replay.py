@@ -20,7 +20,7 @@ import torch
 
 from uges_cli.data.episodes import Episode
 from uges_cli.data.validate import check_all, check_transitions
-from uges_cli.data.minari_io import open_dataset
+from uges_cli.data.minari_read import open_dataset
 from uges_cli.data.transitions import Transitions, flatten, read_transitions
 from uges_cli.errors import UgesError
 

@@ -1,16 +1,17 @@
-"""Where the cells of a recipe's grid run (``uges run --jobs N --executor local|ray``).
+"""Where the tasks of a recipe run (``uges run --jobs N --executor local|ray``).
 
-A recipe's grid is its dataset x sampler x seed training runs, each with its
-final evaluation: a *cell* (:mod:`.cell`). ``uges run`` makes the datasets
-first, in its own process, then hands the cells to an executor:
+A recipe's tasks are its datasets (:mod:`.tasks`: each collect entry, each mix
+output) and its grid's dataset x sampler x seed training runs, each with its
+final evaluation: a *cell* (:mod:`.cell`). ``uges run`` puts them in one graph
+(:class:`uges_cli.grid_order.TaskGraph`) and hands it to an executor:
 
 - :class:`InProcessExecutor`: one after another in the driver (``--jobs 1``);
-- :class:`ProcessExecutor`: ``--jobs N`` worker processes on this machine;
+- :class:`ProcessExecutor`: ``--jobs N`` at a time in a pool of worker processes on this machine;
 - :class:`RayExecutor`: Ray tasks on a local instance or a cluster (``--executor ray``).
 
-Every cell seeds what it draws from and sets its own torch threads, so the
-results are the same bit for bit whichever executor runs it and however many
-run at a time.
+Every task seeds what it draws from and sets its own torch threads, so the
+results are the same bit for bit whichever executor runs it, in which process,
+and however many run at a time.
 """
 
 from __future__ import annotations
@@ -66,9 +67,9 @@ def make_executor(kind: str = "local", jobs: int = 0, threads: int = 1, address:
                          "cells at a time as its nodes' CPUs and GPUs hold")
     jobs = jobs or auto_jobs(threads)
     if kind == "ray":
-        from uges_cli.commands.executors.ray_backend import RayExecutor, import_ray
+        from uges_cli.commands.executors.ray_backend import RayExecutor, require_ray
 
-        import_ray()  # a missing extra is refused before anything starts
+        require_ray()  # a missing extra is refused before anything starts
         return RayExecutor(jobs, threads, address)
     return InProcessExecutor(threads) if jobs == 1 else ProcessExecutor(jobs, threads)
 

@@ -22,6 +22,7 @@ from typing import Any, Callable
 from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
 from uges_cli.commands.train import RESUMABLE_CHANGES, TrainConfig, train
 from uges_cli.errors import UgesError
+from uges_cli.evaluation import success_text
 from uges_cli.commands.executors.storage import check_token
 from uges_cli.fsutil import to_json
 from uges_cli.runs import RunDir
@@ -32,7 +33,7 @@ class CellTask:
     """What a worker needs to run one cell (picklable; every path absolute).
 
     Attributes:
-        index: the cell's position in the grid (0-based).
+        index: the task's number in the run (the datasets first, then the cells in grid order).
         run_path: the run directory.
         config: the training run's config, as the recipe makes it.
         eval_episodes: episodes of the final evaluation.
@@ -88,12 +89,16 @@ class CellMessage:
 
 @dataclass
 class CellOutcome:
-    """How a cell ended: ``error`` is None on success, else its one-line message."""
+    """How a task ended: ``error`` is None on success, else its one-line message.
+
+    ``usage`` marks an error in what the user asked for (exit code 2, as ``UsageError``).
+    """
 
     cell: int
     error: str | None = None
     failed_step: str = ""
     steps: list[CellMessage] = field(default_factory=list)
+    usage: bool = False
 
     @property
     def ok(self) -> bool:
@@ -226,7 +231,7 @@ def run_cell(task: CellTask, emit: Emit) -> CellOutcome:
             how = f"resumed from step {at}; " if state == "resume" else ""
             nan = float("nan")
             end("train", "done", f"{how}final return {f.get('return_mean', nan):.3f}, "
-                                 f"success {f.get('success_rate', nan):.0%}, {res.steps_per_s:.0f} steps/s", t0)
+                                 f"success {success_text(f.get('success_rate'))}, {res.steps_per_s:.0f} steps/s", t0)
 
         current = "eval"
         t0 = time.perf_counter()
@@ -269,4 +274,4 @@ def _evaluate(run: RunDir, task: CellTask) -> tuple[str, str]:
         return "skipped", f"{dest.name} is current"
     ecfg = EvalConfig(target=str(ck.path), episodes=task.eval_episodes, force=True, device=task.config.device)
     r = evaluate_checkpoint(ck, ecfg, video=video).result
-    return "done", f"return {r.return_mean:.3f} +- {r.return_std:.3f}, success {r.success_rate:.0%}"
+    return "done", f"return {r.return_mean:.3f} +- {r.return_std:.3f}, success {success_text(r.success_rate)}"

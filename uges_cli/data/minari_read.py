@@ -1,0 +1,248 @@
+"""Reading a Minari dataset: :func:`open_dataset` and :class:`DatasetReader`, with one-line errors.
+
+Reads what :mod:`uges_cli.data.minari_write` writes, and datasets made elsewhere:
+what a dataset does not carry as episode attributes (after ``minari combine``,
+say) is recovered from its arrays and per-step infos. Minari's arrow format
+(``data_format: arrow``) is read too, with the ``[arrow]`` extra (pyarrow).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import warnings
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import gymnasium as gym
+import h5py
+import numpy as np
+
+from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, fill_derived, stored_infos
+from uges_cli.data.dataset_stats import DatasetStats
+from uges_cli.data.episodes import Episode, InvalidEpisode
+from uges_cli.data.minari_ids import is_dataset_dir, minari_modules
+from uges_cli.errors import UgesError
+
+#: What reading a damaged or foreign dataset raises (h5py: OSError; JSON, spaces and
+#: Minari's checks: ValueError, KeyError, TypeError). Anything else is a bug and surfaces.
+_READ_ERRORS = (OSError, ValueError, KeyError, TypeError)
+
+
+class DatasetReader:
+    """Read access to one Minari dataset folder, with friendly errors.
+
+    Use :func:`open_dataset` to make one.
+    """
+
+    def __init__(self, path: Path):
+        minari, MinariStorage, _ = minari_modules()
+        self.path = Path(path)
+        try:
+            path = self.path.absolute()  # MinariStorage mishandles relative paths
+            self.metadata: dict[str, Any] = MinariStorage.read_raw_metadata(path / "data")
+            self.data_format = str(self.metadata.get("data_format", "hdf5"))
+            if self.data_format == "arrow" and importlib.util.find_spec("pyarrow") is None:
+                raise UgesError(f"{self.path} is an arrow-format Minari dataset; reading it needs pyarrow: "
+                                "pip install 'uges[arrow]'")
+            if self.data_format not in ("hdf5", "arrow"):
+                raise UgesError(f"{self.path}: Minari data format {self.data_format!r} is not supported "
+                                "(uges reads hdf5 and arrow)")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self._storage = MinariStorage.read(path / "data")
+            if self.data_format == "hdf5":
+                with h5py.File(self._storage.data_path / "main_data.hdf5", "r"):
+                    pass
+        except UgesError:
+            raise
+        except _READ_ERRORS as exc:  # corrupt JSON, truncated HDF5, unknown space...
+            raise UgesError(f"{self.path} is not a readable Minari dataset ({_short(exc)})") from None
+
+    @property
+    def dataset_id(self) -> str:
+        return str(self.metadata.get("dataset_id", self.path.name))
+
+    @property
+    def observation_space(self) -> gym.Space:
+        return self._storage.observation_space
+
+    @property
+    def action_space(self) -> gym.Space:
+        return self._storage.action_space
+
+    @property
+    def env_spec(self) -> gym.envs.registration.EnvSpec | None:
+        spec = self._storage.metadata.get("env_spec")
+        if isinstance(spec, str):  # stored as JSON
+            spec = gym.envs.registration.EnvSpec.from_json(spec)
+        return spec
+
+    @property
+    def env_id(self) -> str | None:
+        spec = self.env_spec
+        return spec.id if spec is not None else None
+
+    @property
+    def total_episodes(self) -> int:
+        return int(self._storage.total_episodes)
+
+    @property
+    def total_steps(self) -> int:
+        return int(self._storage.total_steps)
+
+    @property
+    def uges(self) -> dict[str, Any]:
+        """The ``uges`` block of metadata.json (empty for datasets made elsewhere)."""
+        return dict(self.metadata.get("uges", {}))
+
+    @property
+    def content_hash(self) -> str:
+        return str(self.uges.get("content_hash", ""))
+
+    def episode_metadata(self) -> list[dict[str, Any]]:
+        """Per-episode attributes (``source``, ``success``, ``return``, ``total_steps``, ``seed``...).
+
+        What a dataset does not carry as attributes (one that went through Minari's own
+        tools, e.g. ``minari combine``, keeps only ``id`` and ``total_steps``) is
+        recovered from the episode's arrays: ``return`` is the sum of its rewards, and
+        ``success`` is ``is_success`` (or ``success``) of its last step's infos. Where
+        neither exists, ``success`` stays absent: not defined for that episode.
+        """
+        try:
+            if self.data_format == "hdf5":
+                return self._hdf5_episode_metadata()
+            metas = [{k: _plain(v) for k, v in m.items()}
+                     for m in self._storage.get_episode_metadata(range(self.total_episodes))]
+            missing = [i for i, m in enumerate(metas) if "return" not in m or "success" not in m]
+            for start in range(0, len(missing), 64):  # arrow: whole episodes are the unit of reading
+                part = missing[start : start + 64]
+                for i, ep in zip(part, self._storage.get_episodes(part)):
+                    fill_derived(metas[i], np.asarray(ep["rewards"]), ep.get("infos") or {})
+            return metas
+        except _READ_ERRORS as exc:
+            raise UgesError(f"{self.path}: cannot read episode metadata ({_short(exc)})") from None
+
+    def _hdf5_episode_metadata(self) -> list[dict[str, Any]]:
+        with h5py.File(self._storage.data_path / "main_data.hdf5", "r") as f:
+            out = []
+            for i in range(self.total_episodes):
+                group = f[f"episode_{i}"]
+                attrs = {k: _plain(v) for k, v in group.attrs.items()}
+                if "return" not in attrs or "success" not in attrs:  # read only the arrays needed
+                    infos = group.get("infos")
+                    flags = {k: infos[k][()] for k in SUCCESS_INFO_KEYS
+                             if isinstance(infos, h5py.Group) and isinstance(infos.get(k), h5py.Dataset)}
+                    fill_derived(attrs, group["rewards"][()], flags)
+                out.append(attrs)
+            return out
+
+    def stats(self) -> DatasetStats:
+        """Counts recomputed from the episodes' attributes (source defaults to the algorithm name)."""
+        default_source = str(self.metadata.get("algorithm_name", "unknown"))
+        stats = DatasetStats()
+        for m in self.episode_metadata():
+            stats.add(
+                str(m.get("source", default_source)),
+                bool(m["success"]) if "success" in m else None,
+                int(m.get("total_steps", 0)),
+                float(m.get("return", 0.0)),
+            )
+        return stats
+
+    def iter_episodes(self, indices: Sequence[int] | None = None, chunk: int = 64) -> Iterator[Episode]:
+        """Yield episodes one at a time, reading ``chunk`` episodes per HDF5 open.
+
+        Memory is bounded by one chunk, whatever the dataset's size.
+        """
+        idx = list(range(self.total_episodes)) if indices is None else [int(i) for i in indices]
+        metas = self.episode_metadata()
+        default_source = str(self.metadata.get("algorithm_name", "unknown"))
+        for start in range(0, len(idx), chunk):
+            part = idx[start : start + chunk]
+            try:
+                raw = list(self._storage.get_episodes(part))
+            except _READ_ERRORS as exc:
+                raise UgesError(f"{self.path}: cannot read episodes ({_short(exc)})") from None
+            for i, ep in zip(part, raw):
+                m = metas[i]
+                extra = {
+                    k: v
+                    for k, v in m.items()
+                    if k not in {"id", "seed", "total_steps", "source", "success", "return"}
+                }
+                try:
+                    episode = Episode(
+                        observations=np.asarray(ep["observations"]),
+                        actions=np.asarray(ep["actions"]),
+                        rewards=np.asarray(ep["rewards"]),
+                        terminations=np.asarray(ep["terminations"], dtype=bool),
+                        truncations=np.asarray(ep["truncations"], dtype=bool),
+                        source=str(m.get("source", default_source)),
+                        success=bool(m["success"]) if "success" in m else None,
+                        seed=int(m["seed"]) if m.get("seed") is not None else None,
+                        extra=extra,
+                        infos=stored_infos(ep.get("infos"), len(ep["actions"])),
+                    )
+                except InvalidEpisode as exc:  # e.g. as many observations as actions
+                    raise UgesError(f"dataset {self.dataset_id}: episode {i} {exc.problem}") from None
+                yield episode
+
+    def load_with_minari(self):
+        """The dataset as a ``minari.MinariDataset`` (for users who want Minari's own API)."""
+        minari, _, _ = minari_modules()
+        return minari.MinariDataset(self.path / "data")
+
+
+def open_dataset(path: Path) -> DatasetReader:
+    """Open the dataset folder at ``path`` (the folder holding ``data/``, or ``data/`` itself).
+
+    Raises:
+        UgesError: nothing there, or not a readable Minari dataset.
+    """
+    path = Path(path)
+    if path.name == "data" and (path / "metadata.json").is_file():
+        path = path.parent
+    if not path.exists():
+        raise UgesError(f"no dataset at {path}")
+    if not is_dataset_dir(path):
+        raise UgesError(f"{path} is not a Minari dataset (no data/metadata.json)")
+    return DatasetReader(path)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _short(exc: BaseException) -> str:
+    msg = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {msg[0]}" if msg else type(exc).__name__
+
+
+def read_raw_metadata(path: Path) -> dict[str, Any]:
+    """metadata.json of a dataset folder; an empty dict when the dataset is gone.
+
+    Raises:
+        UgesError: the file exists but is not readable JSON.
+    """
+    meta = Path(path) / "data" / "metadata.json"
+    if not meta.is_file():
+        return {}
+    try:
+        return json.loads(meta.read_text())
+    except (OSError, ValueError) as exc:  # ValueError covers JSON and UTF-8 decoding errors
+        raise UgesError(f"{meta} is not readable JSON ({_short(exc)})") from None
+
+
+def episodes_with_infos(reader: "DatasetReader") -> Iterator[Any]:
+    """Minari's own ``EpisodeData`` (with ``infos``), lazily, one HDF5 open for the whole pass."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return iter(reader.load_with_minari().iterate_episodes())
+    except _READ_ERRORS as exc:
+        raise UgesError(f"{reader.path}: Minari cannot open it ({_short(exc)})") from None
