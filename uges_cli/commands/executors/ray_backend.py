@@ -42,8 +42,9 @@ from uges_cli.commands.executors.tasks import WARM_MODULES, run_task
 MISSING = 'the ray executor needs Ray, an optional extra: pip install "uges[ray]"'
 #: Ray re-runs a cell whose worker process or node died this many times.
 RETRIES_ON_WORKER_DEATH = 2
-#: Seconds to wait for the storage probes (a busy cluster may take a while to schedule them).
-PROBE_TIMEOUT_S = 120
+#: Seconds to wait for the storage probes. A probe needs a fresh worker process that imports uges
+#: (torch included); on a busy cluster, or a small machine under load, that took over 120 s.
+PROBE_TIMEOUT_S = 300
 #: Seconds between the driver's looks at the inbox (a finished task wakes it at once).
 POLL_S = 0.5
 #: The same while a task runs in the driver's thread (its messages wait in a queue there).
