@@ -16,6 +16,7 @@ from typing import Any
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from uges_cli.cli_support import err, say
+from uges_cli.cli_views import train_record_detail
 
 #: Redraws of the live view per second: the steps it shows last seconds to hours, and every redraw
 #: takes CPU (and the GIL) from the driver, which may be running the first dataset itself.
@@ -110,13 +111,7 @@ class GridProgress:
             self.at[name] = step
         if name not in self.bars:
             self.bars[name] = self.progress.add_task(f"train {name}", total=cfg.steps, detail="")
-        detail = ""
-        if rec.get("kind") == "eval":
-            from uges_cli.evaluation import success_text
-
-            detail = f"eval return {rec['return_mean']:.2f}, success {success_text(rec.get('success_rate'))}"
-        elif rec.get("kind") == "train":
-            detail = f"{rec.get('steps_per_s', 0):.0f} steps/s, expert share {rec.get('expert_share', 0):.2f}"
+        detail = train_record_detail(rec)
         self.progress.update(self.bars[name], completed=step, **({"detail": detail} if detail else {}))
         self._refresh()
 

@@ -352,11 +352,16 @@ class RecipeProgress:
         name = cfg.run_name(cfg.dataset)
         if name not in self.tasks:
             self.tasks[name] = self.progress.add_task(f"train {name}", total=cfg.steps, detail="")
-        detail = ""
-        if rec.get("kind") == "eval":
-            from uges_cli.evaluation import success_text
-
-            detail = f"eval return {rec['return_mean']:.2f}, success {success_text(rec.get('success_rate'))}"
-        elif rec.get("kind") == "train":
-            detail = f"{rec.get('steps_per_s', 0):.0f} steps/s, expert share {rec.get('expert_share', 0):.2f}"
+        detail = train_record_detail(rec)
         self.progress.update(self.tasks[name], completed=rec.get("step", 0), **({"detail": detail} if detail else {}))
+
+
+def train_record_detail(rec: dict) -> str:
+    """The short text a progress bar shows for one metrics record ("" for other kinds)."""
+    if rec.get("kind") == "eval":
+        from uges_cli.evaluation import success_text
+
+        return f"eval return {rec['return_mean']:.2f}, success {success_text(rec.get('success_rate'))}"
+    if rec.get("kind") == "train":
+        return f"{rec.get('steps_per_s', 0):.0f} steps/s, expert share {rec.get('expert_share', 0):.2f}"
+    return ""
