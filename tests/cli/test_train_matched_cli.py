@@ -1,4 +1,4 @@
-"""Issue 13 wired into `uges train`: the quantile rule's decisions log, matched controls, return weighting."""
+"""Issue 13 wired into `uges train`: the UGES rules' decisions log, matched controls, return weighting."""
 
 import numpy as np
 import pytest
@@ -35,9 +35,18 @@ def tiny(**kw):
     return TrainConfig(**base)
 
 
-def test_quantile_is_the_default_rule_and_every_decision_is_logged(mixed_run):
-    assert TrainConfig().threshold == "quantile"
-    res = train(tiny(name="q"), RunDir(mixed_run))
+def test_detrended_is_the_default_rule_and_every_decision_is_logged(mixed_run):
+    assert TrainConfig().threshold == "detrended"
+    d = read_decisions(train(tiny(name="d"), RunDir(mixed_run)).path)
+    assert d.step.tolist() == list(range(1, 61))
+    assert set(np.unique(d.expert_share)) <= {0.0, 1.0}
+    assert np.isfinite(d.signal).all()  # log relative sigma less its level: any sign
+    assert d.share <= 0.25 + 1e-9  # the default expert budget
+    assert d.rule.startswith("detrended")
+
+
+def test_quantile_rule_logs_the_relative_spread(mixed_run):
+    res = train(tiny(name="q", threshold="quantile"), RunDir(mixed_run))
     d = read_decisions(res.path)
     assert d.step.tolist() == list(range(1, 61))
     assert set(np.unique(d.expert_share)) <= {0.0, 1.0}
@@ -74,6 +83,29 @@ def test_matched_controls_copy_the_uges_run(mixed_run):
     assert shuffled.expert_batches == uges.expert_batches
     assert not np.array_equal(shuffled.expert_share, uges.expert_share)  # same count, other steps
     assert 0 < ratio.share < 1 and abs(ratio.share - uges.share) < 0.1  # fractional share of every batch
+
+
+def test_uges_options_leave_other_runs_valid_and_stale_controls_are_refused(mixed_run):
+    from dataclasses import replace
+
+    from uges_cli.commands.executors.cell import train_status
+
+    rd = RunDir(mixed_run)
+    cells = {name: tiny(sampler=name, seed=7, threshold="quantile", expert_ratio="match:uges")
+             for name in ("uges", "ratio", "naive")}
+    for cfg in cells.values():
+        train(cfg, rd)
+    # another UGES rule: naive never read it, so its run stands; UGES's own run does not
+    assert train_status(rd, replace(cells["naive"], threshold="detrended"))[0] == "done"
+    with pytest.raises(UgesError, match="another config .*threshold"):
+        train_status(rd, replace(cells["uges"], threshold="detrended"))
+    assert train_status(rd, cells["ratio"])[0] == "done"
+    # UGES trained again with another share: the ratio control matched the old one
+    train(replace(cells["uges"], threshold="1e-9", force=True), rd)
+    with pytest.raises(UgesError, match="trained again since"):
+        train_status(rd, cells["ratio"])
+    with pytest.raises(UgesError, match="differs in matched_share"):
+        train(replace(cells["ratio"], steps=80, resume=True), rd)
 
 
 def test_return_weighted_trains_without_labels(mixed_run):

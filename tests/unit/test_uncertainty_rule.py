@@ -1,4 +1,4 @@
-"""UGES's quantile rule on synthetic uncertainty streams, against the old running-mean rule.
+"""UGES's detrended and quantile rules on synthetic uncertainty streams, against the old running-mean rule.
 
 "Alternates" and "locks in" are measured on the 0/1 expert sequence
 (:func:`~uges_cli.sampling.decisions.timing_stats`): ``switch_ratio`` is the rate of
@@ -28,14 +28,15 @@ def _stationary_probe(scale=1.0, seed=0):
     return probe
 
 
-def _run_quantile(probe, steps=STEPS, **kw):
-    s = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("quantile", **kw))
+def _run_quantile(probe, steps=STEPS, rule="quantile", **kw):
+    s = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse(rule, **kw))
     batches = [s.next_batch(probe=probe) for _ in range(steps)]
     return s, np.array([b[0] >= 1000 for b in batches]), batches
 
 
-def test_stationary_signal_neither_alternates_nor_locks_in():
-    s, expert, _ = _run_quantile(_stationary_probe())
+@pytest.mark.parametrize("rule", ["detrended", "quantile"])
+def test_stationary_signal_neither_alternates_nor_locks_in(rule):
+    s, expert, _ = _run_quantile(_stationary_probe(), rule=rule)
     st = timing_stats(expert[500:])  # after the first window
     assert 0.15 <= st.share <= 0.25  # about 1 - quantile (0.8), within the budget
     assert 0.8 <= st.switch_ratio <= 1.2  # like independent decisions
@@ -86,6 +87,56 @@ def test_value_growth_does_not_read_as_uncertainty():
     assert 0.15 <= expert[500:].mean() <= 0.25
 
 
+def _falling_probe(seed=4):
+    """A converging ensemble: relative spread falling 10x over the run (as on Monolith), batch noise on top."""
+    rng = np.random.default_rng(seed)
+    step = iter(range(STEPS))
+
+    def probe(idx):
+        level = 0.34 * 0.1 ** (next(step) / STEPS)
+        u = level * float(rng.lognormal(0.0, 0.15))
+        return Uncertainty(sigma=u, q_abs=1.0 - u)
+
+    return probe
+
+
+def test_a_falling_signal_starves_the_quantile_rule_but_not_the_detrended_one():
+    _, expert, _ = _run_quantile(_falling_probe(), rule="quantile")
+    assert expert[500:].mean() < 0.06  # a falling value rarely beats its own recent quantile
+    s, expert, _ = _run_quantile(_falling_probe(), rule="detrended")
+    st = timing_stats(expert[500:])
+    assert 0.15 <= st.share <= 0.25  # about 1 - quantile, as on a stationary signal
+    assert 0.8 <= st.switch_ratio <= 1.2 and st.longest_expert_run <= 8
+    assert s.metrics()["signal"] < 1  # the logged signal is the detrended log spread
+
+
+def test_detrended_rule_does_not_depend_on_the_spread_scale():
+    """Any common factor of the relative spread cancels in log u minus its level."""
+    def scaled(k, seed=5):
+        rng = np.random.default_rng(seed)
+        return lambda idx: Uncertainty(sigma=k * float(rng.lognormal(0.0, 0.3)), q_abs=1.0)
+
+    _, a, _ = _run_quantile(scaled(0.01), steps=1500, rule="detrended")
+    _, b, _ = _run_quantile(scaled(0.0001), steps=1500, rule="detrended")
+    # u = sigma / (sigma + 1) is almost exactly proportional to sigma for such small sigma
+    assert (a == b).mean() > 0.99
+
+
+def test_detrended_rule_resumes_to_the_same_decisions():
+    import json
+
+    probe_a, probe_b = _falling_probe(seed=6), _falling_probe(seed=6)
+    whole = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("detrended"))
+    first = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("detrended"))
+    a = [whole.next_batch(probe=probe_a) for _ in range(900)]
+    b = [first.next_batch(probe=probe_b) for _ in range(400)]
+    second = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("detrended"))
+    second.load_state_dict(json.loads(json.dumps(first.state_dict())))  # as the checkpoint stores it
+    b += [second.next_batch(probe=probe_b) for _ in range(500)]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_rising_relative_uncertainty_is_capped_by_the_budget():
     t = iter(range(STEPS))
     rising = lambda idx: Uncertainty(sigma=1.0 + next(t) / 100, q_abs=10.0)  # noqa: E731
@@ -97,10 +148,11 @@ def test_rising_relative_uncertainty_is_capped_by_the_budget():
     assert s.budget_refusals > 0 and s.metrics()["budget_refusals"] == s.budget_refusals
 
 
-def test_decisions_do_not_depend_on_the_reward_scale():
+@pytest.mark.parametrize("rule", ["detrended", "quantile"])
+def test_decisions_do_not_depend_on_the_reward_scale(rule):
     """Rewards x 100 scale Q and sigma x 100: the same decisions and the same batches."""
-    _, a, batches_a = _run_quantile(_stationary_probe(1.0, seed=3), steps=1500)
-    _, b, batches_b = _run_quantile(_stationary_probe(100.0, seed=3), steps=1500)
+    _, a, batches_a = _run_quantile(_stationary_probe(1.0, seed=3), steps=1500, rule=rule)
+    _, b, batches_b = _run_quantile(_stationary_probe(100.0, seed=3), steps=1500, rule=rule)
     np.testing.assert_array_equal(a, b)
     for x, y in zip(batches_a, batches_b):
         np.testing.assert_array_equal(x, y)
@@ -111,14 +163,15 @@ def test_decisions_do_not_depend_on_the_reward_scale():
     assert lit[0].wants_expert() != lit[1].wants_expert()
 
 
-def test_soa_decisions_train_on_the_probed_batch():
+@pytest.mark.parametrize("rule", ["detrended", "quantile"])
+def test_soa_decisions_train_on_the_probed_batch(rule):
     seen = []
 
     def probe(idx):
         seen.append(idx.copy())
         return Uncertainty(sigma=float(len(seen) % 7), q_abs=3.0)
 
-    s = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("quantile"))
+    s = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse(rule))
     for _ in range(300):
         idx = s.next_batch(probe=probe)
         if s.last_expert_share == 0.0:
@@ -128,16 +181,18 @@ def test_soa_decisions_train_on_the_probed_batch():
     assert len(seen) == 300  # one probe per step, on a D_SOA candidate
 
 
-def test_quantile_rule_needs_a_probe_and_checks_its_options():
+@pytest.mark.parametrize("rule", ["detrended", "quantile"])
+def test_probing_rules_need_a_probe_and_check_their_options(rule):
     from uges_cli.errors import UsageError
 
-    s = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("quantile"))
+    s = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse(rule))
     with pytest.raises(UsageError, match="probe"):
         s.next_batch()
 
     for kw in ({"quantile": 1.0}, {"quantile": 0.0}, {"window": 1}, {"budget": 0.0}, {"budget": 1.5}):
         with pytest.raises(UsageError):
-            Threshold.parse("quantile", **kw)
+            Threshold.parse(rule, **kw)
     assert Threshold.parse("auto").rule == "running-mean"
     assert Threshold.parse("16").rule == "fixed" and Threshold.parse("16").budget == 1.0
-    assert "budget 0.25" in Threshold.parse("quantile").describe()
+    assert "budget 0.25" in Threshold.parse(rule).describe()
+    assert "half-life 50 steps" in Threshold.parse("detrended").describe()

@@ -1,7 +1,7 @@
 """The learner's side of UGES's probe: the ensemble's uncertainty on transitions it has not trained on yet.
 
 :mod:`uges_cli.sampling` decides without seeing networks; samplers that decide on
-the data they are about to learn from (UGES's ``quantile`` rule) are handed a
+the data they are about to learn from (UGES's ``detrended`` and ``quantile`` rules) are handed a
 probe, ``probe(indices) -> Uncertainty``, made here from a learner and the
 replay data. It runs the critics once on the transitions' (s, a), without
 gradients and without touching any random state, so a run with a probe trains

@@ -48,7 +48,7 @@ from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
 from uges_cli.config.train import (ALGOS, CONTINUOUS_ONLY, DISCRETE_ONLY, RESUMABLE_CHANGES, TrainConfig,
-                                    algo_defaults)
+                                    algo_defaults, options_without_effect)
 from uges_cli.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.evaluation import evaluate
@@ -62,7 +62,7 @@ from uges_cli.scoring import dataset_reference_scores
 from uges_cli.runs import TRAIN, RunDir, resolve_dataset
 from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED, SAMPLERS
 from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
-from uges_cli.sampling.setup import build_sampler, threshold_of
+from uges_cli.sampling.setup import build_sampler, matched_values, threshold_of
 
 CHECKPOINT_FORMAT = 1
 #: Per-learner values of the options left at None (the learners' own defaults).
@@ -86,7 +86,9 @@ ProgressFn = Callable[[dict[str, Any]], None]
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
     # The name is the folder the checkpoint was found in, so it matches by construction; a run
     # started without --name saved name=None, and its resume names the folder explicitly.
-    return {k: v for k, v in d.items() if k not in RESUMABLE_CHANGES and k != "name"}
+    # Options the run's sampler does not read cannot change its result.
+    ignored = set(RESUMABLE_CHANGES) | {"name"} | options_without_effect(d.get("sampler"))
+    return {k: v for k, v in d.items() if k not in ignored}
 
 
 def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) -> TrainResult:
@@ -146,6 +148,14 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     # Float results depend on the thread count, so a resume must use the same one.
     resolved["torch_threads"] = torch.get_num_threads()
 
+    def run_dir_of(sampler: str) -> Path:
+        """The training run of ``sampler`` on the same dataset and seed (matched controls read its decisions)."""
+        return run.train_dir(replace(cfg, sampler=sampler, name=None).run_name(base_name(reader.dataset_id)))
+
+    # A matched control records what it took from its target, so a resume (here) or
+    # `uges run` (cell.train_status) notices when that target was trained again.
+    resolved.update(matched_values(cfg, run_dir_of))
+
     run.prepare_to_write()  # a damaged manifest is refused; dead writers' temporary files go
     ckpt_path = out / "last.pt"
     checkpoint = None
@@ -189,10 +199,6 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         # dataset not made by `uges mix`, e.g. one collected or imported directly).
         assigned = np.concatenate([data.roles.soa, data.roles.expert])
         soa_pool = np.sort(np.concatenate([data.roles.soa, np.setdiff1d(np.arange(data.n), assigned)]))
-
-    def run_dir_of(sampler: str) -> Path:
-        """The training run of ``sampler`` on the same dataset and seed (matched controls read its decisions)."""
-        return run.train_dir(replace(cfg, sampler=sampler, name=None).run_name(base_name(reader.dataset_id)))
 
     sampler = build_sampler(cfg, soa_pool, data.roles.expert, episode_of=data.transitions.episode,
                             rewards=data.transitions.rewards, run_dir_of=run_dir_of)

@@ -16,8 +16,23 @@ DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
 CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction")
 #: Config fields that may differ between a run and its resume.
 RESUMABLE_CHANGES = ("steps", "resume", "force", "loggers")
+#: Options only some samplers read. A change to one of them leaves the other samplers'
+#: runs valid: `uges run` keeps them and `--resume` accepts them (a recipe that tries
+#: another UGES rule retrains only UGES and its matched controls).
+SAMPLER_OPTIONS: dict[str, tuple[str, ...]] = {
+    "threshold": ("uges",), "threshold_scale": ("uges",), "uges_quantile": ("uges",), "uges_window": ("uges",),
+    "expert_budget": ("uges",), "expert_ratio": ("ratio",), "match": ("shuffled",),
+    "rw_temperature": ("return-weighted",),
+}
 #: A training run's name becomes a folder of RUN/train: one word, no path separators.
 _RUN_NAME_RE = re.compile(r"^[A-Za-z0-9][-\w.]*$")
+
+
+def options_without_effect(sampler: str | None) -> frozenset[str]:
+    """The :data:`SAMPLER_OPTIONS` that ``sampler`` does not read (none for an unknown sampler)."""
+    if sampler is None:
+        return frozenset()
+    return frozenset(k for k, users in SAMPLER_OPTIONS.items() if sampler not in users)
 
 
 def parse_widths(text: str) -> list[int]:
@@ -75,19 +90,22 @@ class TrainConfig:
         "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
                      "steps) | return-weighted (Hong et al. 2023, label-free).")
     threshold: str = option(
-        "quantile", help="UGES rule: 'quantile' (relative sigma of the candidate D_SOA batch against its recent "
-                         "quantile, with an expert budget), 'running-mean' (the old 'auto': sigma against its "
-                         "running mean), or a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
+        "detrended", help="UGES rule: 'detrended' (relative sigma of the candidate D_SOA batch, less its moving "
+                          "level, against its recent quantile, with an expert budget), 'quantile' (the same "
+                          "without taking the trend out), 'running-mean' (the old 'auto': sigma against its "
+                          "running mean), or a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
         file_type=float, parse_file=_threshold_text)
     threshold_scale: float = option(
         1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean.")
-    uges_quantile: float = option(0.8, help="With --threshold quantile: eps is this quantile of the recent signal.",
-                                  interval=(0, 1, "()"))
-    uges_window: int = option(500, help="With --threshold quantile: steps of signal (and of decisions, for the "
-                                        "budget) eps is computed over.", minimum=2)
+    uges_quantile: float = option(
+        0.8, help="With --threshold detrended or quantile: eps is this quantile of the recent signal.",
+        interval=(0, 1, "()"))
+    uges_window: int = option(500, help="With --threshold detrended or quantile: steps of signal (and of "
+                                        "decisions, for the budget) eps is computed over; the moving level of "
+                                        "detrended has a half-life of a tenth of it.", minimum=2)
     expert_budget: float | None = option(
         None, help="UGES: most expert share over the last --uges-window decisions \\[default: 0.25 with "
-                   "quantile, none with the literal rules].", interval=(0, 1, "(]"))
+                   "detrended and quantile, none with the literal rules].", interval=(0, 1, "(]"))
     expert_ratio: float | str = option(
         0.5, cli_type=str, parse=_expert_ratio_value, file_type=str, parse_file=_expert_ratio_value,
         help="With --sampler ratio: expert share of every batch, or match:<sampler> (e.g. match:uges): the share "

@@ -32,6 +32,36 @@ def _matched_log(target: str, run_dir_of: Callable[[str], Path], name: str) -> P
     return path
 
 
+def matched_target(cfg: Any) -> str | None:
+    """The sampler whose run of the same dataset and seed ``cfg``'s sampler is matched to, if any."""
+    if cfg.sampler == "ratio":
+        ratio = parse_expert_ratio(cfg.expert_ratio)
+        return ratio if isinstance(ratio, str) else None
+    if cfg.sampler == "shuffled":
+        return getattr(cfg, "match", "uges") or "uges"
+    return None
+
+
+def matched_values(cfg: Any, run_dir_of: Callable[[str], Path]) -> dict[str, Any]:
+    """What a matched control takes from its target run, as ``config.json`` records it.
+
+    ``{"matched_share": x}`` for ``ratio`` with ``match:``, ``{"matched_expert_batches": n}``
+    for ``shuffled``, ``{}`` for every other sampler. Recorded so that a control whose
+    target was trained again since (another rule, another share) is recognised as stale
+    instead of being kept.
+
+    Raises:
+        UgesError: the target run has no decisions log yet.
+    """
+    target = matched_target(cfg)
+    if target is None:
+        return {}
+    if cfg.sampler == "ratio":
+        return {"matched_share": matched_share(_matched_log(target, run_dir_of, "--sampler ratio"))}
+    log = _matched_log(target, run_dir_of, "--sampler shuffled")
+    return {"matched_expert_batches": matched_expert_batches(log, int(cfg.steps))}
+
+
 def build_sampler(cfg: Any, soa: np.ndarray, expert: np.ndarray, *, episode_of: np.ndarray | None = None,
                   rewards: np.ndarray | None = None, run_dir_of: Callable[[str], Path] | None = None) -> Sampler:
     """The sampler of a resolved train config.

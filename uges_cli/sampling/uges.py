@@ -1,10 +1,25 @@
 """UGES: Uncertainty-Guided Expert Sampling (Kumar & Kuzovkin 2022, Algorithm 1), and its rules.
 
 Each step the sampler compares an uncertainty signal with a threshold eps and
-answers D_SOA (below) or D_H (at or above). Three rules for the signal and eps
+answers D_SOA (below) or D_H (at or above). Four rules for the signal and eps
 (``--threshold``):
 
-``quantile`` (the rule of :class:`UgesSampler` to prefer)
+``detrended`` (the default)
+    *Signal*: as for ``quantile`` below, the relative spread ``u`` of the
+    ensemble on the candidate D_SOA batch, measured before the update; then its
+    trend is taken out: ``d = log u - L``, where ``L`` is an exponential moving
+    average of ``log u`` over the previous steps (half-life ``window / 10``
+    steps, bias-corrected at the start). *eps*: the ``quantile`` of ``d`` over
+    the last ``window`` steps; *budget* as for ``quantile``. Why: as the ensemble
+    converges ``u`` falls steadily (0.34 to 0.04 over 2,000 Monolith steps), and
+    a falling value rarely exceeds the quantile of its own recent past, so
+    ``quantile`` asked for D_H in about 1.5% of its steps. ``d`` asks "is this
+    batch more uncertain than the ensemble currently is about D_SOA data?",
+    which stays meaningful while the level moves: on a stationary, rising or
+    falling signal alike the share is about ``1 - quantile``, decisions are
+    about independent, and any common factor of ``u`` (or of sigma and Q, the
+    reward scale) cancels.
+``quantile`` (the rule uges used before ``detrended``)
     *Signal*: before the update, the learner measures the ensemble on the
     candidate D_SOA batch, the batch it would train on if this step goes to
     D_SOA (a :data:`~uges_cli.sampling.base.Probe`). The signal is the relative
@@ -20,7 +35,8 @@ answers D_SOA (below) or D_H (at or above). Three rules for the signal and eps
     it gets the candidate D_SOA batch. On a stationary signal the share is about
     ``1 - quantile``, the decisions are independent of each other (no
     alternation, no lock-in) and the budget rarely binds; on a rising signal the
-    budget caps the share.
+    budget caps the share; on a falling one (a converging ensemble) it seldom
+    asks for D_H, which is why ``detrended`` replaced it as the default.
 ``<number>`` (Algorithm 1 literally)
     sigma of the batch just trained on (from the update's own forward pass), in
     units of Q, against the fixed eps (the paper used 16 in all environments).
@@ -51,11 +67,18 @@ import numpy as np
 from uges_cli.errors import UsageError
 from uges_cli.sampling.base import Probe, Sampler
 
-RULES = ("quantile", "fixed", "running-mean")
+RULES = ("detrended", "quantile", "fixed", "running-mean")
 #: ``--threshold`` words and the rule each selects (``auto`` is running-mean's old name).
-THRESHOLD_WORDS = {"quantile": "quantile", "running-mean": "running-mean", "auto": "running-mean"}
+THRESHOLD_WORDS = {"detrended": "detrended", "quantile": "quantile", "running-mean": "running-mean",
+                   "auto": "running-mean"}
+#: Rules that probe the candidate D_SOA batch before the update.
+PROBING_RULES = ("detrended", "quantile")
+#: ``detrended``: the half-life of the level ``L`` is this fraction of ``window``.
+LEVEL_HALFLIFE_OF_WINDOW = 0.1
+#: ``detrended``: the smallest relative spread taken as is (log 0 would be -inf).
+_MIN_SIGNAL = 1e-12
 #: The budget each rule has when none is given: the literal rules have none (1.0).
-DEFAULT_BUDGET = {"quantile": 0.25, "fixed": 1.0, "running-mean": 1.0}
+DEFAULT_BUDGET = {"detrended": 0.25, "quantile": 0.25, "fixed": 1.0, "running-mean": 1.0}
 
 
 @dataclass
@@ -65,8 +88,8 @@ class Threshold:
     Attributes:
         value: a fixed eps in units of Q (rule ``fixed``), or None.
         scale, halflife: ``running-mean``: expert when sigma >= scale x EMA(sigma).
-        rule: ``fixed`` when ``value`` is given, else ``running-mean`` or ``quantile``.
-        quantile, window: ``quantile``: eps = this quantile of the last ``window`` signals.
+        rule: ``fixed`` when ``value`` is given, else ``running-mean``, ``quantile`` or ``detrended``.
+        quantile, window: ``quantile`` / ``detrended``: eps = this quantile of the last ``window`` signals.
         budget: the most expert share allowed over the last ``window`` decisions
             (None: the rule's default, :data:`DEFAULT_BUDGET`).
     """
@@ -92,7 +115,7 @@ class Threshold:
     @classmethod
     def parse(cls, text: str | float, scale: float = 1.0, halflife: float = 1000.0, *,
               quantile: float = 0.8, window: int = 500, budget: float | None = None) -> "Threshold":
-        """``quantile``, ``running-mean`` (or its old name ``auto``), or a positive number.
+        """``detrended``, ``quantile``, ``running-mean`` (or its old name ``auto``), or a positive number.
 
         Raises:
             UsageError: anything else, or a parameter out of range.
@@ -115,13 +138,22 @@ class Threshold:
         except (TypeError, ValueError):
             v = math.nan
         if not (v > 0 and math.isfinite(v)):
-            raise UsageError(f"--threshold must be quantile, running-mean (auto) or a positive number "
+            raise UsageError(f"--threshold must be detrended, quantile, running-mean (auto) or a positive number "
                              f"(eps in units of Q), got {text!r}")
         return cls(v, scale, halflife, **extra)
+
+    @property
+    def level_halflife(self) -> float:
+        """``detrended``: the half-life, in steps, of the moving level of log u."""
+        return LEVEL_HALFLIFE_OF_WINDOW * self.window
 
     def describe(self) -> str:
         """One line for reports and logs."""
         cap = "" if self.budget >= 1.0 else f", expert budget {self.budget:g}"
+        if self.rule == "detrended":
+            return (f"detrended (log relative sigma on the candidate D_SOA batch minus its moving level, half-life "
+                    f"{self.level_halflife:g} steps, > its {self.quantile:g} quantile over the last {self.window} "
+                    f"steps{cap})")
         if self.rule == "quantile":
             return (f"quantile (relative sigma on the candidate D_SOA batch > its {self.quantile:g} quantile "
                     f"over the last {self.window} steps{cap})")
@@ -149,12 +181,14 @@ class UgesSampler(Sampler):
     def __init__(self, soa, expert, batch_size, seed, threshold: Threshold | None = None):
         super().__init__(soa, expert, batch_size, seed)
         self.threshold = threshold or Threshold()
-        self.needs_probe = self.threshold.rule == "quantile"
+        self.needs_probe = self.threshold.rule in PROBING_RULES
         self.sigma: float | None = None
         self.sigma_ema: float | None = None
         self._ema_weight = 0.0  # bias correction for the EMA's start
         w = self.threshold.window
-        self._signals: deque[float] = deque(maxlen=w)  # quantile rule: recent probe signals
+        self._signals: deque[float] = deque(maxlen=w)  # probing rules: recent (detrended) probe signals
+        self.level: float | None = None  # detrended: bias-corrected moving average of log u
+        self._level_weight = 0.0
         self._recent: deque[int] = deque(maxlen=w)  # 1 = expert batch, for the budget
         self.budget_refusals = 0  # expert wishes the budget turned into D_SOA batches
 
@@ -173,7 +207,7 @@ class UgesSampler(Sampler):
 
     def observe(self, sigma: float) -> None:
         sigma = float(sigma)
-        if not math.isfinite(sigma) or self.threshold.rule == "quantile":
+        if not math.isfinite(sigma) or self.threshold.rule in PROBING_RULES:
             return
         self.sigma = sigma
         decay = 0.5 ** (1.0 / self.threshold.halflife)
@@ -195,11 +229,23 @@ class UgesSampler(Sampler):
             return True
         return (sum(self._recent) + 1) <= budget * (len(self._recent) + 1) + 1e-9
 
+    def _detrend(self, u: float) -> float:
+        """``log u`` minus the moving level of the previous steps' ``log u``; then the level takes ``u`` in."""
+        x = math.log(max(u, _MIN_SIGNAL))
+        d = 0.0 if self.level is None else x - self.level
+        decay = 0.5 ** (1.0 / self.threshold.level_halflife)
+        prev = 0.0 if self.level is None else self.level * self._level_weight
+        self._level_weight = decay * self._level_weight + (1 - decay)
+        self.level = (decay * prev + (1 - decay) * x) / self._level_weight
+        return d
+
     def _choose(self, probe: Probe | None):
-        if self.threshold.rule == "quantile":
+        if self.threshold.rule in PROBING_RULES:
             candidate = self._draw(self.soa, self.batch_size)
             u = probe(candidate)
             signal = relative_sigma(float(u.sigma), float(u.q_abs))
+            if self.threshold.rule == "detrended":
+                signal = self._detrend(signal)
             eps = self.eps
             wish = eps is None or signal > eps
             self._signals.append(signal)
@@ -224,7 +270,7 @@ class UgesSampler(Sampler):
     def metrics(self) -> dict[str, float]:
         out = super().metrics()
         out["eps"] = float("nan") if self.eps is None else float(self.eps)
-        if self.threshold.rule == "quantile" or self.threshold.budget < 1.0:
+        if self.threshold.rule in PROBING_RULES or self.threshold.budget < 1.0:
             out["signal"] = self.last_signal
             out["expert_budget"] = float(self.threshold.budget)
             out["budget_refusals"] = float(self.budget_refusals)
@@ -233,7 +279,9 @@ class UgesSampler(Sampler):
     def state_dict(self) -> dict[str, Any]:
         s = super().state_dict()
         s.update(sigma=self.sigma, sigma_ema=self.sigma_ema, ema_weight=self._ema_weight)
-        if self.threshold.rule == "quantile" or self.threshold.budget < 1.0:
+        if self.threshold.rule == "detrended":
+            s.update(level=self.level, level_weight=self._level_weight)
+        if self.threshold.rule in PROBING_RULES or self.threshold.budget < 1.0:
             s.update(signals=list(self._signals), recent=list(self._recent), budget_refusals=self.budget_refusals,
                      last_signal=self.last_signal, last_eps=self.last_eps)
         return s
@@ -243,6 +291,9 @@ class UgesSampler(Sampler):
         self.sigma = state["sigma"]
         self.sigma_ema = state["sigma_ema"]
         self._ema_weight = float(state["ema_weight"])
+        if "level" in state:
+            self.level = None if state["level"] is None else float(state["level"])
+            self._level_weight = float(state["level_weight"])
         if "signals" in state:
             self._signals.clear()
             self._signals.extend(float(x) for x in state["signals"])

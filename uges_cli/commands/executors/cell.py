@@ -21,11 +21,13 @@ from typing import Any, Callable
 
 from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
 from uges_cli.commands.train import RESUMABLE_CHANGES, TrainConfig, train
+from uges_cli.config.train import options_without_effect
 from uges_cli.errors import UgesError
 from uges_cli.evaluation import success_text
 from uges_cli.commands.executors.storage import check_token
 from uges_cli.fsutil import to_json
 from uges_cli.runs import RunDir
+from uges_cli.sampling.setup import matched_target, matched_values
 
 
 @dataclass
@@ -149,11 +151,14 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
         # Options left to the learner's default (None, algo "auto") are resolved in config.json.
         want = {k: v for k, v in _plain(asdict(cfg)).items()
                 if v is not None and not (k == "algo" and v == "auto")}
-        diff = sorted(k for k in want if k not in RESUMABLE_CHANGES and saved.get(k) != want[k])
+        # Options this cell's sampler does not read (another UGES rule for a naive cell) change nothing.
+        ignored = set(RESUMABLE_CHANGES) | options_without_effect(cfg.sampler)
+        diff = sorted(k for k in want if k not in ignored and saved.get(k) != want[k])
         if diff:
             detail = ", ".join(f"{k}: {saved.get(k)!r} -> {want.get(k)!r}" for k in diff)
             raise UgesError(f"training run {out} exists with another config ({detail}); "
                             f"use another --run-dir or remove it")
+        _check_matched_target(run, cfg, saved, out)
     last = out / "last.pt"
     if not last.exists():
         return "restart", 0  # killed before its first checkpoint: nothing to resume
@@ -166,6 +171,29 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
     if step == cfg.steps and _has_eval_at(out / "metrics.jsonl", step):
         return "done", step
     return "resume", step
+
+
+def _check_matched_target(run: RunDir, cfg: TrainConfig, saved: dict[str, Any], out: Path) -> None:
+    """A matched control whose target run has changed since it was trained is stale: refuse it.
+
+    Runs made before controls recorded what they matched (no ``matched_*`` key) are not checked.
+    """
+    recorded = {k: saved[k] for k in ("matched_share", "matched_expert_batches") if k in saved}
+    target = matched_target(cfg)
+    if not recorded or target is None:
+        return
+
+    def run_dir_of(sampler: str) -> Path:
+        return run.train_dir(replace(cfg, sampler=sampler, name=None).run_name(cfg.dataset))
+
+    try:
+        now = matched_values(cfg, run_dir_of)
+    except UgesError:
+        now = {}  # the target is gone or not trained yet: what this control matched no longer exists
+    if now != recorded:
+        raise UgesError(f"training run {out} was matched to the {target} run of the same dataset and seed, "
+                        f"which has been trained again since ({recorded} then, {now or 'no decisions yet'} now); "
+                        f"remove {out} to train it again")
 
 
 def _has_eval_at(path: Path, step: int) -> bool:
