@@ -4,8 +4,8 @@ import json
 from pathlib import Path
 from types import SimpleNamespace
 
-from uges_cli.cli_support import err
-from uges_cli.cli_views import TrainProgress, print_evaluated, print_trained
+from uges_cli.cli.support import err
+from uges_cli.cli.views import TrainProgress, print_evaluated, print_trained
 from uges_cli.evaluation import evaluate, success_rate_of, success_text
 from uges_cli.fsutil import to_json
 from uges_cli.rollout import SuccessRule

@@ -1,4 +1,4 @@
-"""The package's import graph: no cycles, and nothing below the CLI imports it.
+"""The package's import graph: no cycles, nothing below the CLI imports it, and the CLI's views import no command.
 
 Every ``import`` counts, also those inside functions (a lazy import hides a cycle
 from Python, not from a reader). The graph is read with ``ast``, nothing is imported.
@@ -10,14 +10,16 @@ from pathlib import Path
 import uges_cli
 
 ROOT = Path(uges_cli.__file__).parent
-#: Modules allowed to import ``uges_cli.commands`` and ``uges_cli.cli``: the CLI layer itself
-#: (with the ``uges_cli.cli_*`` helpers split off ``cli.py``).
+#: Modules allowed to import ``uges_cli.commands`` and ``uges_cli.cli``: the CLI layer itself.
 CLI_LAYER = ("uges_cli.cli", "uges_cli.commands", "uges_cli.__main__")
+#: The CLI's views and its shared plumbing: they show what a command returns, so they import
+#: neither a command definition nor ``uges_cli.commands``.
+CLI_VIEWS = ("uges_cli.cli.views", "uges_cli.cli.grid_progress", "uges_cli.cli.support")
 
 
 def in_cli_layer(name: str) -> bool:
-    """``cli.py``, the ``cli_*`` modules split off it, and ``commands/``."""
-    return name.startswith("uges_cli.cli_") or any(name == m or name.startswith(m + ".") for m in CLI_LAYER)
+    """The ``uges_cli.cli`` package and ``commands/``."""
+    return any(name == m or name.startswith(m + ".") for m in CLI_LAYER)
 
 
 def module_name(path: Path) -> str:
@@ -104,4 +106,12 @@ def test_no_import_cycle_among_uges_modules():
 def test_library_modules_do_not_import_the_cli():
     bad = [f"{name} imports {dep}" for name, deps in graph().items() for dep in sorted(deps)
            if in_cli_layer(dep) and not in_cli_layer(name)]
+    assert not bad, "; ".join(bad)
+
+
+def test_cli_views_import_no_command():
+    g = graph()
+    assert set(CLI_VIEWS) <= set(g), "a view module was renamed: update CLI_VIEWS"
+    bad = [f"{name} imports {dep}" for name in CLI_VIEWS for dep in sorted(g[name])
+           if in_cli_layer(dep) and dep not in CLI_VIEWS]
     assert not bad, "; ".join(bad)

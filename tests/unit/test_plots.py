@@ -12,7 +12,7 @@ import pytest
 
 from uges_cli.commands.report import report
 from uges_cli.reporting import ReportOptions, RunRecord, build_report
-from uges_cli.reporting_figures import (
+from uges_cli.reporting.figures import (
     curves_figure,
     overview_figure,
     report_figures,

@@ -12,8 +12,8 @@ import pytest
 from uges_cli.commands.report import report
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.reporting import ReportOptions, RunRecord, build_report, parse_formats
-from uges_cli.reporting_runs import load_runs, read_jsonl
-from uges_cli.reporting_stats import (
+from uges_cli.reporting.runs import load_runs, read_jsonl
+from uges_cli.reporting.stats import (
     align_curves,
     area_under_curve,
     bootstrap_auc_ci,

@@ -16,7 +16,7 @@ given directly), computes what :mod:`uges_cli.reporting` describes, and writes i
     report.json            all of it, with the curves, the options and both measures
     summary.md             a short summary, with the command that regenerates it, and the
                            statistics section's verdict lines
-    stats.json             the statistics section (:mod:`uges_cli.reporting_verdicts`):
+    stats.json             the statistics section (:mod:`uges_cli.reporting.verdicts`):
                            IQM with stratified-bootstrap intervals, probability of
                            improvement at several horizons, steps to the threshold on the
                            evaluation grid, the expert-data multiplier, each with a verdict
@@ -33,12 +33,11 @@ from pathlib import Path
 from typing import Sequence
 
 from uges_cli.fsutil import atomic_dir, to_json
-from uges_cli.reporting import METRICS, Report, ReportOptions, build_report, parse_formats
-from uges_cli.reporting import _finite as finite_json
-from uges_cli.reporting_verdicts import build_section, profiles_figure, timing_figure
-from uges_cli.reporting_figures import report_figures, save_figure
-from uges_cli.reporting_runs import REPORT_DIR, default_out, load_runs
-from uges_cli.reporting_text import csv_text, headline, regenerate_command, score_rows, summary_md
+from uges_cli.reporting.figures import report_figures, save_figure
+from uges_cli.reporting.groups import METRICS, Report, ReportOptions, build_report, finite_json, parse_formats
+from uges_cli.reporting.runs import REPORT_DIR, default_out, load_runs
+from uges_cli.reporting.text import csv_text, headline, regenerate_command, score_rows, summary_md
+from uges_cli.reporting.verdicts import build_section, profiles_figure, timing_figure
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Statistics of ``uges report``: curves on one grid, bootstrap bands, and the two sample-complexity measures.
 
-Pure numpy on arrays (no runs, no files); :mod:`uges_cli.reporting` applies it to groups of runs.
+Pure numpy on arrays (no runs, no files); :mod:`uges_cli.reporting.groups` applies it to groups of runs.
 
 **Bands.** A percentile bootstrap over seeds: whole seed curves are resampled with
 replacement (``n_boot`` times), so a band reflects seed-to-seed variation of the
@@ -33,6 +33,13 @@ from typing import Any, Sequence
 import numpy as np
 
 
+def finite_points(steps: Sequence[float], values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a curve whose value is finite (NaN: not evaluated), as float arrays."""
+    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+    ok = np.isfinite(values)
+    return steps[ok], values[ok]
+
+
 def align_curves(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """Put several seeds' curves on one step grid.
 
@@ -49,9 +56,7 @@ def align_curves(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.nd
     grid = np.unique(np.concatenate([np.asarray(s, dtype=float) for s, _ in curves]))
     out = np.full((len(curves), len(grid)), np.nan)
     for i, (s, v) in enumerate(curves):
-        s, v = np.asarray(s, dtype=float), np.asarray(v, dtype=float)
-        ok = np.isfinite(v)
-        s, v = s[ok], v[ok]
+        s, v = finite_points(s, v)
         if len(s) == 0:
             continue
         inside = (grid >= s[0]) & (grid <= s[-1])
@@ -134,9 +139,7 @@ def steps_to_threshold(steps: np.ndarray, values: np.ndarray, threshold: float) 
     at or above it (a curve that starts above it reaches it at its first step).
     NaN points are skipped. None if the curve never reaches it.
     """
-    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
-    ok = np.isfinite(values)
-    steps, values = steps[ok], values[ok]
+    steps, values = finite_points(steps, values)
     hits = np.flatnonzero(values >= threshold)
     if len(hits) == 0:
         return None
@@ -149,9 +152,7 @@ def steps_to_threshold(steps: np.ndarray, values: np.ndarray, threshold: float) 
 
 def area_under_curve(steps: np.ndarray, values: np.ndarray) -> float:
     """Mean value of a curve over its step range (trapezoid rule); the value itself for one point."""
-    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
-    ok = np.isfinite(values)
-    steps, values = steps[ok], values[ok]
+    steps, values = finite_points(steps, values)
     if len(steps) == 0:
         return math.nan
     if len(steps) == 1 or steps[-1] == steps[0]:

@@ -1,4 +1,4 @@
-"""``uges run``'s live display: one progress view for the whole grid, on stderr.
+"""``uges run``'s live display: one progress view for the whole grid, on stderr, and the lines around it.
 
 A line per finished step is printed above the live part, which holds a row for
 the grid (cells done, running and failed, and an ETA) and a bar for each
@@ -15,8 +15,8 @@ from typing import Any
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from uges_cli.cli_support import err, say
-from uges_cli.cli_views import train_record_detail
+from uges_cli.cli.support import err, say
+from uges_cli.cli.views import train_record_detail
 
 #: Redraws of the live view per second: the steps it shows last seconds to hours, and every redraw
 #: takes CPU (and the GIL) from the driver, which may be running the first dataset itself.
@@ -122,3 +122,21 @@ def _step_of(detail: str) -> int:
         return int(detail.rsplit(" ", 1)[-1])
     except ValueError:
         return 0
+
+
+def print_recipe_plan(recipe: Any, run_path: Any, cells: Any) -> None:
+    """Before the grid: the recipe, where it writes, what it reproduces, and where its cells run (``cells``:
+    the executor)."""
+    say(f"recipe {recipe.name} ({recipe.source}) -> {run_path}")
+    if recipe.info.reproduces:
+        say(f"reproduces: {recipe.info.reproduces}")
+    n_cells = len(recipe.train_configs())
+    say(f"{n_cells} cells (training run + evaluation): {cells.describe_plan()}")
+
+
+def print_recipe_outcome(outcome: Any) -> None:
+    """After the grid: how long it took, then each failed cell with its error."""
+    skipped = outcome.count("skipped")
+    say(f"done in {outcome.seconds:.0f}s ({len(outcome.steps)} steps, {skipped} already complete)")
+    for f in outcome.failures:
+        say(f"failed: {f.name} ({f.step}): {f.error}")

@@ -1,7 +1,8 @@
 """What the ``uges`` commands print: result tables and live progress, on stderr.
 
-Kept apart from :mod:`uges_cli.cli` so that the CLI module only parses options
-and calls the library; nothing here computes anything the library does not.
+Kept apart from the command definitions (:mod:`uges_cli.cli.step_commands`,
+:mod:`uges_cli.cli.recipe_commands`) so that those only parse options and call
+the library; nothing here computes anything the library does not.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from typing import Any, Optional
 from rich.console import Console
 from rich.table import Table
 
-from uges_cli.cli_support import err, progress_bar, say
+from uges_cli.cli.support import err, progress_bar, say
+
 
 def _short_hash(h: Optional[str]) -> str:
     """``sha256:`` and the first 12 hex digits (``--json`` has the full hash)."""
@@ -95,7 +97,7 @@ def print_report(res) -> None:
     """The comparison table and the sample-complexity measures, on stderr."""
     from rich import box
 
-    from uges_cli.commands.report import headline, score_rows
+    from uges_cli.reporting.text import headline, score_rows
 
     rep = res.report
     o = rep.options
@@ -152,10 +154,23 @@ def print_info(summary, as_table_of_run: bool) -> None:
         out.print("no datasets yet")
 
 
+class LiveView:
+    """A live display as a ``with`` block: stopped however the block ends (a refusal, an error, Ctrl-C)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        self.progress.stop()
+
+
 # --------------------------------------------------------------------------- collect
 
 
-class CollectProgress:
+class CollectProgress(LiveView):
     """Live progress of ``uges collect``: the agent's training first (``--policy soa|expert``), then the episodes.
 
     rich shows one live display at a time, so the training bar stops when the
@@ -170,6 +185,14 @@ class CollectProgress:
         self.train = progress_bar("train {task.fields[agent]}", "env steps", "{task.fields[detail]}")
         self.train_task: Any = None
         self.eval_text, self.band = "eval -", ""
+
+    @classmethod
+    def of(cls, cfg: Any, importing: bool) -> "CollectProgress":
+        """The display for ``cfg``: an import (``importing``: an ImportConfig) or a collection (a CollectConfig)."""
+        title = f"import {cfg.label}" if importing else f"collect {cfg.policy}"
+        total = None if importing else (cfg.episodes if cfg.episodes is not None else cfg.successful)
+        unit = "successful" if not importing and cfg.episodes is None else "episodes"
+        return cls(title, total, unit)
 
     def on_train(self, rec: dict) -> None:
         kind = rec["kind"]
@@ -230,7 +253,7 @@ def print_collected(result, imported: bool) -> None:
 # --------------------------------------------------------------------------- mix
 
 
-class MixProgress:
+class MixProgress(LiveView):
     """One bar per dataset ``uges mix`` writes, started at the first write (a refusal prints only its error)."""
 
     def __init__(self) -> None:
@@ -243,9 +266,6 @@ class MixProgress:
         if dest not in self.tasks:
             self.tasks[dest] = self.progress.add_task(dest.name, total=total)
         self.progress.update(self.tasks[dest], completed=done)
-
-    def stop(self) -> None:
-        self.progress.stop()
 
 
 def print_mixed(results) -> None:
@@ -270,7 +290,7 @@ def print_mixed(results) -> None:
 # --------------------------------------------------------------------------- train, eval
 
 
-class TrainProgress:
+class TrainProgress(LiveView):
     """The bar of ``uges train``: latest losses and evaluation, started at the first record
     (so that a refusal prints nothing but its error)."""
 
@@ -290,9 +310,6 @@ class TrainProgress:
             self.last["train"] = (f"loss {rec['loss']:.3f} sigma {rec['sigma']:.3g} "
                                   f"expert {rec['expert_share']:.0%} {rec['steps_per_s']:.0f} steps/s")
         self.progress.update(self.task, completed=rec["step"], detail=f"{self.last['train']} | {self.last['eval']}")
-
-    def stop(self) -> None:
-        self.progress.stop()
 
 
 def print_trained(result) -> None:
@@ -324,36 +341,6 @@ def print_evaluated(outs, episodes: int) -> None:
     for o in outs:
         if o.video is not None:
             say(f"video: {o.video}")
-
-
-# --------------------------------------------------------------------------- run, demo
-
-
-class RecipeProgress:
-    """``uges run``: a line per step, printed above one live bar per training run."""
-
-    def __init__(self) -> None:
-        self.progress = progress_bar("  {task.description}", "steps", "{task.fields[detail]}",
-                                     transient=True)
-        self.tasks: dict[str, Any] = {}
-
-    def on_event(self, ev) -> None:
-        head = f"[{ev.index}/{ev.total}] {ev.kind} {ev.label}"
-        if ev.status in ("start", "resumed"):
-            if ev.status == "resumed":
-                say(f"{head}: resuming from its last checkpoint", console=self.progress.console)
-            return
-        if ev.label in self.tasks:
-            self.progress.remove_task(self.tasks.pop(ev.label))
-        took = f" in {ev.seconds:.1f}s" if ev.status == "done" else ""
-        say(f"{head}: {ev.status}{took}" + (f" ({ev.detail})" if ev.detail else ""), console=self.progress.console)
-
-    def on_train(self, cfg, rec) -> None:
-        name = cfg.run_name(cfg.dataset)
-        if name not in self.tasks:
-            self.tasks[name] = self.progress.add_task(f"train {name}", total=cfg.steps, detail="")
-        detail = train_record_detail(rec)
-        self.progress.update(self.tasks[name], completed=rec.get("step", 0), **({"detail": detail} if detail else {}))
 
 
 def train_record_detail(rec: dict) -> str:

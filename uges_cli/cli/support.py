@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 import sys
 import traceback
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import typer
 from rich.console import Console
@@ -112,6 +112,12 @@ def interrupted_message() -> str:
     if command:
         return f"interrupted; resume with: {command}"
     return "interrupted; nothing half-written was left behind"
+
+
+def echo_paths(results: Iterable[Any]) -> None:
+    """What a command produced, a ``path`` a line on stdout (where shell pipelines read it)."""
+    for r in results:
+        typer.echo(str(r.path))
 
 
 def progress_bar(*columns: ProgressColumn | str, transient: bool = False) -> Progress:

@@ -14,7 +14,7 @@ from typing import Any, Sequence
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.reporting import RunRecord
+from uges_cli.reporting.groups import RunRecord
 from uges_cli.runs import DATASETS, EVAL, TRAIN
 
 REPORT_DIR = "report"

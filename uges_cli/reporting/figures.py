@@ -28,7 +28,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-from uges_cli.reporting import METRIC_LABELS, GroupSummary, Report, data_label
+from uges_cli.reporting.groups import METRIC_LABELS, GroupSummary, Report, data_label
 
 #: Pixels per inch of the PNGs (a 8 x 4.8 in figure is 1000 x 600 pixels).
 DPI = 125
@@ -64,6 +64,14 @@ def figure_style() -> Iterator[None]:
     """The fixed style, set for the duration of a build or a save and restored afterwards."""
     with matplotlib.rc_context(rc=STYLE):
         yield
+
+
+def new_figure(figsize: tuple[float, float] = (8, 4.8)) -> Figure:
+    """An empty figure at the report's resolution, drawn by Agg (no GUI backend); make it inside
+    :func:`figure_style`."""
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
 
 
 @dataclass(frozen=True)
@@ -127,8 +135,7 @@ def _legend_handles(ax: Axes, rep: Report) -> tuple[list, list[str]]:
 def curves_figure(rep: Report, groups: Sequence[GroupSummary]) -> Figure:
     """The learning curves of one amount of data: mean over seeds and band, per sampler, against gradient steps."""
     with figure_style():
-        fig = Figure(figsize=(8, 4.8), dpi=DPI, layout="constrained")
-        FigureCanvasAgg(fig)
+        fig = new_figure()
         ax = fig.add_subplot()
         draw_curves(ax, rep, groups, sampler_styles(rep))
         from_zero([ax])
@@ -154,8 +161,7 @@ def overview_figure(rep: Report, by_data: Sequence[Sequence[GroupSummary]]) -> F
     ncols = 2 if n == 4 else min(n, 3)  # four panels read best as 2 x 2
     nrows = math.ceil(n / ncols)
     with figure_style():
-        fig = Figure(figsize=(4.2 * ncols + 0.6, 3.0 * nrows + 1.2), dpi=DPI, layout="constrained")
-        FigureCanvasAgg(fig)
+        fig = new_figure(figsize=(4.2 * ncols + 0.6, 3.0 * nrows + 1.2))
         axes = fig.subplots(nrows, ncols, sharex=True, sharey=True, squeeze=False)
         styles = sampler_styles(rep)
         for i, groups in enumerate(by_data):
@@ -209,8 +215,7 @@ def sweep_figure(rep: Report) -> Figure:
     label = METRIC_LABELS[o.metric]
     styles = sampler_styles(rep)
     with figure_style():
-        fig = Figure(figsize=(8, 4.8), dpi=DPI, layout="constrained")
-        FigureCanvasAgg(fig)
+        fig = new_figure()
         ax = fig.add_subplot()
         for sampler, gs in by_sampler.items():
             gs = sorted(gs, key=lambda g: g.expert_trajectories)

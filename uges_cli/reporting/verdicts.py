@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from uges_cli import stats
+from uges_cli.reporting.groups import data_label
 from uges_cli.sampling.decisions import FILENAME as DECISIONS, read_decisions, timing_stats
 
 HORIZONS = (0.25, 0.5, 1.0)
@@ -64,7 +65,7 @@ def _at_horizons(group) -> dict[float, np.ndarray]:
 
 
 def build_section(rep, runs: Sequence, reps: int = stats.DEFAULT_REPS) -> StatsSection:
-    """The statistics section of a report (``rep``: a :class:`uges_cli.reporting.Report`)."""
+    """The statistics section of a report (``rep``: a :class:`uges_cli.reporting.groups.Report`)."""
     opts, sec = rep.options, StatsSection()
     level, seed = opts.ci, opts.seed
     by_group: dict[tuple, list] = {}
@@ -256,8 +257,6 @@ def profiles_figure(rep, runs: Sequence, reps: int = 500):
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
-
-    from uges_cli.reporting import data_label
 
     everything = np.array([x for k in keys for v in by_group[k].values() for x in v], dtype=float)
     everything = everything[np.isfinite(everything)]

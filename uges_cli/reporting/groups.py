@@ -1,8 +1,8 @@
 """The numbers of ``uges report``: runs grouped by sampler and data, each group's curve and scores, the comparisons.
 
-Pure computation on eval records (no files, no typer): :mod:`uges_cli.reporting_runs`
-reads the runs, :mod:`uges_cli.reporting_stats` holds the statistics,
-:mod:`uges_cli.reporting_text` and :mod:`uges_cli.reporting_figures` present the result.
+Pure computation on eval records (no files, no typer): :mod:`uges_cli.reporting.runs`
+reads the runs, :mod:`uges_cli.reporting.stats` holds the statistics,
+:mod:`uges_cli.reporting.text` and :mod:`uges_cli.reporting.figures` present the result.
 
 **Curves.** Each training run contributes its ``eval`` records (``metrics.jsonl``):
 a value of the chosen metric at a gradient step. Runs are grouped by sampler and
@@ -14,7 +14,7 @@ mean over the seeds present at each step, with a bootstrap band over seeds.
 dataset's ``ref_max_score``, the scripted expert's mean return on Monolith), or an
 absolute ``threshold``. Speed of learning compares UGES with the baseline on each
 dataset both were trained on; human-data efficiency needs the baseline at two or
-more expert trajectory counts (see :mod:`uges_cli.reporting_stats`).
+more expert trajectory counts (see :mod:`uges_cli.reporting.stats`).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from uges_cli.config.report import (  # declared with the other commands' option
     parse_formats,
 )
 from uges_cli.errors import UsageError
-from uges_cli.reporting_stats import (
+from uges_cli.reporting.stats import (
     Estimate,
     align_curves,
     area_under_curve,
@@ -241,7 +241,7 @@ class Report:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for report.json (NaN and infinities become null)."""
-        return _finite({
+        return finite_json({
             "env_id": self.env_id,
             "options": {k: v for k, v in asdict(self.options).items() if k != "formats"},
             "metric_field": METRICS[self.options.metric],
@@ -254,12 +254,12 @@ class Report:
         })
 
 
-def _finite(x: Any) -> Any:
+def finite_json(x: Any) -> Any:
     """``x`` with NaN and infinite floats replaced by None, tuples by lists (strict JSON)."""
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {k: finite_json(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
+        return [finite_json(v) for v in x]
     if isinstance(x, (float, np.floating)):
         return float(x) if math.isfinite(float(x)) else None
     if isinstance(x, np.integer):

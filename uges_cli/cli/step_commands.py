@@ -1,0 +1,211 @@
+"""The commands of the pipeline's steps (collect, mix, train, eval, report), and info and export.
+
+Each parses its options (built from its config dataclass, :mod:`uges_cli.config`),
+calls one library function and prints: progress and tables on stderr
+(:mod:`uges_cli.cli.views`), the path of what it produced on stdout.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from uges_cli.cli import views
+from uges_cli.cli.support import echo_paths, handle_errors, say, set_torch_threads, state
+from uges_cli.cli.typer_app import app, run_dir_param, threads_param
+from uges_cli.config import CollectConfig, EvalConfig, ImportConfig, MixConfig, ReportOptions, TrainConfig
+from uges_cli.config.cli_params import config_command, param, was_given
+from uges_cli.config.schema import meta_of
+
+_IMPORT = {f.name: f for f in fields(ImportConfig)}
+COLLECT_ORDER = ["env", "policy", "episodes", "successful", "max_episodes", "seed", "obs", "image_size", "name",
+                 "success_return", "author", "operator", "window_scale", "import_source", "label", "target", "agent",
+                 "agent_steps", "optimal", "agent_name", "device", "force", "run_dir"]
+
+
+@app.command()
+@handle_errors
+@config_command(
+    CollectConfig,
+    param("obs", typer.Option(None, "--obs", help="Monolith observations: state | depth | rgb | rgbd \\[default: state]."),
+          Optional[str]),
+    param("image_size", typer.Option(None, "--image-size", help="Monolith camera image side in pixels \\[default: 48]."),
+          Optional[int]),
+    param("import_source", typer.Option(None, "--import", help=meta_of(_IMPORT["source"]).help), Optional[str]),
+    param("label", typer.Option(None, "--label", help=meta_of(_IMPORT["label"]).help), Optional[str]),
+    run_dir_param(),
+    order=COLLECT_ORDER,
+)
+def collect(ctx: typer.Context, given: dict, obs: Optional[str], image_size: Optional[int],
+            import_source: Optional[str], label: Optional[str], run_dir: Path) -> None:
+    """Roll out a policy, record a person, or import a dataset, as a Minari dataset in the run directory.
+
+    --policy human opens a window (camera, top-down view, status): arrows or WASD
+    drive, one press = one step; Backspace/Delete discards the episode (new start),
+    R re-records it (same start); Esc/Q quits, keeping the completed episodes.
+    --import PATH_OR_ID --label LABEL copies an existing dataset after checking its
+    spaces against the env. --policy soa trains QR-DQN online until its evaluated
+    mean return is in target..target+0.15 of optimal (saved in RUN/agents/soa,
+    resumed after an interruption), then collects with it. On MuJoCo envs one SAC training
+    (RUN/agents/sac) gives --policy expert (its final snapshot) and --policy soa (the earliest
+    snapshot in the band of the share (R - R_random)/(R_ref - R_random), R_ref = --optimal or the
+    expert's return). Prints the dataset's path on stdout.
+    """
+    from uges_cli.commands.collect import collect as run_collect, import_dataset
+    from uges_cli.config.collect import collect_config
+    from uges_cli.runs import RunDir
+
+    cfg = collect_config(given, obs, image_size, import_source, label)
+    importing = import_source is not None
+    cfg.validate()
+    with views.CollectProgress.of(cfg, importing) as progress:
+        if importing:
+            result = import_dataset(cfg, RunDir(run_dir), on_start=progress.on_start, on_episode=progress.on_episode)
+        else:
+            result = run_collect(cfg, RunDir(run_dir), on_episode=progress.on_episode, on_train=progress.on_train)
+    views.print_collected(result, imported=importing)
+    echo_paths([result])
+
+
+@app.command()
+@handle_errors
+def info(
+    target: str = typer.Argument(..., help="A run directory, or a dataset: its name in --run-dir, its id, or a path."),
+    run_dir: Optional[Path] = typer.Option(None, "--run-dir", help="Where to look a dataset name up."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
+) -> None:
+    """Show what a dataset or a run directory holds."""
+    from uges_cli.commands.info import RunSummary, info as run_info
+    from uges_cli.runs import RunDir
+
+    summary = run_info(target, RunDir(run_dir) if run_dir else None)
+    if as_json:
+        typer.echo(json.dumps(summary.to_dict(), indent=2))
+        return
+    views.print_info(summary, as_table_of_run=isinstance(summary, RunSummary))
+
+
+@app.command()
+@handle_errors
+@config_command(MixConfig, run_dir_param())
+def mix(ctx: typer.Context, given: dict, run_dir: Path) -> None:
+    """Mix SOA and expert datasets at a ratio counted in successful trajectories.
+
+    Every episode keeps its source label and gets a role (soa or expert), so the
+    trainer can split the mix back into D_SOA and D_H. Prints each dataset's path on stdout.
+    """
+    from uges_cli.commands.mix import mix as run_mix
+    from uges_cli.runs import RunDir
+
+    cfg = MixConfig(**given)
+    cfg.validate()
+    with views.MixProgress() as progress:
+        results = run_mix(cfg, RunDir(run_dir), on_progress=progress)
+    views.print_mixed(results)
+    echo_paths(results)
+
+
+@app.command()
+@handle_errors
+@config_command(
+    TrainConfig,
+    param("train_run", typer.Argument(None, help="With --resume: the training run to continue, RUN/train/NAME (or "
+                                                 "NAME in --run-dir); its config.json is the configuration.",
+                                      show_default=False), Optional[str]),
+    threads_param(), run_dir_param(), exclude_from_file=("resume", "force"),
+)
+def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: int, run_dir: Path) -> None:
+    """Train CQL on an ensemble of M critics offline, evaluating online as it goes.
+
+    Discrete actions: CQL on QR-DQN critics. Continuous (Box) actions: CQL-SAC.
+    `uges train --resume RUN/train/NAME` continues a run with nothing else to retype.
+
+    Prints the training run's folder on stdout.
+    """
+    from uges_cli.commands.train import train as run_train
+    from uges_cli.config.train import resume_hint, train_config
+    from uges_cli.runs import RunDir
+
+    cfg, run, saved_threads = train_config(given, train_run, RunDir(run_dir))
+    if saved_threads is not None and not was_given(ctx, "threads"):
+        threads = saved_threads  # results depend on the thread count: resume with the run's own
+    cfg.validate()
+    set_torch_threads(threads)
+    state["resume"] = lambda: resume_hint(cfg, run)
+    with views.TrainProgress(f"train {cfg.sampler}", cfg.steps) as progress:
+        result = run_train(cfg, run, on_progress=progress)
+    views.print_trained(result)
+    echo_paths([result])
+
+
+@app.command("eval")
+@handle_errors
+@config_command(EvalConfig)
+def eval_command(ctx: typer.Context, given: dict) -> None:
+    """Evaluate trained agents online: return, success rate, episode length, normalized score.
+
+    Results are saved in the run directory; prints each result's path on stdout.
+    """
+    from uges_cli.commands.eval import eval_run
+
+    cfg = EvalConfig(**given)
+    cfg.validate()
+    outs = eval_run(cfg, on_checkpoint=lambda ck: say(f"evaluating {ck.path} ({cfg.episodes} episodes)"))
+    views.print_evaluated(outs, cfg.episodes)
+    echo_paths(outs)
+
+
+@app.command()
+@handle_errors
+@config_command(
+    ReportOptions,
+    param("runs", typer.Argument(..., help="Run directories and/or training runs (RUN/train/<name>), all on one env."),
+          list[Path]),
+    param("out", typer.Option(None, "--out", help="Output folder \\[default: <first run>/report]."), Optional[Path]),
+    param("force", typer.Option(False, "--force", help="Replace an existing output folder."), bool),
+    order=["runs"],
+)
+def report(ctx: typer.Context, given: dict, runs: list[Path], out: Optional[Path], force: bool) -> None:
+    """Compare runs: learning curves with 95% bands, final and best scores, the two sample-complexity measures.
+
+    Writes curves and the expert-data sweep with bands (PNG; SVG, PDF with --format),
+    scores (CSV, JSON) and a markdown summary: speed of learning
+    (steps to --target of the optimum, UGES against naive) and human-data efficiency
+    (how many more expert trajectories naive needs, from a sweep). Prints the output
+    folder on stdout.
+    """
+    from uges_cli.commands.report import report as run_report
+
+    opts = ReportOptions(**given)
+    opts.validate()
+    res = run_report(runs, opts, out=out, force=force)
+    views.print_report(res)
+    typer.echo(str(res.out))
+
+
+@app.command("export")
+@handle_errors
+def export_command(
+    target: Path = typer.Argument(..., help="A training run RUN/train/NAME (its last.pt), or a checkpoint .pt file."),
+    fmt: str = typer.Option("torchscript", "--format", help="torchscript | onnx (pip install \"uges\\[onnx]\")."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output file \\[default: RUN/train/NAME/policy.pt or "
+                                                           "policy.onnx; policy-STEP.* with --checkpoint]."),
+    checkpoint: Optional[int] = typer.Option(None, "--checkpoint", metavar="STEP",
+                                             help="Export the checkpoint of this step instead of last.pt."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
+) -> None:
+    """Export a trained policy as one file for a robot or another runtime (TorchScript or ONNX).
+
+    Discrete actions: the greedy policy on the ensemble's mean Q; continuous: the
+    deterministic actor. Observation preprocessing is inside, so the file takes
+    observations as the env returns them. Prints the file's path on stdout.
+    """
+    from uges_cli.export import export_policy
+
+    path = export_policy(target, fmt, out=out, step=checkpoint, force=force)
+    say(f"exported {target} as {fmt}")
+    typer.echo(str(path))
