@@ -3,6 +3,14 @@
 Run by hand (not collected by pytest)::
 
     python bench/bench_mix.py --steps 1000000
+    python bench/bench_mix.py --soa RUN/datasets/soa-v0 --expert RUN/datasets/expert-v0 \
+        --soa-trajectories 10000 --expert-trajectories 2500 --include-unsuccessful --only-mix
+
+With ``--soa``/``--expert`` the sources are existing datasets (the paper-scale
+Monolith run's, say) instead of synthetic ones. ``--reference COMMIT`` (default
+fc4fcb6) runs the mix, and the plain copy, with that commit's ``uges_cli`` too
+(extracted with ``git archive``, put first on PYTHONPATH): "before" beside "after"
+in one run, with a check that both wrote the same content hash.
 
 Builds synthetic HalfCheetah-shaped source datasets under /tmp (spaces from
 ``gymnasium.make("HalfCheetah-v5")``: observations 17 float64, actions 6 float32;
@@ -98,14 +106,16 @@ def _op_copy(src: str, dest: str) -> dict:
     return {"seconds": time.perf_counter() - t0, "steps": stats.steps, "episodes": stats.episodes}
 
 
-def _op_mix(soa: str, expert: str, run: str, expert_trajectories: int) -> dict:
+def _op_mix(soa: str, expert: str, run: str, expert_trajectories: int, soa_trajectories: int = 0,
+            include_unsuccessful: int = 0, name: str = "mix") -> dict:
     _, MixConfig, mix, _, _, RunDir = _imports()
     t0 = time.perf_counter()
-    cfg = MixConfig(soa=soa, expert=expert, ratio=f"{RATIO[0]}:{RATIO[1]}",
-                    expert_trajectories=[expert_trajectories], name="mix", force=True)
+    cfg = MixConfig(soa=soa, expert=expert, ratio=None if soa_trajectories else f"{RATIO[0]}:{RATIO[1]}",
+                    soa_trajectories=soa_trajectories or None, include_unsuccessful=bool(include_unsuccessful),
+                    expert_trajectories=[expert_trajectories], name=name, force=True)
     (res,) = mix(cfg, RunDir(Path(run)))
     return {"seconds": time.perf_counter() - t0, "steps": res.stats.steps, "episodes": res.stats.episodes,
-            "path": str(res.path)}
+            "path": str(res.path), "hash": res.content_hash, "module": __import__("uges_cli").__file__}
 
 
 def _op_idle() -> dict:
@@ -119,13 +129,17 @@ OPS = {"make": _op_make, "copy": _op_copy, "mix": _op_mix, "idle": _op_idle}
 # --------------------------------------------------------------------------- parent
 
 
-def measure(argv: list[str]) -> dict:
+def measure(argv: list[str], pythonpath: Path | None = None) -> dict:
     """Run one of our operations as a child: its wall time and its report (time, peak RSS in MiB).
 
     The child measures its own peak (``RUSAGE_SELF``), so no earlier child's peak leaks in.
+    ``pythonpath``: a folder holding another ``uges_cli`` (the reference), put first.
     """
+    env = dict(os.environ)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(pythonpath), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     t0 = time.perf_counter()
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     out, errs = proc.communicate()
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -142,11 +156,27 @@ def _du(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def reference_tree(commit: str, into: Path) -> Path:
+    """``uges_cli`` as it was at ``commit``, extracted under ``into`` (for PYTHONPATH)."""
+    repo = Path(__file__).resolve().parents[1]
+    archive = subprocess.run(["git", "-C", str(repo), "archive", commit, "uges_cli"], capture_output=True, check=True)
+    into.mkdir(parents=True, exist_ok=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return into
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=1_000_000, help="about this many steps in the mix and the copy")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each measured operation")
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder")
+    ap.add_argument("--soa", type=Path, help="an existing SOA dataset (instead of synthetic sources)")
+    ap.add_argument("--expert", type=Path, help="an existing expert dataset (with --soa)")
+    ap.add_argument("--soa-trajectories", type=int, default=0, help="with --soa: SOA trajectories (0: by the ratio)")
+    ap.add_argument("--expert-trajectories", type=int, default=0, help="with --soa: expert trajectories")
+    ap.add_argument("--include-unsuccessful", action="store_true")
+    ap.add_argument("--only-mix", action="store_true", help="skip the plain copy and cp -r rows")
+    ap.add_argument("--reference", default="fc4fcb6", help="commit whose uges_cli is 'before' ('' for none)")
     ap.add_argument("--op", nargs="+", help=argparse.SUPPRESS)  # internal: run one operation as a child
     args = ap.parse_args()
     if args.op:
@@ -159,56 +189,90 @@ def main() -> None:
         report["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
         print(json.dumps(report))
         return
-
-    a, b = RATIO
-    mix_episodes = max(args.steps // EPISODE_STEPS, a + b)
-    k = max(mix_episodes * b // (a + b), 1)  # successful expert trajectories in the mix
-    n = k * a // b
-    keep = (UNSUCCESSFUL_EVERY - 1) / UNSUCCESSFUL_EVERY
-    soa_eps, expert_eps = int(n / keep) + UNSUCCESSFUL_EVERY, int(k / keep) + UNSUCCESSFUL_EVERY
+    if (args.soa is None) != (args.expert is None):
+        raise SystemExit("give both --soa and --expert, or neither")
 
     tmp = Path(tempfile.mkdtemp(prefix="uges-bench-mix-", dir="/tmp"))
     try:
         run = tmp / "run"
-        soa, expert = run / "datasets" / "soa-v0", run / "datasets" / "human-v0"
-        print(f"building sources under {tmp}: soa {soa_eps} episodes, expert {expert_eps} episodes "
-              f"of {EPISODE_STEPS} steps (HalfCheetah-v5 spaces)...", file=sys.stderr)
-        t0 = time.perf_counter()
-        measure(child("make", str(soa), str(soa_eps), "1"))
-        measure(child("make", str(expert), str(expert_eps), "2"))
-        print(f"  built in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-
-        rows: dict[str, list[dict]] = {"python + imports": [], "mix 5:1": [], "plain copy": [], "cp -r": []}
+        sides: list[tuple[str, Path | None]] = [("", None)]
+        if args.reference:
+            sides.insert(0, (f" (before, {args.reference})", reference_tree(args.reference, tmp / "reference")))
+        if args.soa is not None:
+            soa, expert = args.soa.absolute(), args.expert.absolute()
+            k, n_soa, inc = args.expert_trajectories, args.soa_trajectories, int(args.include_unsuccessful)
+            if k <= 0:
+                raise SystemExit("--expert-trajectories is needed with --soa")
+            sources = f"sources {soa} and {expert}"
+        else:
+            soa, expert, k = _build_sources(run, args.steps)
+            n_soa, inc, sources = 0, 0, ""
+        rows: dict[str, list[dict]] = {"python + imports": []}
+        for label, _ in sides:
+            rows[f"mix{label}"] = []
+            if not args.only_mix:
+                rows[f"plain copy{label}"] = []
+        if not args.only_mix:
+            rows["cp -r"] = []
         mixed = run / "datasets" / "mix-v0"
         for rep in range(args.repeat):
             rows["python + imports"].append(measure(child("idle")))
-            rows["mix 5:1"].append(measure(child("mix", str(soa), str(expert), str(run), str(k))))
-            copy_dest = tmp / f"copy-{rep}" / "copy-v0"
-            rows["plain copy"].append(measure(child("copy", str(mixed), str(copy_dest))))
-            shutil.rmtree(copy_dest.parent)
-            cp_dest = tmp / f"cp-{rep}"
-            rows["cp -r"].append(measure_cp(mixed, cp_dest))
-            shutil.rmtree(cp_dest)
+            for label, pythonpath in sides:
+                r = measure(child("mix", str(soa), str(expert), str(run), str(k), str(n_soa), str(inc)), pythonpath)
+                expected = pythonpath or Path(__file__).resolve().parents[1]
+                if not Path(r["module"]).resolve().is_relative_to(expected.resolve()):
+                    raise SystemExit(f"the mix child imported {r['module']}, not the uges_cli under {expected}")
+                rows[f"mix{label}"].append(r)
+                if not args.only_mix:
+                    copy_dest = tmp / f"copy-{rep}" / "copy-v0"
+                    rows[f"plain copy{label}"].append(measure(child("copy", str(mixed), str(copy_dest)), pythonpath))
+                    shutil.rmtree(copy_dest.parent)
+            if not args.only_mix:
+                cp_dest = tmp / f"cp-{rep}"
+                rows["cp -r"].append(measure_cp(mixed, cp_dest))
+                shutil.rmtree(cp_dest)
             print(f"  run {rep + 1}/{args.repeat} done", file=sys.stderr)
 
-        m = rows["mix 5:1"][0]
+        m = rows["mix"][0]
         size = _du(mixed) / 2**20
-        print(f"\nmix output: {m['episodes']} episodes, {m['steps']:,} steps ({n}:{k} successful), "
-              f"{size:.0f} MiB on disk; sources {soa_eps} + {expert_eps} episodes")
-        print(f"{'operation':<18} {'time s':>8} {'wall s':>8} {'peak RSS MiB':>13} {'time / copy':>12}")
-        copy_t = min(r.get("seconds", r["wall"]) for r in rows["plain copy"])
+        print(f"\nmix output: {m['episodes']} episodes, {m['steps']:,} steps, {size:.0f} MiB on disk"
+              f"{'; ' + sources if sources else ''}")
+        hashes = {r["hash"] for name, rs in rows.items() if name.startswith("mix") for r in rs}
+        print("content hash of every mix:", "the same" if len(hashes) == 1 else f"DIFFERENT {sorted(hashes)}")
+        base_name = "plain copy" if "plain copy" in rows else "mix"
+        base_t = min(r.get("seconds", r["wall"]) for r in rows[base_name])
+        print(f"{'operation':<30} {'time s':>8} {'wall s':>8} {'peak RSS MiB':>13} {'time / ' + base_name:>16}")
         for name, rs in rows.items():
             t = min(r.get("seconds", r["wall"]) for r in rs)
             wall = min(r["wall"] for r in rs)
             rss = max(r["rss_mib"] for r in rs)
-            ratio = "" if name == "python + imports" else f"{t / copy_t:.2f}x"
-            print(f"{name:<18} {t:>8.2f} {wall:>8.2f} {rss:>13.0f} {ratio:>12}")
+            ratio = "" if name == "python + imports" else f"{t / base_t:.2f}x"
+            print(f"{name:<30} {t:>8.2f} {wall:>8.2f} {rss:>13.0f} {ratio:>16}")
         print("time: the operation itself (cp -r: its wall time); wall: the whole child, Python start-up included")
     finally:
         if args.keep:
             print(f"kept {tmp}", file=sys.stderr)
         else:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _build_sources(run: Path, steps: int) -> tuple[Path, Path, int]:
+    """Synthetic HalfCheetah-shaped SOA and expert sources for a mix of about ``steps`` steps,
+    and the mix's successful expert trajectories."""
+    a, b = RATIO
+    mix_episodes = max(steps // EPISODE_STEPS, a + b)
+    k = max(mix_episodes * b // (a + b), 1)  # successful expert trajectories in the mix
+    n = k * a // b
+    keep = (UNSUCCESSFUL_EVERY - 1) / UNSUCCESSFUL_EVERY
+    soa_eps, expert_eps = int(n / keep) + UNSUCCESSFUL_EVERY, int(k / keep) + UNSUCCESSFUL_EVERY
+    soa, expert = run / "datasets" / "soa-v0", run / "datasets" / "human-v0"
+    print(f"building sources under {run}: soa {soa_eps} episodes, expert {expert_eps} episodes "
+          f"of {EPISODE_STEPS} steps (HalfCheetah-v5 spaces)...", file=sys.stderr)
+    t0 = time.perf_counter()
+    measure(child("make", str(soa), str(soa_eps), "1"))
+    measure(child("make", str(expert), str(expert_eps), "2"))
+    print(f"  built in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return soa, expert, k
 
 
 def measure_cp(src: Path, dest: Path) -> dict:

@@ -38,6 +38,7 @@ class DatasetReader:
     def __init__(self, path: Path):
         minari, MinariStorage, _ = minari_modules()
         self.path = Path(path)
+        self._metadata_cache: list[dict[str, Any]] | None = None
         try:
             path = self.path.absolute()  # MinariStorage mishandles relative paths
             self.metadata: dict[str, Any] = MinariStorage.read_raw_metadata(path / "data")
@@ -124,18 +125,23 @@ class DatasetReader:
             raise UgesError(f"{self.path}: cannot read episode metadata ({_short(exc)})") from None
 
     def _hdf5_episode_metadata(self) -> list[dict[str, Any]]:
-        with h5py.File(self._storage.data_path / "main_data.hdf5", "r") as f:
+        if self._metadata_cache is not None:  # one pass per reader: mix asks twice
+            return [dict(m) for m in self._metadata_cache]
+        with open_h5(self._storage.data_path / "main_data.hdf5") as f:
             out = []
+            attrs_of = AttributeReader()
             for i in range(self.total_episodes):
-                group = f[f"episode_{i}"]
-                attrs = {k: _plain(v) for k, v in group.attrs.items()}
+                gid = h5py.h5g.open(f.id, f"episode_{i}".encode())
+                attrs = attrs_of.all(gid)
                 if "return" not in attrs or "success" not in attrs:  # read only the arrays needed
+                    group = h5py.Group(gid)
                     infos = group.get("infos")
                     flags = {k: infos[k][()] for k in SUCCESS_INFO_KEYS
                              if isinstance(infos, h5py.Group) and isinstance(infos.get(k), h5py.Dataset)}
                     fill_derived(attrs, group["rewards"][()], flags)
                 out.append(attrs)
-            return out
+        self._metadata_cache = out
+        return [dict(m) for m in out]
 
     def stats(self) -> DatasetStats:
         """Counts recomputed from the episodes' attributes (source defaults to the algorithm name)."""
@@ -161,7 +167,7 @@ class DatasetReader:
         for start in range(0, len(idx), chunk):
             part = idx[start : start + chunk]
             try:
-                raw = list(self._storage.get_episodes(part))
+                raw = self._read_raw(part)
             except _READ_ERRORS as exc:
                 raise UgesError(f"{self.path}: cannot read episodes ({_short(exc)})") from None
             for i, ep in zip(part, raw):
@@ -188,10 +194,134 @@ class DatasetReader:
                     raise UgesError(f"dataset {self.dataset_id}: episode {i} {exc.problem}") from None
                 yield episode
 
+    def _read_raw(self, indices: list[int]) -> list[dict[str, Any]]:
+        """Episodes as Minari's ``get_episodes`` gives them; plain HDF5 arrays read directly."""
+        from minari.dataset.minari_storage import is_image_space
+
+        plain = (gym.spaces.Box, gym.spaces.Discrete, gym.spaces.MultiDiscrete, gym.spaces.MultiBinary)
+        direct = self.data_format == "hdf5" and all(
+            isinstance(space, plain) and not (self._storage.jpeg_encoding and is_image_space(space))
+            for space in (self.observation_space, self.action_space))
+        if not direct:  # JPEG frames, dict or tuple spaces, arrow: Minari decodes them
+            return list(self._storage.get_episodes(indices))
+        with open_h5(self._storage.data_path / "main_data.hdf5") as f:
+            return [read_episode_arrays(h5py.h5g.open(f.id, f"episode_{i}".encode())) for i in indices]
+
+    def read_flat(self):
+        """Every episode as flat :class:`~uges_cli.data.transitions.Transitions` in one pass over
+        the HDF5 file, with each episode's ``source`` and ``role``: a
+        :class:`~uges_cli.data.transitions.FlatDataset`, or None where the file holds what that
+        pass does not read (then read through :meth:`iter_episodes`)."""
+        from uges_cli.data.transitions import read_flat
+
+        if self.data_format != "hdf5" or self.total_episodes == 0:
+            return None
+        default_source = str(self.metadata.get("algorithm_name", "unknown"))
+        return read_flat(self._storage.data_path / "main_data.hdf5", self.total_episodes, self.total_steps,
+                         default_source)
+
     def load_with_minari(self):
         """The dataset as a ``minari.MinariDataset`` (for users who want Minari's own API)."""
         minari, _, _ = minari_modules()
         return minari.MinariDataset(self.path / "data")
+
+
+#: Bytes libhdf5's metadata cache may hold while uges reads a file. Its default (32 MiB of
+#: object headers, several times that in the process) grows with every episode group read
+#: and would outweigh a state dataset's arrays; one pass in file order gains nothing from it.
+READ_METADATA_CACHE = 2**18
+
+
+def open_h5(path: Path) -> h5py.File:
+    """``main_data.hdf5`` opened for reading, with the metadata cache held to ``READ_METADATA_CACHE``."""
+    f = h5py.File(path, "r")
+    config = f.id.get_mdc_config()
+    config.set_initial_size = True
+    config.initial_size = config.min_size = READ_METADATA_CACHE // 2
+    config.max_size = READ_METADATA_CACHE
+    f.id.set_mdc_config(config)
+    return f
+
+
+class AttributeReader:
+    """Attributes of HDF5 objects through h5py's low-level calls, as ``_plain(obj.attrs[name])``.
+
+    h5py's ``obj.attrs`` builds types and arrays anew for every attribute, which is most
+    of the time of reading ten thousand episode groups; here each attribute name's
+    file type is looked up once and checked (``H5Tequal``) on the next ones.
+    """
+
+    def __init__(self) -> None:
+        self._types: dict[bytes, tuple] = {}  # name -> (file type, numpy dtype, memory type)
+
+    def all(self, gid) -> dict[str, Any]:
+        """Every attribute of the object ``gid``, in h5py's order (by name)."""
+        out = {}
+        for k in range(h5py.h5a.get_num_attrs(gid)):
+            attr = h5py.h5a.open(gid, index=k)
+            name = attr.name
+            out[_name(name)] = self._value(gid, attr, name)
+        return out
+
+    def get(self, gid, name: bytes, default: Any = None) -> Any:
+        """The attribute ``name`` of ``gid``, or ``default`` where it has none."""
+        if not h5py.h5a.exists(gid, name):
+            return default
+        return self._value(gid, h5py.h5a.open(gid, name), name)
+
+    def _value(self, gid, attr, name: bytes) -> Any:
+        tid = attr.get_type()
+        known = self._types.get(name)
+        if known is None or not known[0].equal(tid):
+            dtype = attr.dtype
+            string = h5py.h5t.check_string_dtype(dtype)
+            known = self._types[name] = (tid, dtype, h5py.h5t.py_create(dtype),
+                                         string is not None and string.length is None)
+        _, dtype, mtype, vlen_string = known
+        if attr.shape != () or dtype.subdtype is not None or (dtype.kind not in "biufS" and not vlen_string):
+            # arrays, empty ones, compounds, references, vlen sequences: h5py's own reading
+            return _plain(h5py.AttributeManager(h5py.Group(gid))[_name(name)])
+        arr = np.zeros((), dtype=dtype)
+        attr.read(arr, mtype=mtype)
+        value = arr[()]
+        if vlen_string and isinstance(value, bytes):
+            return value.decode("utf-8", "surrogateescape")  # as h5py decodes them
+        return _plain(value)
+
+
+def read_dataset(gid, name: bytes) -> Any:
+    """``group[name][()]`` for a dataset of the group ``gid``, read with h5py's low-level calls."""
+    dsid = h5py.h5d.open(gid, name)
+    shape, dtype = dsid.shape, dsid.dtype
+    if not shape or dtype.kind not in "biuf":  # scalars, strings, compounds: h5py's own reading
+        return h5py.Dataset(dsid)[()]
+    if dtype.isnative:
+        dtype = dtype.newbyteorder("=")  # h5py's low-level dtype says "<": the same type, spelt as h5py's Dataset does
+    out = np.empty(shape, dtype=dtype)
+    if out.size:
+        dsid.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+    return out
+
+
+def _read_infos(gid) -> dict[str, Any]:
+    out = {}
+    for idx in range(gid.get_num_objs()):  # by name, as h5py's items() (and Minari's reader) go
+        name, kind = gid.get_objname_by_idx(idx), gid.get_objtype_by_idx(idx)
+        if kind == h5py.h5g.GROUP:
+            out[_name(name)] = _read_infos(h5py.h5g.open(gid, name))
+        elif kind == h5py.h5g.DATASET:
+            out[_name(name)] = read_dataset(gid, name)
+        else:
+            raise ValueError("infos are in an unsupported format")
+    return out
+
+
+def read_episode_arrays(gid) -> dict[str, Any]:
+    """One episode group as Minari's ``HDF5Storage.get_episodes`` gives it (plain array spaces)."""
+    ep: dict[str, Any] = {key: read_dataset(gid, key.encode())
+                          for key in ("observations", "actions", "rewards", "terminations", "truncations")}
+    ep["infos"] = _read_infos(h5py.h5g.open(gid, b"infos")) if b"infos" in gid else None
+    return ep
 
 
 def open_dataset(path: Path) -> DatasetReader:
@@ -216,6 +346,13 @@ def _plain(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
     return v
+
+
+def _name(name: bytes) -> str | bytes:
+    try:
+        return name.decode("utf-8")
+    except UnicodeDecodeError:  # h5py's keys keep such names as bytes
+        return name
 
 
 def _short(exc: BaseException) -> str:

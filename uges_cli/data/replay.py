@@ -21,7 +21,7 @@ import torch
 from uges_cli.data.episodes import Episode
 from uges_cli.data.validate import check_all, check_transitions
 from uges_cli.data.minari_read import open_dataset
-from uges_cli.data.transitions import Transitions, flatten, read_transitions
+from uges_cli.data.transitions import Transitions, flatten
 from uges_cli.errors import UgesError
 
 EXPERT_SOURCES = ("human", "scripted", "expert")
@@ -90,22 +90,24 @@ class ReplayData:
     def from_dataset(cls, path: Path, device: str | torch.device = "cpu") -> "ReplayData":
         """Read the dataset at ``path`` once and keep it as tensors."""
         reader = open_dataset(path)
-        default_source = str(reader.metadata.get("algorithm_name", "unknown"))
-        metas = [{**m, "source": str(m.get("source", default_source))} for m in reader.episode_metadata()]
         where = f"dataset {Path(path).name}"
         try:
-            t = read_transitions(Path(reader.path) / "data" / "main_data.hdf5", metas) if metas else None
+            flat = reader.read_flat()  # one pass over the file, straight into the final arrays
         except (OSError, KeyError, TypeError, ValueError):
-            t = None  # an unusual or damaged file: the Minari path below reads it or says what is wrong
-        if t is None:  # what the fast path does not read: through Minari, episode by episode
+            flat = None  # an unusual or damaged file: the Minari path below reads it or says what is wrong
+        if flat is None:  # what the fast path does not read: through Minari, episode by episode
+            default_source = str(reader.metadata.get("algorithm_name", "unknown"))
+            metas = reader.episode_metadata()
             episodes = list(reader.iter_episodes())
             # At the door of training: counts, spaces, NaN/inf, and a dataset with no episodes.
             check_all(episodes, reader.observation_space, reader.action_space, where)
             t = flatten(episodes)
+            sources = [str(m.get("source", default_source)) for m in metas]
+            ep_roles = [m.get("role") for m in metas]
         else:
-            lengths = np.array([int(m["total_steps"]) for m in metas], dtype=np.int64)
-            check_transitions(t, lengths, reader.observation_space, reader.action_space, where)
-        roles = split_roles([m.get("role") for m in metas], [m["source"] for m in metas], t.episode)
+            t, sources, ep_roles = flat.transitions, flat.sources, flat.roles
+            check_transitions(t, flat.lengths, reader.observation_space, reader.action_space, where)
+        roles = split_roles(ep_roles, sources, t.episode)
         out = cls(t, roles, device)
         out.reader = reader
         return out

@@ -117,75 +117,126 @@ def flatten(episodes: Iterable[Episode]) -> Transitions:
     )
 
 
-def read_transitions(h5_path: Path, episode_meta: list[dict]) -> Transitions | None:
-    """:class:`Transitions` read straight from a Minari ``main_data.hdf5``, or None.
+@dataclass
+class FlatDataset:
+    """What :func:`read_flat` reads: the transitions and each episode's labels.
 
-    The arrays are allocated once at their final size (from the episodes'
-    ``total_steps``) and each episode's datasets are read into their slices, so
-    loading holds the data once: no list of episodes beside the flat arrays, no
-    per-episode copies. Returns None where the file holds something this fast
-    path does not read (dictionary observations, missing fields); callers then
-    fall back to :func:`flatten` over the dataset's episodes.
+    Attributes:
+        transitions: every episode, flat.
+        lengths: ``[n_episodes]`` int64 steps per episode (the length of its actions).
+        sources: each episode's ``source`` label (the dataset's default where it has none).
+        roles: each episode's ``role`` (from ``uges mix``), None where it has none.
+    """
 
-    Args:
-        h5_path: the dataset's ``data/main_data.hdf5``.
-        episode_meta: per-episode attributes in order (``DatasetReader.episode_metadata()``),
-            read for ``total_steps`` and ``source``.
+    transitions: Transitions
+    lengths: np.ndarray
+    sources: list[str]
+    roles: list
+
+
+def read_flat(h5_path: Path, n_episodes: int, total_steps: int, default_source: str) -> FlatDataset | None:
+    """All episodes of a Minari ``main_data.hdf5`` as flat arrays, in one pass, or None.
+
+    The arrays are allocated once at their final size (the dataset's counts from
+    metadata.json) and each episode's datasets are read by libhdf5 straight into their
+    slices: loading holds the data once, with no per-episode arrays or dictionaries.
+    The pass opens each episode group once and reads two attributes (``source``,
+    ``role``) and four datasets (an episode's steps are the length of its actions);
+    that per-group work is the floor of Minari's one-group-per-episode layout. Float64
+    observations become float32 (what learners read), float64 rewards float32, both
+    converted by libhdf5 as before. The index arrays are then built without a loop.
+
+    Returns None where the file holds what this pass does not read (dictionary
+    observations, missing fields, counts that disagree with metadata.json); callers
+    then read episode by episode.
     """
     import h5py
+    from h5py import h5d, h5g, h5s, h5t
 
-    n_eps = len(episode_meta)
-    if n_eps == 0:
-        raise ValueError("no episodes to flatten")
-    try:
-        lengths = np.array([int(m["total_steps"]) for m in episode_meta], dtype=np.int64)
-    except (KeyError, TypeError, ValueError):
-        return None
-    sources = [str(m.get("source", "unknown")) for m in episode_meta]
-    with h5py.File(h5_path, "r") as f:
+    from uges_cli.data.minari_read import AttributeReader, open_h5
+
+    n, rows = int(total_steps), int(total_steps) + int(n_episodes)
+    fields = (b"observations", b"actions", b"rewards", b"terminations")
+    with open_h5(h5_path) as f:
         first = f.get("episode_0")
-        fields = ("observations", "actions", "rewards", "terminations", "truncations")
-        if first is None or any(not isinstance(first.get(k), h5py.Dataset) for k in fields):
+        if not isinstance(first, h5py.Group) or any(not isinstance(first.get(k.decode()), h5py.Dataset) for k in fields):
             return None
         obs0, act0 = first["observations"], first["actions"]
-        n, rows = int(lengths.sum()), int((lengths + 1).sum())
-        obs_dtype = np.float32 if obs0.dtype == np.float64 else obs0.dtype  # float32 is what learners read
+        if obs0.ndim < 1 or act0.ndim < 1 or obs0.dtype.kind not in "biuf" or act0.dtype.kind not in "biuf":
+            return None
+        obs_dtype = np.dtype(np.float32) if obs0.dtype == np.float64 else obs0.dtype
         observations = np.empty((rows, *obs0.shape[1:]), dtype=obs_dtype)
         actions = np.empty((n, *act0.shape[1:]), dtype=act0.dtype)
         rewards = np.empty(n, dtype=np.float32)
         terminations = np.empty(n, dtype=first["terminations"].dtype)
+        mtypes = [h5t.py_create(a.dtype) for a in (observations, actions, rewards, terminations)]
+        lengths = np.empty(n_episodes, dtype=np.int64)
+        sources: list[str] = []
+        roles: list = []
+        attrs = AttributeReader()
         row = t = 0
-        for i in range(n_eps):  # one group per episode is Minari's layout; each read lands in place
-            T = int(lengths[i])
-            # h5py's low-level reads: the high-level API's per-call overhead (selections,
-            # shape checks) would dominate at ten thousand small episodes. Each
-            # destination is a contiguous slice of the final array; HDF5 converts dtypes.
-            parts = [("observations", observations[row : row + T + 1])]
-            if T:
-                parts += [("actions", actions[t : t + T]), ("rewards", rewards[t : t + T]),
-                          ("terminations", terminations[t : t + T])]
-            for key, dest in parts:
-                ds = h5py.h5d.open(f.id, f"episode_{i}/{key}".encode())
+        for i in range(n_episodes):
+            gid = h5g.open(f.id, f"episode_{i}".encode())
+            sources.append(str(attrs.get(gid, b"source", default_source)))
+            roles.append(attrs.get(gid, b"role"))
+            datasets = [h5d.open(gid, key) for key in fields]
+            T = datasets[1].shape[0] if datasets[1].shape else -1  # steps: the length of actions
+            if T < 0 or row + T + 1 > rows or t + T > n:
+                return None
+            lengths[i] = T
+            dests = (observations[row : row + T + 1], actions[t : t + T], rewards[t : t + T], terminations[t : t + T])
+            for ds, dest, mtype in zip(datasets, dests, mtypes):
                 if ds.shape != dest.shape:
                     return None
-                ds.read(h5py.h5s.ALL, h5py.h5s.ALL, dest)
+                if dest.size:
+                    ds.read(h5s.ALL, h5s.ALL, dest, mtype=mtype)
             row += T + 1
             t += T
-    terminated = terminations.astype(np.float32)
+    if row != rows or t != n:
+        return None
+    return FlatDataset(_assemble(observations, actions, rewards, terminations.astype(np.float32), lengths, sources),
+                       lengths, sources, roles)
+
+
+def _assemble(observations, actions, rewards, terminated, lengths: np.ndarray, sources: list[str]) -> Transitions:
+    """The index arrays of :class:`Transitions` around arrays read in episode order, vectorised."""
+    n_eps, n = len(lengths), len(actions)
     starts = np.cumsum(lengths) - lengths  # first transition of each episode
     episode = np.repeat(np.arange(n_eps, dtype=np.int32), lengths)
     # each episode's observation rows are shifted by one per earlier episode (its extra T+1-th row)
     obs_index = np.arange(n, dtype=np.int64) + episode
     source_names = list(dict.fromkeys(sources))
-    source = np.repeat(np.array([source_names.index(s) for s in sources], dtype=np.int16), lengths)
+    code = {name: k for k, name in enumerate(source_names)}
+    source = np.repeat(np.array([code[s] for s in sources], dtype=np.int16), lengths)
     # The flag ``flatten`` sets: the last step of an episode that did not terminate.
     truncated = np.zeros(n, dtype=np.float32)
-    last = starts + lengths - 1
-    ends = last[lengths > 0]
+    ends = (starts + lengths - 1)[lengths > 0]
     truncated[ends[terminated[ends] == 0]] = 1.0
     return Transitions(observations=observations, obs_index=obs_index, actions=actions, rewards=rewards,
                        terminated=terminated, truncated=truncated, episode=episode, source=source,
                        source_names=source_names)
+
+
+def read_transitions(h5_path: Path, episode_meta: list[dict]) -> Transitions | None:
+    """:class:`Transitions` read straight from a Minari ``main_data.hdf5`` (:func:`read_flat`), or None.
+
+    Args:
+        h5_path: the dataset's ``data/main_data.hdf5``.
+        episode_meta: per-episode attributes in order (``DatasetReader.episode_metadata()``),
+            whose ``total_steps`` the file must match and whose ``source`` labels are used.
+    """
+    if not episode_meta:
+        raise ValueError("no episodes to flatten")
+    try:
+        lengths = np.array([int(m["total_steps"]) for m in episode_meta], dtype=np.int64)
+    except (KeyError, TypeError, ValueError):
+        return None
+    flat = read_flat(h5_path, len(episode_meta), int(lengths.sum()), "unknown")
+    if flat is None or not np.array_equal(flat.lengths, lengths):
+        return None
+    t = flat.transitions
+    return _assemble(t.observations, t.actions, t.rewards, t.terminated, lengths,
+                     [str(m.get("source", "unknown")) for m in episode_meta])
 
 
 def first_nonfinite(t: Transitions, chunk: int = 1 << 16) -> tuple[int, str] | None:
