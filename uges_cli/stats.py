@@ -72,10 +72,16 @@ def _as_matrix(scores) -> np.ndarray:
 
 
 def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
-    """Percentile interval; no interpolation, so grid values and ``inf`` stay as they are."""
+    """Percentile interval; no interpolation, so grid values and ``inf`` stay as they are.
+
+    NaN marks a resample where the quantity does not exist (a speed-up where neither
+    group reaches the target). Dropping those would condition on the rare resamples
+    where it does, so when more of them than one tail's mass ``(1 - level) / 2`` are
+    NaN the interval is undefined (NaN, NaN): not measurable, never an effect.
+    """
     a = (1.0 - level) / 2.0
     s = np.asarray(samples, dtype=np.float64)
-    if np.isnan(s).all():
+    if np.isnan(s).mean() > a:
         return math.nan, math.nan
     s = s[~np.isnan(s)]
     if np.isinf(s).any():
@@ -280,7 +286,7 @@ def verdict(claim: str, estimate: Estimate, no_effect: float, fmt: str = ".2f", 
     """
     pct = f"{estimate.level:.0%}"
     head = f"{claim} = {estimate.text(fmt, unit)}"
-    if math.isnan(estimate.lo) or math.isnan(estimate.hi):
+    if math.isnan(estimate.point) or math.isnan(estimate.lo) or math.isnan(estimate.hi):
         return f"{head}: not measurable (too few runs reach it)"
     if estimate.lo > no_effect:
         return f"{head}: supported ({pct} interval above {no_effect:g})"

@@ -64,6 +64,21 @@ def test_speedup_is_the_ratio_of_grid_steps():
     assert est.point == pytest.approx(600 / 300) and est.lo == est.hi == est.point
 
 
+def test_a_speedup_where_neither_group_reaches_the_target_claims_nothing():
+    """One UGES run of ten reaches 0.8, no baseline run does: the IQM curves never
+    get there, most resamples have no speed-up at all, and the few where UGES's IQM
+    gets there are infinite. Conditioning on those would read as "supported"."""
+    grid = np.arange(0, 1001, 100)
+    fast = np.tile(np.full(grid.shape, 0.4), (10, 1))
+    fast[0] = np.clip(grid / 500, 0, 1)  # reaches 0.8 at 400
+    slow = np.tile(np.full(grid.shape, 0.3), (10, 1))
+    est = stats.speedup(grid, fast, slow, 0.8, reps=500)
+    assert math.isnan(est.point) and math.isnan(est.lo) and math.isnan(est.hi)
+    assert "not measurable" in stats.verdict("speed-up", est, 1.0)
+    # a verdict needs a point estimate, whatever the interval says
+    assert "not measurable" in stats.verdict("x", stats.Estimate(math.nan, 2.0, 3.0), 1.0)
+
+
 def test_data_multiplier_on_the_sweep_with_tolerance():
     ref = np.full(5, 0.80)
     sweep = {2: np.full(5, 0.5), 5: np.full(5, 0.70), 10: np.full(5, 0.78), 25: np.full(5, 0.9)}
