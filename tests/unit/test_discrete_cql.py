@@ -281,3 +281,27 @@ def test_bf16_image_learner_is_deterministic():
 
     a, b = run(), run()
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_probed_forward_is_reused_with_identical_training():
+    """UGES's probe on the batch about to be trained on spares the update its forward pass,
+    and training stays bit-identical (also when the probed candidate is not the batch)."""
+    cfg = DiscreteCQLConfig(n_critics=3, seed=0, target_update_interval=2, **SMALL)
+    plain, probed = DiscreteCQLLearner((7,), 4, cfg), DiscreteCQLLearner((7,), 4, cfg)
+    calls = []
+    probed.critic.register_forward_hook(lambda *_: calls.append(1))
+    for step in range(6):
+        batch = random_batch(seed=step)
+        candidate = batch["obs"] if step % 3 else random_batch(seed=100 + step)["obs"]
+        assert torch.equal(probed.probe_q_values(candidate), plain.q_values(candidate))
+        calls.clear()
+        assert plain.update(batch) == probed.update(batch)
+        assert len(calls) == (0 if step % 3 else 1)  # the target's forward is another module
+    for a, b in zip(plain.state_dict()["critic"].values(), probed.state_dict()["critic"].values()):
+        assert torch.equal(a, b)
+    # parameters changed since the probe (here: a checkpoint loaded): not reused
+    probed.probe_q_values(batch["obs"])
+    probed.load_state_dict(plain.state_dict())
+    calls.clear()
+    probed.update(batch)
+    assert len(calls) == 1

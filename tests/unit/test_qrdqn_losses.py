@@ -194,3 +194,60 @@ def test_huber_limit_is_smooth_l1_for_n1():
     ref = 0.5 * torch.nn.functional.smooth_l1_loss(pred, target, reduction="none").squeeze(-1)
     torch.testing.assert_close(loss, ref)
     assert math.isfinite(loss.sum().item())
+
+
+def _bits(x):
+    return x.contiguous().view(-1).view(torch.int64 if x.dtype == torch.float64 else torch.int32)
+
+
+def test_fast_sort_equals_torchs_exactly():
+    from uges_cli.algos.qrdqn import _sort_rows
+
+    g = torch.Generator().manual_seed(3)
+    for n in (1, 2, 7, 200, 256):
+        # many ties; + 0.0 turns rounding's -0.0 into 0.0 (the fast sort is not used where -0.0 can occur)
+        t = torch.randn(9, n, generator=g, dtype=torch.float64).round(decimals=1) + 0.0
+        assert torch.equal(_bits(_sort_rows(t)), _bits(t.sort(dim=-1).values))
+        assert torch.equal(_sort_rows(t.float()), t.float().sort(dim=-1).values)
+
+
+@pytest.mark.parametrize("kappa", [1.0, 0.5])
+def test_fast_sort_gives_the_reference_bits(monkeypatch, kappa):
+    """The loss with NumPy's sort must give the bits it gives with torch's."""
+    from uges_cli.algos import qrdqn
+
+    g = torch.Generator().manual_seed(4)
+    cases = []
+    for rows, n, n_t, scale in ((40, 200, 200, 3.0), (17, 32, 50, 100.0), (5, 1, 8, 1.0), (64, 50, 50, 1e4)):
+        pred = scale * torch.randn(rows, n, generator=g)
+        target = scale * torch.randn(rows, n_t, generator=g) + scale
+        cases.append((pred, target))
+        cases.append((pred.round(), target.round()))  # ties between and within predictions and targets
+    for pred, target in cases:
+        tau = quantile_midpoints(pred.shape[-1])
+        assert qrdqn._fast_sort_applies(pred.double() - target.double().mean(-1, keepdim=True),
+                                        target.double().mean(-1, keepdim=True))
+        fast = qrdqn._sorted_loss_and_grads(pred, target, tau, kappa, False)
+        with monkeypatch.context() as m:
+            m.setattr(qrdqn, "_fast_sort_applies", lambda p, shift: False)
+            ref = qrdqn._sorted_loss_and_grads(pred, target, tau, kappa, False)
+        assert torch.equal(_bits(fast[0]), _bits(ref[0])) and torch.equal(_bits(fast[1]), _bits(ref[1]))
+
+
+def test_fast_sort_is_refused_where_it_could_differ():
+    from uges_cli.algos.qrdqn import _fast_sort_applies
+
+    p, shift = torch.randn(3, 4, dtype=torch.float64), torch.ones(3, 1, dtype=torch.float64)
+    assert _fast_sort_applies(p, shift)
+    assert not _fast_sort_applies(p, torch.tensor([[1.0], [0.0], [2.0]], dtype=torch.float64))  # -0.0 possible
+    for bad in (math.nan, math.inf):
+        q = p.clone()
+        q[1, 2] = bad
+        assert not _fast_sort_applies(q, shift)
+    # the loss still works there (through torch's sort)
+    target = torch.tensor([[0.0, -0.0, 1.0, -1.0]])
+    pred = torch.tensor([[0.5, -0.5, 0.0, 2.0]], requires_grad=True)
+    got = quantile_huber_loss(pred, target)
+    got.backward()
+    ref = quantile_huber_loss(pred.detach(), target, impl="pairwise")
+    assert got.item() == pytest.approx(ref.item(), abs=1e-6) and torch.isfinite(pred.grad).all()

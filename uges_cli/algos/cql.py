@@ -161,6 +161,8 @@ class DiscreteCQLLearner:
                                           fused=self.device.type in ("cpu", "cuda"))
         self.tau_hat = quantile_midpoints(config.n_quantiles, device=self.device)
         self.num_updates = 0
+        # (obs, forward pass with its graph, parameter versions) of the last probe_q_values
+        self._probed: tuple[Tensor, Tensor, tuple[int, ...]] | None = None
 
     # ------------------------------------------------------------------ training
     def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
@@ -192,7 +194,9 @@ class DiscreteCQLLearner:
             greedy = self.critic.q_values(next_obs).argmax(-1) if cfg.double_q else None
             target_z = qr_targets(next_z, rewards, terminated, discount, greedy)  # [M, B, N]
 
-        z_all = self.critic(obs)  # [M, B, A, N]
+        z_all = self._take_probed(obs)
+        if z_all is None:
+            z_all = self.critic(obs)  # [M, B, A, N]
         z_data = gather_action_quantiles(z_all, actions)  # [M, B, N]
         td = quantile_huber_loss(z_data, target_z, self.tau_hat, cfg.kappa,
                                  reduction="none").mean(dim=-1)  # [M]
@@ -237,6 +241,38 @@ class DiscreteCQLLearner:
     def q_values(self, obs: Tensor) -> Tensor:
         """Every member's Q: ``[B, *obs_shape] -> [M, B, A]``."""
         return self.critic.q_values(obs.to(self.device))
+
+    def probe_q_values(self, obs: Tensor) -> Tensor:
+        """``q_values(obs)`` for UGES's probe of a candidate batch: ``[B, *obs_shape] -> [M, B, A]``.
+
+        On state observations the forward pass is kept, with its autograd graph,
+        and ``update`` uses it instead of its own when it trains on exactly these
+        observations with the parameters unchanged (the candidate became the
+        batch): the probe then costs no extra forward pass. The numbers are the
+        same either way; it is the same computation, done once.
+        """
+        obs = obs.to(self.device)
+        if self.critic.encoder is not None:
+            return self.q_values(obs)
+        with torch.enable_grad():
+            z_all = self.critic(obs)  # [M, B, A, N]
+        self._probed = (obs, z_all, self._param_versions())
+        return q_values(z_all.detach())
+
+    def _param_versions(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self.critic.parameters())
+
+    def _take_probed(self, obs: Tensor) -> Tensor | None:
+        """The probe's forward pass if it was made on bit-identical ``obs`` with today's
+        parameters, else None; either way it is dropped."""
+        probed, self._probed = self._probed, None
+        if probed is None:
+            return None
+        seen, z_all, versions = probed
+        same_obs = (seen.dtype == obs.dtype and seen.shape == obs.shape and torch.equal(seen, obs)
+                    and (not seen.is_floating_point()
+                         or torch.equal(torch.signbit(seen), torch.signbit(obs))))  # -0.0 != 0.0
+        return z_all if same_obs and versions == self._param_versions() else None
 
     @torch.no_grad()
     def uncertainty(self, obs: Tensor, actions: Tensor) -> Tensor:

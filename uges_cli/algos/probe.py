@@ -4,8 +4,10 @@
 the data they are about to learn from (UGES's ``detrended`` and ``quantile`` rules) are handed a
 probe, ``probe(indices) -> Uncertainty``, made here from a learner and the
 replay data. It runs the critics once on the transitions' (s, a), without
-gradients and without touching any random state, so a run with a probe trains
-exactly as it would have on the same batches.
+touching any random state, so a run with a probe trains exactly as it would
+have on the same batches. A discrete-CQL learner keeps that forward pass
+(``DiscreteCQLLearner.probe_q_values``) and trains on it when the candidate
+becomes the batch, so the probe costs no forward pass of its own.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ def make_probe(learner, data) -> Probe:
         obs = data.observations[data.obs_index[i]]
         actions = data.actions[i]
         if discrete:
-            q = gather_actions(learner.q_values(obs), actions.long())  # [M, B, A] -> [M, B]
+            q_all = getattr(learner, "probe_q_values", learner.q_values)(obs)  # [M, B, A]
+            q = gather_actions(q_all, actions.long())  # [M, B]
         else:
             q = learner.q_values(obs, actions)  # [M, B]
         q = q.float()

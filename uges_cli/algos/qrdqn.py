@@ -29,12 +29,16 @@ not matter: at u = 0 both the Huber value and its derivative are 0, and at
 same numbers too).
 
 Against the pairwise form it is more than an order of magnitude faster at
-N = 200 (``bench/bench_qrdqn.py`` measures both); sorting and ``searchsorted``
-are now most of its cost.
+N = 200 (``bench/bench_qrdqn.py`` measures both). The targets are sorted by
+NumPy's vectorised sort where that gives torch's exact result (finite values,
+no -0.0), with torch's sort as the fallback.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -173,10 +177,13 @@ def _sorted_loss_and_grads(pred: Tensor, target: Tensor, tau: Tensor, kappa: flo
     t = t - shift
     p = pred.double() - shift  # [R, N]
     tau = tau.double()
-    ts = t.sort(dim=-1).values  # [R, N']
+    ts = _sort_rows(t) if _fast_sort_applies(p, shift) else t.sort(dim=-1).values  # [R, N']
     cuts = torch.tensor([-k, 0.0, k], dtype=torch.float64, device=p.device).view(1, 3, 1)
     x = (p.unsqueeze(1) + cuts).view(rows, 3 * n)  # [R, 3N]: a, b, c
-    idx = torch.searchsorted(ts, x)  # [R, 3N] number of targets < cut
+    # [R, 3N] number of targets < cut. (A branch-free search was tried and kept out: it wins
+    # on random inputs only; a learner's cuts at p -+ kappa mostly fall outside a row's
+    # targets, which the branch predictor learns, and there searchsorted is faster.)
+    idx = torch.searchsorted(ts, x)
     prefix = torch.nn.functional.pad(torch.stack([ts, ts * ts], dim=1).cumsum(dim=-1), (1, 0))
     sums = prefix.gather(-1, idx.unsqueeze(1).expand(rows, 2, 3 * n)).view(rows, 2, 3, n)
     s1, s2 = sums[:, 0], sums[:, 1]  # [R, 3, N]
@@ -198,6 +205,32 @@ def _sorted_loss_and_grads(pred: Tensor, target: Tensor, tau: Tensor, kappa: flo
     if want_target_grad:
         grad_target = _sorted_target_grad(p, t, tau, k) * scale
     return loss, grad_pred, grad_target
+
+
+def _fast_sort_applies(p: Tensor, shift: Tensor) -> bool:
+    """Whether ``_sort_rows`` gives exactly torch's sorted values for the centred targets.
+
+    It does whenever they are finite (no NaN, whose order may differ) and free of
+    -0.0 (equal to +0.0, so its place among zeros may differ between sorts).
+    ``p = pred - shift`` finite implies finite targets (their mean, ``shift``, is
+    finite); with a shift that is not 0, ``target - shift`` never rounds to -0.0.
+    """
+    # (the sum is finite exactly when every entry is: float32-born values cannot overflow it)
+    return p.device.type == "cpu" and math.isfinite(float(p.sum())) and bool((shift != 0).all())
+
+
+def _sort_rows(t: Tensor) -> Tensor:
+    """``t.sort(dim=-1).values`` for a CPU float tensor, by NumPy's vectorised sort.
+
+    torch's CPU sort also computes the permutation and sorts short rows one by
+    one; NumPy's vectorised sort of the values alone is much faster on rows of a
+    few hundred quantiles (``bench/bench_qrdqn.py``). Sorted values are unique, so the result is the same wherever
+    ``_fast_sort_applies``. (Sorted in place in a torch-allocated copy, so later
+    kernels see the memory and alignment torch's sort would have given them.)
+    """
+    out = t.clone()
+    out.numpy().sort(axis=-1)
+    return out
 
 
 def _sorted_target_grad(p: Tensor, t: Tensor, tau: Tensor, k: float) -> Tensor:
