@@ -149,3 +149,17 @@ def test_ctrl_c_names_the_command_that_resumes(tmp_path, monkeypatch):
     assert r.exit_code == 130
     assert r.output.strip().splitlines()[-1] == (
         f"error: interrupted; resume with: uges run recipes/smoke.toml --set train.steps=10 --run-dir {tmp_path / 'r'}")
+
+
+def test_a_reader_that_stops_early_gets_no_traceback():
+    """``uges train --help | head -1``: the closed pipe ends the command quietly, non-zero."""
+    import subprocess
+    import sys
+
+    code = "from uges_cli.cli import main; main()"
+    proc = subprocess.Popen([sys.executable, "-c", code, "train", "--help"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env={**__import__("os").environ, "COLUMNS": "80"})
+    proc.stdout.close()  # the reader goes away before the help is written (importing takes seconds)
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) != 0
+    assert "Traceback" not in err and err.strip() == ""

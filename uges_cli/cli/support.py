@@ -11,6 +11,7 @@ user's to read.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import traceback
 from typing import Any, Callable, Iterable
@@ -64,8 +65,13 @@ class OneLineErrors(TyperGroup):
             rv = _one_line(exc.format_message() + where, 2)
         except click_errors.ClickException as exc:
             rv = _one_line(exc.format_message(), exc.exit_code)
-        except click_errors.Abort:
+        except typer.Abort:
             rv = _one_line("aborted", 1)
+        except BrokenPipeError:
+            # The reader went away (``uges train --help | head``): nothing is left to tell it,
+            # and Python must not complain when it flushes stdout at exit.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            rv = 141  # what a process killed by SIGPIPE reports (128 + 13)
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
