@@ -10,7 +10,7 @@ from conftest import make_episode, write_synthetic
 import uges_cli.data.minari_write as minari_write
 from uges_cli.data.minari_read import AttributeReader, open_dataset
 from uges_cli.data.replay import ReplayData
-from uges_cli.data.transitions import flatten
+from uges_cli.data.transitions import flatten, read_flat_of
 
 
 def _episodes(rng, obs_shape=(7,), obs_dtype=np.float32):
@@ -140,6 +140,6 @@ def test_counts_that_disagree_with_metadata_fall_back_to_reading_episodes(tmp_pa
     meta = json.loads(meta_file.read_text())
     meta["total_steps"] += 3  # a hand-edited count: the one-pass reader declines, the data still loads
     meta_file.write_text(json.dumps(meta))
-    assert open_dataset(tmp_path / "d-v0").read_flat() is None
+    assert read_flat_of(open_dataset(tmp_path / "d-v0")) is None
     data = ReplayData.from_dataset(tmp_path / "d-v0")
     assert data.n == sum(e.length for e in eps)

@@ -207,18 +207,13 @@ class DatasetReader:
         with open_h5(self._storage.data_path / "main_data.hdf5") as f:
             return [read_episode_arrays(h5py.h5g.open(f.id, f"episode_{i}".encode())) for i in indices]
 
-    def read_flat(self):
-        """Every episode as flat :class:`~uges_cli.data.transitions.Transitions` in one pass over
-        the HDF5 file, with each episode's ``source`` and ``role``: a
-        :class:`~uges_cli.data.transitions.FlatDataset`, or None where the file holds what that
-        pass does not read (then read through :meth:`iter_episodes`)."""
-        from uges_cli.data.transitions import read_flat
-
-        if self.data_format != "hdf5" or self.total_episodes == 0:
+    @property
+    def main_data_file(self) -> Path | None:
+        """The dataset's ``main_data.hdf5`` (None for other storage formats), for one-pass readers
+        such as :func:`uges_cli.data.transitions.read_flat_of`."""
+        if self.data_format != "hdf5":
             return None
-        default_source = str(self.metadata.get("algorithm_name", "unknown"))
-        return read_flat(self._storage.data_path / "main_data.hdf5", self.total_episodes, self.total_steps,
-                         default_source)
+        return Path(self._storage.data_path) / "main_data.hdf5"
 
     def load_with_minari(self):
         """The dataset as a ``minari.MinariDataset`` (for users who want Minari's own API)."""

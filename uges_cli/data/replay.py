@@ -21,7 +21,7 @@ import torch
 from uges_cli.data.episodes import Episode
 from uges_cli.data.validate import check_all, check_transitions
 from uges_cli.data.minari_read import open_dataset
-from uges_cli.data.transitions import Transitions, flatten
+from uges_cli.data.transitions import Transitions, flatten, read_flat_of
 from uges_cli.errors import UgesError
 
 EXPERT_SOURCES = ("human", "scripted", "expert")
@@ -92,7 +92,7 @@ class ReplayData:
         reader = open_dataset(path)
         where = f"dataset {Path(path).name}"
         try:
-            flat = reader.read_flat()  # one pass over the file, straight into the final arrays
+            flat = read_flat_of(reader)  # one pass over the file, straight into the final arrays
         except (OSError, KeyError, TypeError, ValueError):
             flat = None  # an unusual or damaged file: the Minari path below reads it or says what is wrong
         if flat is None:  # what the fast path does not read: through Minari, episode by episode

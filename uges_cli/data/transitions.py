@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -132,6 +132,17 @@ class FlatDataset:
     lengths: np.ndarray
     sources: list[str]
     roles: list
+
+
+def read_flat_of(reader: Any) -> FlatDataset | None:
+    """Every episode of an open dataset (a :class:`~uges_cli.data.minari_read.MinariReader`) as
+    flat transitions with each episode's ``source`` and ``role``, in one pass over its HDF5
+    file; None where that pass does not apply (then read through ``reader.iter_episodes``)."""
+    path = reader.main_data_file
+    if path is None or reader.total_episodes == 0:
+        return None
+    default_source = str(reader.metadata.get("algorithm_name", "unknown"))
+    return read_flat(path, reader.total_episodes, reader.total_steps, default_source)
 
 
 def read_flat(h5_path: Path, n_episodes: int, total_steps: int, default_source: str) -> FlatDataset | None:
