@@ -10,9 +10,12 @@ OffWorld authors' CNN, N quantiles, head ``--hidden``, batch B, 4 actions):
   old        the per-member CNN as it was before channels-last and bf16 (a copy of
              it is kept below, ``OldConvEncoder``: M plain conv stacks, float32,
              contiguous NCHW), in today's learner, with the same weights
-  fp32       today's ``ConvEncoder`` (grouped convolutions, channels-last), float32
-  auto       today's default, ``precision="auto"`` (bf16 convolutions on CPUs with
-             AVX512-BF16/AMX, float32 elsewhere)
+  fp32       today's ``ConvEncoder`` with ``precision="fp32"`` (on CPU: the loop form)
+  auto       today's default, ``precision="auto"``: on CPUs with AVX512-BF16/AMX the
+             bf16 ``nets.member_cnn`` form (float32 elsewhere)
+  head       the same learner with the CNN replaced by a stub that costs nothing
+             (``HeadOnlyEncoder``): the time of the QR-DQN heads, targets, losses and
+             Adam alone, so ``auto`` minus ``head`` is what the CNN costs
   d3rlpy     ../shared/tools/d3rlpy-baseline --algo discrete-cql with the same M,
              N and batch (its default pixel encoder, the Nature-DQN CNN, one per
              member), on a synthetic uint8 dataset of that image shape written with
@@ -75,6 +78,20 @@ class OldConvEncoder(nn.Module):
         return torch.stack(outs)
 
 
+class HeadOnlyEncoder(nn.Module):
+    """``[M, B, F]`` features from one elementwise op on the first pixel, with a parameter of
+    the CNN's output size: the heads, losses and Adam see a step of normal shape."""
+
+    def __init__(self, new):
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(new.n_members, 1, new.out_dim))
+        self.n_members = new.n_members
+        self.out_dim = new.out_dim
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return torch.relu(self.scale * (obs[:, :1, 0, 0].float() / 255.0))
+
+
 def image_dataset(root: Path, shape: tuple[int, ...], episodes: int = 40, length: int = 100) -> Path:
     """Random uint8 images (the timing does not depend on the pixels), random actions."""
     rng = np.random.default_rng(0)
@@ -95,9 +112,13 @@ def uges_run(data: ReplayData, variant: str, a, shape) -> tuple[float, float]:
     cfg = DiscreteCQLConfig(n_critics=a.critics, n_quantiles=a.quantiles, hidden_sizes=tuple(a.hidden),
                             precision="fp32" if variant in ("old", "fp32") else "auto", seed=0)
     learner = DiscreteCQLLearner(shape, 4, cfg)
-    if variant == "old":
-        learner.critic.encoder = OldConvEncoder(learner.critic.encoder)
-        learner.target.encoder = OldConvEncoder(learner.target.encoder)
+    if variant in ("old", "head"):
+        stand_in = OldConvEncoder if variant == "old" else HeadOnlyEncoder
+        learner.critic.encoder = stand_in(learner.critic.encoder)
+        learner.target.encoder = stand_in(learner.target.encoder)
+        learner.target.requires_grad_(False)
+        learner.optimizer = torch.optim.Adam(learner.critic.parameters(), lr=cfg.lr, eps=cfg.adam_eps,
+                                             fused=True)
     rng = np.random.default_rng(1)
     for i in range(a.warmup + a.steps):
         if i == a.warmup:
@@ -128,7 +149,7 @@ def main() -> None:
     p.add_argument("--no-d3rlpy", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    variants = ["old", "fp32", "auto"] + ([] if a.no_d3rlpy else ["d3rlpy"])
+    variants = ["old", "fp32", "auto", "head"] + ([] if a.no_d3rlpy else ["d3rlpy"])
     print(f"torch {torch.__version__}, {a.threads} threads, M={a.critics}, N={a.quantiles}, head {a.hidden}, "
           f"B={a.batch}, {a.steps} steps x {a.repeats} repeats; auto = "
           f"{DiscreteCQLConfig(precision='auto').precision} -> "
@@ -157,6 +178,10 @@ def main() -> None:
                 print(f"  {v:>7} {med[v]:7.2f} {spread:>15} {c}")
             print(f"  fp32/old  wall {med['fp32'] / med['old']:.2f}x  cpu {cmed['fp32'] / cmed['old']:.2f}x")
             print(f"  auto/old  wall {med['auto'] / med['old']:.2f}x  cpu {cmed['auto'] / cmed['old']:.2f}x")
+            share = (1 / med["head"]) / (1 / med["auto"])
+            print(f"  head share of an auto step (heads, targets, losses, Adam; wall): {100 * share:.0f}%; "
+                  f"CNN: auto {1000 / med['auto'] - 1000 / med['head']:.1f} ms, "
+                  f"old {1000 / med['old'] - 1000 / med['head']:.1f} ms per step")
             if "d3rlpy" in med:
                 print(f"  fp32/d3rlpy {med['fp32'] / med['d3rlpy']:.2f}x  auto/d3rlpy {med['auto'] / med['d3rlpy']:.2f}x"
                       f"  old/d3rlpy {med['old'] / med['d3rlpy']:.2f}x (wall)")

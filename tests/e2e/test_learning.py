@@ -37,7 +37,7 @@ def test_short_cql_run_on_depth_images_beats_its_start(tmp_path):
     collect(CollectConfig(policy="random", episodes=60, seed=0, env_options=camera), run)
     collect(CollectConfig(policy="scripted", episodes=20, seed=100, env_options=camera), run)
     mix(MixConfig(soa="random", expert="scripted", ratio="2:1"), run)
-    steps = 400
+    steps = 1000  # as long as the state test, with its bounds
     # The running-mean rule, with which this bound was set (the quantile rule's expert budget
     # gives fewer expert batches in a run this short).
     result = train(TrainConfig(dataset="mix", sampler="uges", threshold="running-mean", steps=steps, seed=0,
@@ -46,9 +46,9 @@ def test_short_cql_run_on_depth_images_beats_its_start(tmp_path):
                                eval_every=0, eval_episodes=20, checkpoint_every=steps, log_every=100), run)
     start, end = result.first_eval["success_rate"], result.final_eval["success_rate"]
     # as in the state test: an untrained greedy policy almost never reaches the monolith
-    # (this run: 0.0 -> 0.6 after 400 steps)
+    # (this run: 0.0 -> 0.8 after 1,000 steps)
     assert end >= start + 0.4, (start, end)
-    assert end >= 0.5, (start, end)
+    assert end >= 0.7, (start, end)
 
 
 class NoisySwingUp:

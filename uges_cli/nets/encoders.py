@@ -11,18 +11,22 @@ are stored as one grouped CNN: the first convolution is an ordinary Conv2d with
 ``M * 16`` output channels (all members read the same image), the others are
 grouped convolutions (``groups=M``), so member m owns channels
 ``[16 m, 16 m + 16)`` and no member's weights touch another's activations. It
-returns ``[M, B, F]``. Two ways to run it from the same weights (``impl``):
-``"batched"`` runs the grouped convolutions, ``"loop"`` runs M ordinary conv
-stacks on the members' weight slices; ``"auto"`` is batched on CUDA and for
-bfloat16, loop for float32 on CPU (oneDNN's grouped float32 convolutions with 16
-channels per group are the slower form there).
+returns ``[M, B, F]``. Three ways to run it from the same weights (``impl``):
 
-Speed (measured by ``bench/bench_image_ensemble.py``): the uint8 image is only
-converted to floating point inside :meth:`ConvEncoder.forward`.
-``compute_dtype=torch.bfloat16`` runs the convolutions in bfloat16, channels-last
-(weights cast per call, so gradients and Adam stay on the float32 parameters;
-outputs are returned as float32): on CPUs with AVX512-BF16 / AMX that is where
-the speed of an image learner comes from, and it grows with the image size.
+- ``"batched"`` on CPU: :func:`uges_cli.nets.member_cnn.member_cnn`, all members
+  in one autograd node with a hand-written backward (the first layer as one
+  matmul on uint8 patches, grouped channels-last convolutions with fused bias and
+  ReLU; see that module for why). Where this torch build lacks the oneDNN ops it
+  uses, the grouped convolutions below run instead.
+- ``"batched"`` elsewhere (CUDA): the grouped convolutions through autograd,
+  channels-last.
+- ``"loop"``: M ordinary conv stacks on the members' weight slices.
+
+``"auto"``: batched, except float32 on CPU, which keeps the loop form (and its
+numbers bit for bit). ``compute_dtype=torch.bfloat16`` runs the convolutions in
+bfloat16 (weights cast per call, so gradients and Adam stay on the float32
+parameters; outputs are returned as float32): on CPUs with AVX512-BF16 / AMX that
+is where the speed of an image learner comes from. Timings: ``bench/bench_image_ensemble.py``.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from uges_cli.nets.member_cnn import member_cnn, member_cnn_available
 
 __all__ = ["MLPEncoder", "ConvEncoder", "make_encoder", "conv_output_shape", "IMPLS"]
 
@@ -149,6 +155,12 @@ class ConvEncoder(nn.Module):
         return obs.to(dtype) / 255.0
 
     def forward(self, obs: Tensor) -> Tensor:
+        dtype = self.compute_dtype or torch.float32
+        if (obs.device.type == "cpu" and len(self.convs) > 1
+                and self.resolve_impl(obs.device) == "batched" and member_cnn_available(dtype)):
+            out = member_cnn(obs, [c.weight for c in self.convs], [c.bias for c in self.convs],
+                             self.n_members or 1, [c.stride[0] for c in self.convs], dtype)
+            return out[0] if self.n_members is None else out
         x = self._pixels(obs)  # [B, C, H, W], channels-last
         dtype = x.dtype
         b = x.shape[0]
