@@ -83,6 +83,11 @@ def conv_output_shape(obs_shape: Sequence[int], channels: int = 16, kernel: int 
     return tuple(out.shape[1:])  # type: ignore[return-value]
 
 
+def _exporting() -> bool:
+    """Whether this forward pass is being traced for an export (TorchScript, torch.export, ONNX)."""
+    return bool(torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export())
+
+
 class ConvEncoder(nn.Module):
     """The OffWorld authors' CNN, one copy or ``n_members`` independent copies.
 
@@ -156,7 +161,9 @@ class ConvEncoder(nn.Module):
 
     def forward(self, obs: Tensor) -> Tensor:
         dtype = self.compute_dtype or torch.float32
-        if (obs.device.type == "cpu" and len(self.convs) > 1
+        # The fused node is for training and acting here; an export (TorchScript, ONNX)
+        # records the plain convolutions instead, which its tracer can follow.
+        if (obs.device.type == "cpu" and len(self.convs) > 1 and not _exporting()
                 and self.resolve_impl(obs.device) == "batched" and member_cnn_available(dtype)):
             out = member_cnn(obs, [c.weight for c in self.convs], [c.bias for c in self.convs],
                              self.n_members or 1, [c.stride[0] for c in self.convs], dtype)
