@@ -42,11 +42,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from uges_cli.config.export import FORMATS
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.fsutil import atomic_save, refuse_existing
-
-#: Formats ``--format`` accepts, and the extension of each file.
-FORMATS = {"torchscript": ".pt", "onnx": ".onnx"}
 
 
 class GreedyQPolicy(nn.Module):

@@ -8,7 +8,8 @@ from typer.testing import CliRunner
 
 import uges_cli.commands.train as train_mod
 from uges_cli.cli import app
-from uges_cli.config import CollectConfig, EvalConfig, MixConfig, ReportOptions, TrainConfig
+from uges_cli.config import CollectConfig, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportOptions, TrainConfig
+from uges_cli.config.collect import CollectCommand
 from uges_cli.config.cli_params import config_params
 from uges_cli.config.schema import meta_of
 from uges_cli.errors import UgesError
@@ -49,7 +50,8 @@ def test_one_source_for_the_cql_weight():
     assert algo_defaults("discrete-cql")["alpha"] == DiscreteCQLConfig().alpha == 4.0
 
 
-@pytest.mark.parametrize("cls", [CollectConfig, MixConfig, TrainConfig, EvalConfig, ReportOptions])
+@pytest.mark.parametrize("cls", [CollectConfig, CollectCommand, MixConfig, TrainConfig, EvalConfig, ReportOptions,
+                                 InfoConfig, ExportConfig])
 def test_every_cli_option_is_a_field_with_help(cls):
     params = config_params(cls)
     names = {f.name for f in fields(cls)}

@@ -8,7 +8,6 @@ calls one library function and prints: progress and tables on stderr
 from __future__ import annotations
 
 import json
-from dataclasses import fields
 from pathlib import Path
 from typing import Optional
 
@@ -17,31 +16,15 @@ import typer
 from uges_cli.cli import views
 from uges_cli.cli.support import echo_paths, handle_errors, say, set_torch_threads, state
 from uges_cli.cli.typer_app import app, run_dir_param, threads_param
-from uges_cli.config import CollectConfig, EvalConfig, ImportConfig, MixConfig, ReportOptions, TrainConfig
+from uges_cli.config import CollectCommand, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportCommand, TrainConfig
 from uges_cli.config.cli_params import config_command, param, was_given
-from uges_cli.config.schema import meta_of
-
-_IMPORT = {f.name: f for f in fields(ImportConfig)}
-COLLECT_ORDER = ["env", "policy", "episodes", "successful", "max_episodes", "seed", "obs", "image_size", "name",
-                 "success_return", "author", "operator", "window_scale", "import_source", "label", "target", "agent",
-                 "agent_steps", "optimal", "agent_name", "device", "force", "run_dir"]
+from uges_cli.config.collect import CLI_ORDER as COLLECT_ORDER
 
 
 @app.command()
 @handle_errors
-@config_command(
-    CollectConfig,
-    param("obs", typer.Option(None, "--obs", help="Monolith observations: state | depth | rgb | rgbd \\[default: state]."),
-          Optional[str]),
-    param("image_size", typer.Option(None, "--image-size", help="Monolith camera image side in pixels \\[default: 48]."),
-          Optional[int]),
-    param("import_source", typer.Option(None, "--import", help=meta_of(_IMPORT["source"]).help), Optional[str]),
-    param("label", typer.Option(None, "--label", help=meta_of(_IMPORT["label"]).help), Optional[str]),
-    run_dir_param(),
-    order=COLLECT_ORDER,
-)
-def collect(ctx: typer.Context, given: dict, obs: Optional[str], image_size: Optional[int],
-            import_source: Optional[str], label: Optional[str], run_dir: Path) -> None:
+@config_command(CollectCommand, run_dir_param(), order=COLLECT_ORDER)
+def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     """Roll out a policy, record a person, or import a dataset, as a Minari dataset in the run directory.
 
     --policy human opens a window (camera, top-down view, status): arrows or WASD
@@ -56,11 +39,11 @@ def collect(ctx: typer.Context, given: dict, obs: Optional[str], image_size: Opt
     expert's return). Prints the dataset's path on stdout.
     """
     from uges_cli.commands.collect import collect as run_collect, import_dataset
-    from uges_cli.config.collect import collect_config
+    from uges_cli.config.collect import ImportConfig, collect_config
     from uges_cli.runs import RunDir
 
-    cfg = collect_config(given, obs, image_size, import_source, label)
-    importing = import_source is not None
+    cfg = collect_config(given)
+    importing = isinstance(cfg, ImportConfig)
     cfg.validate()
     with views.CollectProgress.of(cfg, importing) as progress:
         if importing:
@@ -73,17 +56,15 @@ def collect(ctx: typer.Context, given: dict, obs: Optional[str], image_size: Opt
 
 @app.command()
 @handle_errors
-def info(
-    target: str = typer.Argument(..., help="A run directory, or a dataset: its name in --run-dir, its id, or a path."),
-    run_dir: Optional[Path] = typer.Option(None, "--run-dir", help="Where to look a dataset name up."),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
-) -> None:
+@config_command(InfoConfig)
+def info(ctx: typer.Context, given: dict) -> None:
     """Show what a dataset or a run directory holds."""
     from uges_cli.commands.info import RunSummary, info as run_info
     from uges_cli.runs import RunDir
 
-    summary = run_info(target, RunDir(run_dir) if run_dir else None)
-    if as_json:
+    cfg = InfoConfig(**given)
+    summary = run_info(cfg.target, RunDir(cfg.run_dir) if cfg.run_dir else None)
+    if cfg.json:
         typer.echo(json.dumps(summary.to_dict(), indent=2))
         return
     views.print_info(summary, as_table_of_run=isinstance(summary, RunSummary))
@@ -161,15 +142,8 @@ def eval_command(ctx: typer.Context, given: dict) -> None:
 
 @app.command()
 @handle_errors
-@config_command(
-    ReportOptions,
-    param("runs", typer.Argument(..., help="Run directories and/or training runs (RUN/train/<name>), all on one env."),
-          list[Path]),
-    param("out", typer.Option(None, "--out", help="Output folder \\[default: <first run>/report]."), Optional[Path]),
-    param("force", typer.Option(False, "--force", help="Replace an existing output folder."), bool),
-    order=["runs"],
-)
-def report(ctx: typer.Context, given: dict, runs: list[Path], out: Optional[Path], force: bool) -> None:
+@config_command(ReportCommand, order=["runs"])
+def report(ctx: typer.Context, given: dict) -> None:
     """Compare runs: learning curves with 95% bands, final and best scores, the two sample-complexity measures.
 
     Writes curves and the expert-data sweep with bands (PNG; SVG, PDF with --format),
@@ -180,24 +154,18 @@ def report(ctx: typer.Context, given: dict, runs: list[Path], out: Optional[Path
     """
     from uges_cli.commands.report import report as run_report
 
-    opts = ReportOptions(**given)
+    cmd = ReportCommand(**given)
+    opts = cmd.options()
     opts.validate()
-    res = run_report(runs, opts, out=out, force=force)
+    res = run_report(cmd.runs, opts, out=cmd.out, force=cmd.force)
     views.print_report(res)
     typer.echo(str(res.out))
 
 
 @app.command("export")
 @handle_errors
-def export_command(
-    target: Path = typer.Argument(..., help="A training run RUN/train/NAME (its last.pt), or a checkpoint .pt file."),
-    fmt: str = typer.Option("torchscript", "--format", help="torchscript | onnx (pip install \"uges\\[onnx]\")."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output file \\[default: RUN/train/NAME/policy.pt or "
-                                                           "policy.onnx; policy-STEP.* with --checkpoint]."),
-    checkpoint: Optional[int] = typer.Option(None, "--checkpoint", metavar="STEP",
-                                             help="Export the checkpoint of this step instead of last.pt."),
-    force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
-) -> None:
+@config_command(ExportConfig)
+def export_command(ctx: typer.Context, given: dict) -> None:
     """Export a trained policy as one file for a robot or another runtime (TorchScript or ONNX).
 
     Discrete actions: the greedy policy on the ensemble's mean Q; continuous: the
@@ -206,6 +174,7 @@ def export_command(
     """
     from uges_cli.export import export_policy
 
-    path = export_policy(target, fmt, out=out, step=checkpoint, force=force)
-    say(f"exported {target} as {fmt}")
+    cfg = ExportConfig(**given)
+    path = export_policy(Path(cfg.target), cfg.format, out=cfg.out, step=cfg.checkpoint, force=cfg.force)
+    say(f"exported {cfg.target} as {cfg.format}")
     typer.echo(str(path))

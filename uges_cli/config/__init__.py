@@ -5,10 +5,13 @@ are checked against them, and a run saves them as ``config.json``. Importing
 this package loads neither torch nor the commands.
 """
 
-from uges_cli.config.collect import CollectConfig, ImportConfig
+from uges_cli.config.collect import CollectCommand, CollectConfig, ImportConfig
 from uges_cli.config.eval import EvalConfig
+from uges_cli.config.export import ExportConfig
+from uges_cli.config.info import InfoConfig
 from uges_cli.config.mix import MixConfig
-from uges_cli.config.report import ReportOptions
+from uges_cli.config.report import ReportCommand, ReportOptions
 from uges_cli.config.train import TrainConfig
 
-__all__ = ["CollectConfig", "ImportConfig", "EvalConfig", "MixConfig", "ReportOptions", "TrainConfig"]
+__all__ = ["CollectCommand", "CollectConfig", "ImportConfig", "EvalConfig", "ExportConfig", "InfoConfig", "MixConfig",
+           "ReportCommand", "ReportOptions", "TrainConfig"]

@@ -1,7 +1,10 @@
 """``uges collect``'s options (and ``collect --import``'s), declared once (see :mod:`uges_cli.config.schema`).
 
 The fields keep the order they had, because ``asdict`` of a config is part of
-what a run records; the command line orders them by :data:`CLI_ORDER`.
+what a run records. The command line (:class:`CollectCommand`) adds the options
+that are not part of a collection's record (``--obs``, ``--image-size`` go into
+``env_options``; ``--import`` and ``--label`` make it an import) and lists them
+all in the order of :data:`CLI_ORDER`.
 """
 
 from __future__ import annotations
@@ -232,10 +235,8 @@ class ImportConfig:
         author: recorded in the copy; default the source's author, else the login name.
     """
 
-    source: str = option(
-        help="Import this Minari dataset instead of collecting: a dataset folder, or an id under "
-        "MINARI_DATASETS_PATH (else ~/.minari/datasets). Nothing is downloaded.")
-    label: str = option(help="With --import: the source label every episode gets (human, soa, ...).")
+    source: str
+    label: str
     env: str | None = None
     env_options: dict[str, Any] = option(factory=dict, cli=False)
     name: str | None = None
@@ -255,14 +256,29 @@ class ImportConfig:
         check_dataset_name(self.name)
 
 
-def collect_config(given: dict[str, Any], obs: str | None, image_size: int | None, import_source: str | None,
-                   label: str | None) -> CollectConfig | ImportConfig:
+@dataclass
+class CollectCommand(CollectConfig):
+    """``uges collect``'s command line (and ``--config`` file): CollectConfig's options and these."""
+
+    obs: str | None = option(None, help="Monolith observations: state | depth | rgb | rgbd \\[default: state].")
+    image_size: int | None = option(None, help="Monolith camera image side in pixels \\[default: 48].")
+    import_source: str | None = option(
+        None, flag="--import", help="Import this Minari dataset instead of collecting: a dataset folder, or an id "
+        "under MINARI_DATASETS_PATH (else ~/.minari/datasets). Nothing is downloaded.")
+    label: str | None = option(None, help="With --import: the source label every episode gets (human, soa, ...).")
+
+
+#: The order ``uges collect --help`` lists the options in (``run_dir`` is the command's own).
+CLI_ORDER = ["env", "policy", "episodes", "successful", "max_episodes", "seed", "obs", "image_size", "name",
+             "success_return", "author", "operator", "window_scale", "import_source", "label", "target", "agent",
+             "agent_steps", "optimal", "agent_name", "device", "force", "run_dir"]
+
+
+def collect_config(given: dict[str, Any]) -> CollectConfig | ImportConfig:
     """The config of one ``uges collect`` call: an import (``--import``) or a collection.
 
     Args:
-        given: the CollectConfig options the user gave (``--config`` file and command line).
-        obs, image_size: the Monolith ``--obs`` / ``--image-size`` (into ``env_options``).
-        import_source, label: ``--import`` and ``--label``.
+        given: the :class:`CollectCommand` options the user gave (``--config`` file and command line).
 
     Raises:
         UsageError: options of one kind given to the other, or ``--import`` without ``--label``.
@@ -270,6 +286,8 @@ def collect_config(given: dict[str, Any], obs: str | None, image_size: int | Non
     from dataclasses import fields
 
     given = dict(given)
+    obs, image_size = given.pop("obs", None), given.pop("image_size", None)
+    import_source, label = given.pop("import_source", None), given.pop("label", None)
     env_options = {**given.pop("env_options", {}),
                    **{k: v for k, v in (("obs", obs), ("image_size", image_size)) if v is not None}}
     if import_source is None:

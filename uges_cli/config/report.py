@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Sequence
 
 from uges_cli.config.schema import check_bounds, option
@@ -80,3 +81,21 @@ class ReportOptions:
             raise UsageError(f"--target is a share of the optimum, in (0, 1.5], got {self.target}")
         check_bounds(self)
         parse_formats(self.formats)
+
+
+@dataclass(kw_only=True)
+class ReportCommand(ReportOptions):
+    """``uges report``'s command line (and ``--config`` file): which runs, where the report goes, and the options.
+
+    The runs and the output folder say where the report reads and writes, not what it
+    measures: report.json records them apart from :meth:`options`.
+    """
+
+    runs: list[str] = option(argument=True, cli_type=list[Path],
+                             help="Run directories and/or training runs (RUN/train/<name>), all on one env.")
+    out: str | None = option(None, cli_type=Path, help="Output folder \\[default: <first run>/report].")
+    force: bool = option(False, help="Replace an existing output folder.")
+
+    def options(self) -> ReportOptions:
+        """What the report measures and how it draws it, without where it reads and writes."""
+        return ReportOptions(**{f.name: getattr(self, f.name) for f in fields(ReportOptions)})
