@@ -185,7 +185,7 @@ def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
         with RayExecutor(2, 1) as ex, pytest.raises(UgesError, match="not shared with the worker"):
             ex.check_storage((str(tmp_path / "elsewhere" / "token"), "x"))  # a path the workers do not see
         executor = make_executor("ray", 2, 1)
-        assert "Ray tasks of 1 CPU(s) each" in executor.describe_plan()
+        assert "warm Ray actors of 1 CPU(s) each" in executor.describe_plan()
         out = run_recipe(load_recipe(SMOKE, ["train.checkpoint_every=20"]), RunDir(tmp_path / "run"),
                          on_event=timeline, executor=executor)
     finally:
@@ -203,7 +203,7 @@ def test_uges_run_starts_and_stops_its_own_ray_instance(serial, tmp_path):
     # The command's own instance (2 CPUs, no dashboard) starts while the first collection runs here.
     r = _invoke("--run-dir", str(tmp_path / "run"), "--executor", "ray", "--jobs", "2")
     assert r.exit_code == 0, r.output
-    assert "Ray tasks of 1 CPU(s) each on a local Ray instance of 2 CPUs" in r.output
+    assert "warm Ray actors of 1 CPU(s) each on a local Ray instance of 2 CPUs" in r.output
     assert not ray.is_initialized()
     assert differences(serial, tmp_path / "run") == []
     entry = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"][-1]

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import ctypes
 import queue
+import sys
 import threading
+import time
 from typing import Any, Callable
 
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome, one_line
 from uges_cli.commands.executors.tasks import DatasetTask, run_task
 
 OnMessage = Callable[[CellMessage], None]
+#: Seconds the driver waits for its own task to unwind after it is interrupted (it checkpoints and cleans up).
+HEAD_STOP_S = 30.0
 
 
 class Executor:
@@ -76,6 +81,9 @@ class HeadStart:
         self.task = task
         self.messages: queue.SimpleQueue = queue.SimpleQueue()
         self.outcome: CellOutcome | None = None
+        # Set when the task has ended. Not Thread.is_alive(): a join() that Ctrl-C interrupts marks a
+        # running thread as stopped (CPython 3.11), and the driver must not take its task for ended.
+        self.ended = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"uges-{task.kind}-{task.name}", daemon=True)
 
     @classmethod
@@ -93,10 +101,26 @@ class HeadStart:
             self.outcome = run_task(self.task, self.messages.put)
         except BaseException as exc:  # run_task keeps the task's own errors; this is the driver ending
             self.outcome = CellOutcome(self.task.index, one_line(exc), self.task.kind)
+        finally:
+            self.ended.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait up to ``timeout`` seconds (None: until it ends) for the task to end; True once it has."""
+        return self.ended.wait(timeout)
+
+    def stop(self, timeout: float = HEAD_STOP_S) -> None:
+        """End the task now, as Ctrl-C ends it in a serial run, and wait (up to ``timeout``) for it to unwind.
+
+        The run is being interrupted or has failed around it: the task stops as
+        it would in the main thread (see :func:`interrupt_thread`) instead of
+        running on while the command exits (a daemon thread still in torch or
+        HDF5 when the interpreter shuts down can crash it).
+        """
+        interrupt_thread(self.thread, self.ended, timeout)
 
     def pump(self, graph: Any, on_message: OnMessage) -> bool:
         """Pass on the thread's messages; when it has ended, give its outcome to ``graph``. True once ended."""
-        ended = not self.thread.is_alive()
+        ended = self.ended.is_set()
         while True:
             try:
                 on_message(self.messages.get_nowait())
@@ -105,3 +129,43 @@ class HeadStart:
         if ended:
             graph.finish(self.task.index, self.outcome)
         return ended
+
+
+def interrupt_thread(thread: threading.Thread, ended: threading.Event, timeout: float) -> bool:
+    """Raise KeyboardInterrupt in ``thread``, as Ctrl-C does in a main thread; wait up to ``timeout`` for ``ended``.
+
+    The exception comes at the thread's next Python instruction, so that its
+    task unwinds as an interrupted serial run does: the atomic writers remove
+    their temporary files, a training run keeps its last checkpoint. Where it
+    lands in a callback that cannot raise (a weakref callback, a ``__del__``),
+    Python would drop it with a warning: it is raised again, after the
+    callback, until ``ended`` is set. True once it is.
+    """
+    if ended.is_set():
+        return True
+    dropped = threading.Event()
+    previous = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        if threading.current_thread() is thread and isinstance(unraisable.exc_value, KeyboardInterrupt):
+            dropped.set()  # raised again from the caller's thread (raising here would be dropped too)
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        _raise_in(thread, KeyboardInterrupt)
+        deadline = time.monotonic() + timeout
+        while not ended.wait(0.1) and time.monotonic() < deadline:
+            if dropped.is_set():
+                dropped.clear()
+                _raise_in(thread, KeyboardInterrupt)
+    finally:
+        sys.unraisablehook = previous
+    return ended.is_set()
+
+
+def _raise_in(thread: threading.Thread, exc_type: type[BaseException]) -> None:
+    """Raise ``exc_type`` in ``thread`` at its next Python instruction (CPython's asynchronous exception)."""
+    if thread.ident is not None:
+        ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread.ident), ctypes.py_object(exc_type))

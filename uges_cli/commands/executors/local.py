@@ -6,11 +6,12 @@ thread pool), and each worker runs one task after another, so a task starts
 warm, in milliseconds. Each worker reports on a pipe of its own (no lock shared
 with other workers), so a task whose worker crashes or is killed takes nothing
 else with it: the driver reports that task as failed, starts a fresh worker
-for the rest, and the other tasks go on. Workers ignore Ctrl-C (the driver
-stops them, cleanly, with SIGTERM) and exit when the driver dies, so no orphan
-keeps writing into the run. Running several tasks in one process one after
-another gives the same bits as fresh processes: every task seeds what it draws
-from and sets its own torch threads (the serial executor relies on the same).
+for the rest, and the other tasks go on. Workers never see Ctrl-C (the
+driver stops them, cleanly, with SIGTERM, and interrupts its own task) and
+exit when the driver dies, so no orphan keeps writing into the run. Running
+several tasks in one process one after another gives the same bits as fresh
+processes: every task seeds what it draws from and sets its own torch threads
+(the serial executor relies on the same).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import signal
 import sys
 import threading
 import time
-from multiprocessing import connection
+from multiprocessing import connection, forkserver
 from typing import Any
 
 from uges_cli.commands.executors.base import Executor, HeadStart, OnMessage
@@ -97,14 +98,19 @@ class ProcessExecutor(Executor):
                 if not busy and head is None:
                     break  # nothing runs and nothing is ready: the graph is done
                 if not busy:
-                    head.thread.join(HEAD_POLL_S)
+                    head.wait(HEAD_POLL_S)
                     continue
                 for conn in connection.wait(list(busy), timeout=POLL_S if head is None else HEAD_POLL_S):
                     self._receive(busy[conn], graph, workers, on_message)
             if head is not None:  # the run stopped (a dataset failed): the driver's own task ends first
-                head.thread.join()
+                head.wait()
                 head.pump(graph, on_message)
             _retire(workers)
+        except BaseException:  # Ctrl-C, or the driver's own failure: the workers stop while the driver's task unwinds
+            _terminate(workers)
+            if head is not None:
+                head.stop()
+            raise
         finally:
             _stop(workers)
 
@@ -166,6 +172,7 @@ class _Worker:
         self.conn = conn
         self.task: Any = None  # the task it runs, None while idle
         self.step = "train"  # the step it is in, for the message when it dies
+        self.terminated = False  # sent SIGTERM (once: a second one would cut its clean-up short)
 
     @classmethod
     def start(cls, ctx: Any) -> "_Worker":
@@ -212,12 +219,18 @@ def _retire(workers: list[_Worker]) -> None:
         w.proc.join(max(0.0, deadline - time.monotonic()))
 
 
-def _stop(workers: list[_Worker]) -> None:
-    """SIGTERM (the worker cleans up its temporary files), then SIGKILL after a grace period."""
+def _terminate(workers: list[_Worker]) -> None:
+    """SIGTERM to each worker still running, once (it cleans up its temporary files and exits)."""
     for w in workers:
         w.conn.close()  # a worker blocked writing to the driver gets a broken pipe, not a wait
-        if w.proc.exitcode is None:
+        if w.proc.exitcode is None and not w.terminated:
             w.proc.terminate()
+            w.terminated = True
+
+
+def _stop(workers: list[_Worker]) -> None:
+    """SIGTERM (the worker cleans up its temporary files), then SIGKILL after a grace period."""
+    _terminate(workers)
     deadline = time.monotonic() + 10
     for w in workers:
         w.proc.join(max(0.0, deadline - time.monotonic()))
@@ -231,8 +244,31 @@ def _context():
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(list(WARM_MODULES))
+        _start_deaf_to_ctrl_c(forkserver.ensure_running)
         return ctx
     return multiprocessing.get_context("spawn")
+
+
+def _start_deaf_to_ctrl_c(start: Any) -> None:
+    """Call ``start`` (which starts helper processes) with Ctrl-C ignored for that moment.
+
+    Ctrl-C goes to the terminal's whole process group. The fork server (and the
+    resource tracker it starts) would take it while they import, before they
+    ignore it, and print a traceback. An ignored signal stays ignored across
+    exec (a blocked one does not: the exec resets the mask), so they, and the
+    workers forked from them, never see it; the driver alone decides what
+    Ctrl-C stops. Starting them takes milliseconds: a Ctrl-C in that moment is
+    lost, the next one works.
+    """
+    try:
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread: signals cannot be changed here
+        start()
+        return
+    try:
+        start()
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _worker_main(conn: Any, driver_pid: int) -> None:

@@ -1,56 +1,51 @@
-"""Tasks (datasets and cells) as Ray tasks: on a local Ray instance, or on an existing Ray cluster (``--address``).
+"""Tasks (datasets and cells) on warm Ray actors: on a local Ray instance, or on an existing Ray cluster (``--address``).
 
-Ray is an optional extra (``pip install "uges[ray]"``), imported only here. Each
-task declares what it uses (CPUs = its torch threads, one GPU when it trains on
-cuda), so Ray packs as many on each node as fit; the driver submits a task as
-soon as what it reads is complete (:class:`uges_cli.grid_order.TaskGraph`).
-Without an address, the command starts a private Ray instance sized ``jobs x
-threads`` CPUs (no dashboard, no usage statistics, a small object store) and
-shuts it down at the end; with one, it connects to that cluster and leaves it
-running.
-
-A task sends its messages to a small inbox actor without waiting for them:
-a Ray task that blocks in ``ray.get`` lends its CPU back to Ray, which then
-starts another task (and a fresh worker process for it) on the same core. The
-driver collects the messages in one call per poll, and counts them, so that no
-message of a finished task is lost.
+Ray is an optional extra (``pip install "uges[ray]"``), imported only here. The
+tasks run on long-lived actors, *slots* (:mod:`.ray_slots`), that import uges
+and torch once and then run one task after another, as the ``--jobs`` pool's
+workers do. A slot declares what its tasks use (CPUs = their torch threads, one
+GPU when they train on cuda), so Ray packs as many on each node as fit; the
+driver hands a task to an idle slot of its shape as soon as what it reads is
+complete (:class:`uges_cli.grid_order.TaskGraph`), and collects the slots'
+messages. Without an address, the command starts a private Ray instance sized
+``jobs x threads`` CPUs (no dashboard, no usage statistics, a small object
+store), starts its slots as soon as it is up (they warm up, one after
+another, while the first dataset is made in this process) and shuts it all
+down at the end. With one, it connects
+to that cluster, asks for slots as the ready tasks need them (an autoscaler
+sees the demand), gives them back when no task left needs their shape, and
+leaves the cluster running.
 
 Every node's workers must see the run directory at the same path: before the
 first cell, one probe task per node reads the driver's token (see
-:mod:`uges_cli.commands.executors.storage`), and each cell checks it again when it starts.
-A cell whose worker dies (a node lost) is retried by Ray, resuming from its last
-checkpoint, to the same result.
+:mod:`uges_cli.commands.executors.storage`), and each task checks it again when it starts.
+A task whose slot dies (its process or node lost) goes to a fresh slot,
+resuming from its last checkpoint, to the same result.
 """
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
 import sys
 import time
-import uuid
-from collections import defaultdict
+from collections import Counter
 from typing import Any
 
 from uges_cli.errors import UgesError
 from uges_cli.commands.executors.base import Executor, HeadStart, OnMessage
-from uges_cli.commands.executors.cell import CellMessage, CellOutcome, one_line
+from uges_cli.commands.executors.cell import one_line
+from uges_cli.commands.executors.ray_slots import STOP_GRACE_S, SlotPool, shape_of
 from uges_cli.commands.executors.storage import check_token
-from uges_cli.commands.executors.tasks import WARM_MODULES, run_task
 
 MISSING = 'the ray executor needs Ray, an optional extra: pip install "uges[ray]"'
-#: Ray re-runs a cell whose worker process or node died this many times.
-RETRIES_ON_WORKER_DEATH = 2
 #: Seconds to wait for the storage probes. A probe needs a fresh worker process that imports uges
 #: (torch included); on a busy cluster, or a small machine under load, that took over 120 s.
 PROBE_TIMEOUT_S = 300
-#: Seconds between the driver's looks at the inbox (a finished task wakes it at once).
+#: Seconds between the driver's looks at the slots' messages (a task that ends wakes it at once).
 POLL_S = 0.5
 #: The same while a task runs in the driver's thread (its messages wait in a queue there).
 HEAD_POLL_S = 0.2
-#: Seconds the driver waits for the last messages of a finished task before it goes on without them.
-LATE_MESSAGES_S = 30
 #: Bytes of object store for a local instance (Ray's minimum is 75 MiB).
 LOCAL_OBJECT_STORE = 128 * 1024**2
 
@@ -77,7 +72,7 @@ def import_ray() -> Any:
 
 
 class RayExecutor(Executor):
-    """Cells as Ray tasks (see the module docstring)."""
+    """Tasks on warm Ray actors (see the module docstring)."""
 
     name = "ray"
 
@@ -90,6 +85,7 @@ class RayExecutor(Executor):
         self._local = False
         self.startup_s = 0.0
         self.cpus = 0
+        self.pool: SlotPool | None = None
 
     def __enter__(self) -> "RayExecutor":
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -132,10 +128,12 @@ class RayExecutor(Executor):
     def describe_plan(self) -> str:
         where = (f"the Ray cluster at {self.address}" if self.address
                  else f"a local Ray instance of {self.jobs * self.threads} CPUs")
-        return f"Ray tasks of {self.threads} CPU(s) each on {where}"
+        return f"warm Ray actors of {self.threads} CPU(s) each on {where}"
 
     def describe(self) -> str:
-        return f"ray: {self.describe_plan()} ({self.cpus} CPUs seen, started in {self.startup_s:.1f}s)"
+        warm = self.pool.warm_s if self.pool is not None else []
+        slots = f"; {len(warm)} actor(s) warmed up in {max(warm):.1f}s at most" if warm else ""
+        return f"ray: {self.describe_plan()} ({self.cpus} CPUs seen, started in {self.startup_s:.1f}s{slots})"
 
     def storage_token_needed(self) -> bool:
         # A private instance's workers run on this machine: they see the run directory by construction.
@@ -162,133 +160,81 @@ class RayExecutor(Executor):
         try:
             self._connect()
             self._run(graph, on_message, head)
-        except KeyboardInterrupt:
-            raise
         except BaseException:
-            if head is not None:
-                head.thread.join()  # the driver's own task ends (complete, or failed cleanly) before the error goes up
+            if head is not None:  # the driver's own task ends (complete, failed, or interrupted) before the error goes up
+                head.stop()
             raise
 
     def _run(self, graph: Any, on_message: OnMessage, head: HeadStart | None) -> None:
         ray = self.ray
-        inbox = ray.remote(_inbox_class()).options(num_cpus=0, name=f"uges-inbox-{uuid.uuid4().hex[:8]}").remote()
-        remote_task = ray.remote(_ray_task)
-        refs: dict[Any, Any] = {}  # submitted, not yet returned: ref -> task
-        got: dict[str, int] = defaultdict(int)  # messages received per attempt
-        returned: dict[int, tuple[CellOutcome, str, int, float]] = {}  # waiting for their last messages
-        last_step: dict[int, str] = {}
-
-        def submit_ready() -> None:
-            # A private instance gets a task per free slot, so the graph's priorities hold; a cluster
-            # gets every ready task and packs them onto its nodes itself.
-            cap = self.jobs - (head is not None) if self._local else None
-            while cap is None or len(refs) < cap:
-                t = graph.next_ready()
-                if t is None:
-                    return
-                ref = remote_task.options(num_cpus=t.threads, num_gpus=t.gpus, max_retries=RETRIES_ON_WORKER_DEATH,
-                                          name=f"uges-{t.name}").remote(t, inbox)
-                refs[ref] = t
-                last_step[t.index] = getattr(t, "kind", "train")
-
+        pool = self.pool = SlotPool(ray, self._local, on_message)
         try:
             while not graph.done and not graph.stopped:
                 if head is not None and head.pump(graph, on_message):
                     head = None
-                submit_ready()
+                self._take(graph, pool, head)
+                pool.size(*self._demand(graph, pool, head))
+                pool.assign()
+                refs = pool.refs()
+                if not refs and head is None:
+                    break  # nothing runs, nothing warms up and nothing is ready: the graph is done
                 if refs:
-                    ready, _ = ray.wait(list(refs), num_returns=1, timeout=POLL_S if head is None else HEAD_POLL_S)
-                elif head is not None or returned:
-                    ready = []
-                    time.sleep(HEAD_POLL_S)
+                    ready, _ = ray.wait(refs, num_returns=1, timeout=POLL_S if head is None else HEAD_POLL_S)
+                    if ready:  # everything else that is ready too, in one pass
+                        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
                 else:
-                    break  # nothing runs and nothing is ready: the graph is done
-                for attempt, fields in ray.get(inbox.drain.remote()):
-                    got[attempt] += 1
-                    msg = CellMessage(**fields)
-                    if msg.kind == "step":
-                        last_step[msg.cell] = msg.step
-                    on_message(msg)
-                for ref in ready:
-                    task = refs.pop(ref)
-                    try:
-                        out, attempt, sent = ray.get(ref)
-                    except ray.exceptions.RayError as exc:  # the worker or its node died, retries spent
-                        error = f"the Ray task failed ({_ray_error(exc)}); rerun to resume it"
-                        msg = CellMessage(task.index, "step", last_step[task.index], "failed", error)
-                        on_message(msg)
-                        graph.finish(task.index, CellOutcome(task.index, error, msg.step, [msg]))
-                        continue
-                    returned[task.index] = (out, attempt, sent, time.monotonic())
-                for index, (out, attempt, sent, at) in list(returned.items()):
-                    if got[attempt] >= sent or time.monotonic() - at > LATE_MESSAGES_S:
-                        del returned[index]
-                        graph.finish(index, out)
+                    ready = []
+                    head.wait(HEAD_POLL_S)
+                pool.drain()
+                pool.collect(ready, graph.finish)
             if graph.stopped:  # a dataset failed: stop what runs on Ray; the driver's own task ends first
-                for ref in refs:
-                    ray.cancel(ref, force=True)
+                pool.stop_all(STOP_GRACE_S)
                 if head is not None:
-                    head.thread.join()
+                    head.wait()
                     head.pump(graph, on_message)
-        except BaseException:
-            for ref in refs:
-                ray.cancel(ref, force=True)
+        except BaseException:  # Ctrl-C, or the driver's own failure: the tasks on Ray unwind, then their slots end
+            pool.stop_all(STOP_GRACE_S)
             raise
         finally:
-            ray.kill(inbox)
+            pool.stop_all()
 
+    def _take(self, graph: Any, pool: SlotPool, head: HeadStart | None) -> None:
+        """Take ready tasks from the graph for the slots.
 
-def _inbox_class() -> type:
-    """The driver's mailbox, a Ray actor: tasks put messages without waiting, the driver drains them.
+        A private instance takes one per free slot, when it is free, so the
+        graph's priorities hold (the driver's own task holds a slot); a cluster
+        takes every ready task and asks for slots for them.
+        """
+        free = self.jobs - (head is not None) - pool.busy() - len(pool.waiting) if self._local else None
+        while free is None or free > 0:
+            task = graph.next_ready()
+            if task is None:
+                return
+            why = pool.never_fits(shape_of(task))
+            if why is not None:
+                pool.fail(task, getattr(task, "kind", "train"), f"{task.name} cannot run on Ray: {why}", graph.finish)
+                continue
+            pool.waiting.append(task)
+            if free is not None:
+                free -= 1
 
-    Made here so that Ray ships the class by value: the actor's process then
-    imports neither uges nor torch (the messages reach it as plain dicts).
-    """
+    def _demand(self, graph: Any, pool: SlotPool, head: HeadStart | None) -> tuple[Counter, Counter]:
+        """Slots of each shape the run needs now (for tasks waiting and running), and wants (warm, ahead).
 
-    class Inbox:
-        def __init__(self) -> None:
-            self.items: list = []
-
-        def put(self, attempt: str, fields: dict) -> None:
-            self.items.append((attempt, fields))
-
-        def drain(self) -> list:
-            items, self.items = self.items, []
-            return items
-
-    return Inbox
-
-
-def _ray_error(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+        A private instance wants one per task left (as many as it holds: they
+        start at once and warm up while the first dataset is made here); a
+        cluster is asked only for what the tasks taken from the graph need.
+        """
+        need = Counter([shape_of(t) for t in pool.waiting] + [s.shape for s in pool.slots if s.task is not None])
+        if not self._local:
+            return need, need
+        mine = None if head is None else head.task.index
+        return need, Counter(shape_of(t) for i, t in graph.tasks.items() if i not in graph.outcomes and i != mine)
 
 
 def _probe(path: str, value: str) -> str | None:
     """On one node: whether it sees the driver's token."""
     return check_token(path, value)
-
-
-def _ray_task(task: Any, inbox: Any) -> tuple[CellOutcome, str, int]:
-    """One task inside a Ray worker: ``(outcome, attempt id, messages sent)``.
-
-    Messages go to the inbox without ``ray.get`` (see the module docstring); the
-    count lets the driver wait for the last of them, and the attempt id keeps a
-    retried task's count apart from its first attempt's.
-    """
-    for name in WARM_MODULES:  # a worker's first task imports what later tasks use (cells load torch's compiler)
-        try:
-            importlib.import_module(name)
-        except Exception:
-            pass
-    attempt = uuid.uuid4().hex
-    sent = [0]
-
-    def emit(msg: CellMessage) -> None:
-        sent[0] += 1
-        inbox.put.remote(attempt, dict(vars(msg)))
-
-    return run_task(task, emit), attempt, sent[0]
 
 
 __all__ = ["RayExecutor", "import_ray", "require_ray"]
