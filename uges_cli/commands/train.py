@@ -35,7 +35,7 @@ import contextlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -150,7 +150,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
 
     def run_dir_of(sampler: str) -> Path:
         """The training run of ``sampler`` on the same dataset and seed (matched controls read its decisions)."""
-        return run.train_dir(replace(cfg, sampler=sampler, name=None).run_name(base_name(reader.dataset_id)))
+        return run.train_dir(cfg.sibling_run_name(sampler, base_name(reader.dataset_id)))
 
     # A matched control records what it took from its target, so a resume (here) or
     # `uges run` (cell.train_status) notices when that target was trained again.

@@ -216,6 +216,10 @@ class TrainConfig:
         # A namespaced dataset (monolith/expert) names a flat folder: monolith-expert-uges-s0.
         return self.name or f"{dataset_name.replace('/', '-')}-{self.sampler}-s{self.seed}"
 
+    def sibling_run_name(self, sampler: str, dataset_name: str) -> str:
+        """The run name of ``sampler``'s run on the same dataset and seed (what matched controls read)."""
+        return replace(self, sampler=sampler, name=None).run_name(dataset_name)
+
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         """A config from plain data (a saved ``config.json`` included), refusing unknown keys."""

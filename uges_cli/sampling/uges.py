@@ -162,6 +162,15 @@ class Threshold:
         return f"{self.value:g} (fixed eps on sigma of the batch trained on, units of Q{cap})"
 
 
+def _ema_step(mean: float | None, weight: float, x: float, halflife: float) -> tuple[float, float]:
+    """One step of an exponential moving average with half-life ``halflife`` steps, bias-corrected
+    at the start (``weight`` is the mass of the weights so far): returns the new ``(mean, weight)``."""
+    decay = 0.5 ** (1.0 / halflife)
+    prev = 0.0 if mean is None else mean * weight
+    weight = decay * weight + (1 - decay)
+    return (decay * prev + (1 - decay) * x) / weight, weight
+
+
 def relative_sigma(sigma: float, q_abs: float) -> float:
     """``sigma / (sigma + |Q|)`` in [0, 1): sigma relative to the values, free of their scale (0 when both are 0)."""
     total = sigma + q_abs
@@ -210,10 +219,8 @@ class UgesSampler(Sampler):
         if not math.isfinite(sigma) or self.threshold.rule in PROBING_RULES:
             return
         self.sigma = sigma
-        decay = 0.5 ** (1.0 / self.threshold.halflife)
-        prev = 0.0 if self.sigma_ema is None else self.sigma_ema * self._ema_weight
-        self._ema_weight = decay * self._ema_weight + (1 - decay)
-        self.sigma_ema = (decay * prev + (1 - decay) * sigma) / self._ema_weight
+        self.sigma_ema, self._ema_weight = _ema_step(self.sigma_ema, self._ema_weight, sigma,
+                                                     self.threshold.halflife)
 
     def wants_expert(self) -> bool:
         """The literal rules' test: sigma >= eps (or no sigma yet)."""
@@ -233,10 +240,8 @@ class UgesSampler(Sampler):
         """``log u`` minus the moving level of the previous steps' ``log u``; then the level takes ``u`` in."""
         x = math.log(max(u, _MIN_SIGNAL))
         d = 0.0 if self.level is None else x - self.level
-        decay = 0.5 ** (1.0 / self.threshold.level_halflife)
-        prev = 0.0 if self.level is None else self.level * self._level_weight
-        self._level_weight = decay * self._level_weight + (1 - decay)
-        self.level = (decay * prev + (1 - decay) * x) / self._level_weight
+        self.level, self._level_weight = _ema_step(self.level, self._level_weight, x,
+                                                   self.threshold.level_halflife)
         return d
 
     def _choose(self, probe: Probe | None):

@@ -126,8 +126,8 @@ def worker_label() -> str:
 # --------------------------------------------------------------------------- what is on disk
 
 
-def _plain(d: Any) -> Any:
-    """JSON round trip: what a saved config holds for the same data."""
+def json_round_trip(d: Any) -> Any:
+    """JSON round trip: what a saved config (or a manifest entry) holds for the same data."""
     return json.loads(to_json(d))
 
 
@@ -149,7 +149,7 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
             raise UgesError(f"{cfg_path} is not readable JSON ({type(exc).__name__}); "
                             f"remove {out} to train that cell again") from None
         # Options left to the learner's default (None, algo "auto") are resolved in config.json.
-        want = {k: v for k, v in _plain(asdict(cfg)).items()
+        want = {k: v for k, v in json_round_trip(asdict(cfg)).items()
                 if v is not None and not (k == "algo" and v == "auto")}
         # Options this cell's sampler does not read (another UGES rule for a naive cell) change nothing.
         ignored = set(RESUMABLE_CHANGES) | options_without_effect(cfg.sampler)
@@ -183,11 +183,8 @@ def _check_matched_target(run: RunDir, cfg: TrainConfig, saved: dict[str, Any], 
     if not recorded or target is None:
         return
 
-    def run_dir_of(sampler: str) -> Path:
-        return run.train_dir(replace(cfg, sampler=sampler, name=None).run_name(cfg.dataset))
-
     try:
-        now = matched_values(cfg, run_dir_of)
+        now = matched_values(cfg, lambda sampler: run.train_dir(cfg.sibling_run_name(sampler, cfg.dataset)))
     except UgesError:
         now = {}  # the target is gone or not trained yet: what this control matched no longer exists
     if now != recorded:

@@ -14,17 +14,15 @@ bits of a dataset do not depend on which process made it or when.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from uges_cli.commands.executors.cell import (CellMessage, CellOutcome, CellTask, Emit, one_line, run_cell,
-                                              set_threads, worker_label)
+from uges_cli.commands.executors.cell import (CellMessage, CellOutcome, CellTask, Emit, json_round_trip, one_line,
+                                              run_cell, set_threads, worker_label)
 from uges_cli.commands.executors.storage import check_token
 from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.fsutil import to_json
 from uges_cli.runs import RunDir
 
 
@@ -60,11 +58,6 @@ class DatasetTask:
         return 1 if str(getattr(self.config, "device", "") or "").startswith("cuda") else 0
 
 
-def _plain(d: Any) -> Any:
-    """JSON round trip: what a manifest entry holds for the same data."""
-    return json.loads(to_json(d))
-
-
 def _manifest_config(run: RunDir, command: str, dataset_dir: str) -> dict[str, Any] | None:
     """The config of the latest manifest entry of ``command`` that wrote ``dataset_dir``."""
     found = None
@@ -84,7 +77,7 @@ def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None
     if not (run.path / rel).exists():
         return None
     recorded = _manifest_config(run, command, rel)
-    want = _plain(asdict(cfg))
+    want = json_round_trip(asdict(cfg))
     if recorded is None:
         raise UgesError(f"dataset {run.path / rel} exists but this run's manifest has no {command} entry for it; "
                         f"use another --run-dir")
