@@ -186,3 +186,26 @@ def test_messages_come_in_order_before_the_outcome():
     graph.finish = recording_finish
     ex._run(graph, lambda m: seen.append((m.status, m.cell)), None)
     assert seen == [("start", 0), ("done", 0), ("outcome", 0), ("start", 1), ("done", 1), ("outcome", 1)]
+
+
+def test_a_ready_dataset_runs_in_the_driver_while_no_slot_is_warm_for_it(monkeypatch):
+    from uges_cli.commands.executors import ray_backend
+    from uges_cli.commands.executors.ray_slots import SlotPool, _Handle
+    from uges_cli.commands.executors.tasks import DatasetTask
+
+    started = []
+    monkeypatch.setattr(ray_backend.HeadStart, "start", classmethod(lambda cls, task: started.append(task) or task))
+    cell = types.SimpleNamespace(index=5, threads=1, gpus=0)  # a cell: always on Ray
+    mix = DatasetTask(index=2, run_path="/run", kind="mix", label="mix", config=types.SimpleNamespace(name="m"),
+                      threads=1)
+    pool = SlotPool(ray=None, local=True, on_message=lambda m: None)
+    pool.waiting = [cell, mix]
+    pool.slots = [_Handle(actor=None, shape=(1, 0), starting="warming")]
+    assert RayExecutor._head_while_cold(pool) is mix  # the slot is still warming: the driver makes the mix
+    assert pool.waiting == [cell] and started == [mix]
+
+    pool.waiting = [mix]
+    pool.slots[0].starting = None  # warm and idle: the mix goes to it
+    assert RayExecutor._head_while_cold(pool) is None and pool.waiting == [mix]
+    pool.slots[0].task = cell  # warm but busy
+    assert RayExecutor._head_while_cold(pool) is mix

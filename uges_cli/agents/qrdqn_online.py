@@ -91,6 +91,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from uges_cli.allocator import keep_freed_memory
 from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
@@ -142,6 +143,8 @@ class _SOATrainer(OnlineTrainer):
         self.env_id = env_id or cfg.env
         self.n_actions = int(self.env.action_space.n)
         self.image = len(self.obs_shape) == 3
+        if not self.image:  # vector observations: freed step memory is kept (see uges_cli.allocator)
+            keep_freed_memory()
         self.attempt = 0  # fresh starts after an overshoot (see after_step)
         self.lcfg = self.attempt_config(0)
         self.learner = DiscreteCQLLearner(self.obs_shape, self.n_actions, self.lcfg)

@@ -42,6 +42,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from uges_cli.allocator import keep_freed_memory
 from uges_cli.algos.factory import algo_for, make_learner
 from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
@@ -202,6 +203,8 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
 
     sampler = build_sampler(cfg, soa_pool, data.roles.expert, episode_of=data.transitions.episode,
                             rewards=data.transitions.rewards, run_dir_of=run_dir_of)
+    if data.observations.ndim == 2:  # vector observations: freed step memory is kept (see uges_cli.allocator)
+        keep_freed_memory()
     torch.manual_seed(cfg.seed)
     learner = make_learner(cfg, tuple(data.observations.shape[1:]), reader.action_space)
     probe = make_probe(learner, data) if sampler.needs_probe else None

@@ -92,7 +92,12 @@ class HeadStart:
         first = graph.peek_ready()
         if not isinstance(first, DatasetTask):
             return None
-        head = cls(graph.next_ready())
+        return cls.start(graph.next_ready())
+
+    @classmethod
+    def start(cls, task: DatasetTask) -> "HeadStart":
+        """Start ``task`` in a thread of the driver."""
+        head = cls(task)
         head.thread.start()
         return head
 

@@ -10,8 +10,9 @@ complete (:class:`uges_cli.grid_order.TaskGraph`), and collects the slots'
 messages. Without an address, the command starts a private Ray instance sized
 ``jobs x threads`` CPUs (no dashboard, no usage statistics, a small object
 store), starts its slots as soon as it is up (they warm up, one after
-another, while the first dataset is made in this process) and shuts it all
-down at the end. With one, it connects
+another, while the first dataset is made in this process, and so is any
+dataset that is ready before a slot is warm for it) and shuts it all down at
+the end. With one, it connects
 to that cluster, asks for slots as the ready tasks need them (an autoscaler
 sees the demand), gives them back when no task left needs their shape, and
 leaves the cluster running.
@@ -37,6 +38,7 @@ from uges_cli.commands.executors.base import Executor, HeadStart, OnMessage
 from uges_cli.commands.executors.cell import one_line
 from uges_cli.commands.executors.ray_slots import STOP_GRACE_S, SlotPool, shape_of
 from uges_cli.commands.executors.storage import check_token
+from uges_cli.commands.executors.tasks import DatasetTask
 
 MISSING = 'the ray executor needs Ray, an optional extra: pip install "uges[ray]"'
 #: Seconds to wait for the storage probes. A probe needs a fresh worker process that imports uges
@@ -159,11 +161,11 @@ class RayExecutor(Executor):
         head = HeadStart.begin(graph) if self._local else None  # works while the local instance starts
         try:
             self._connect()
-            self._run(graph, on_message, head)
         except BaseException:
             if head is not None:  # the driver's own task ends (complete, failed, or interrupted) before the error goes up
                 head.stop()
             raise
+        self._run(graph, on_message, head)
 
     def _run(self, graph: Any, on_message: OnMessage, head: HeadStart | None) -> None:
         ray = self.ray
@@ -173,6 +175,8 @@ class RayExecutor(Executor):
                 if head is not None and head.pump(graph, on_message):
                     head = None
                 self._take(graph, pool, head)
+                if head is None and self._local:
+                    head = self._head_while_cold(pool)
                 pool.size(*self._demand(graph, pool, head))
                 pool.assign()
                 refs = pool.refs()
@@ -193,10 +197,28 @@ class RayExecutor(Executor):
                     head.wait()
                     head.pump(graph, on_message)
         except BaseException:  # Ctrl-C, or the driver's own failure: the tasks on Ray unwind, then their slots end
+            if head is not None:
+                head.stop()
             pool.stop_all(STOP_GRACE_S)
             raise
         finally:
             pool.stop_all()
+
+    @staticmethod
+    def _head_while_cold(pool: SlotPool) -> HeadStart | None:
+        """The oldest waiting dataset task, started in the driver, when no warm slot is free for it.
+
+        On this command's own instance the slots warm up one after another for
+        seconds; a collection or mix that is ready meanwhile runs here, as the
+        first dataset did, instead of waiting (the driver holds one of the
+        instance's task places while it does: see :meth:`_take`). Cells always
+        run on Ray.
+        """
+        for task in pool.waiting:
+            if isinstance(task, DatasetTask) and not pool.has_warm_idle(shape_of(task)):
+                pool.waiting.remove(task)
+                return HeadStart.start(task)
+        return None
 
     def _take(self, graph: Any, pool: SlotPool, head: HeadStart | None) -> None:
         """Take ready tasks from the graph for the slots.

@@ -261,6 +261,10 @@ class SlotPool:
             slot.task, slot.last_step = task, getattr(task, "kind", "train")
             slot.running = slot.actor.run.remote(task)
 
+    def has_warm_idle(self, shape: Shape) -> bool:
+        """Whether a slot of ``shape`` is warm and has no task."""
+        return any(s.starting is None and s.task is None and s.shape == shape for s in self.slots)
+
     def busy(self) -> int:
         return sum(s.task is not None for s in self.slots)
 
