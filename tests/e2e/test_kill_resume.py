@@ -232,3 +232,33 @@ def test_uges_run_smoke_killed_then_rerun(tmp_path):
     uges("run", str(SMOKE), *RUN_SET, "--run-dir", str(run))
     assert _temps(run) == []
     assert_same_run(ref, run, skip=("manifest.json", "recipe.json"))
+
+
+def _drop_manifest_entries(run: Path, command: str) -> None:
+    manifest = run / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["entries"] = [e for e in m["entries"] if e.get("command") != command]
+    manifest.write_text(json.dumps(m))
+
+
+def test_uges_run_keeps_a_mix_written_but_not_yet_recorded(tmp_path):
+    """Interrupted between writing a mix and recording it in the manifest: the rerun keeps that
+    mix (its own metadata shows it is this mix) and records it; a foreign dataset under the
+    mix's name is still refused."""
+    run = tmp_path / "run"
+    uges("run", str(SMOKE), *RUN_SET, "--run-dir", str(run))
+    mix = next((run / "datasets").glob("mix*"))
+    before = (mix / "data" / "main_data.hdf5").read_bytes()
+    _drop_manifest_entries(run, "mix")
+    r = uges("run", str(SMOKE), *RUN_SET, "--run-dir", str(run))
+    assert "skipped" in r.stderr
+    entries = json.loads((run / "manifest.json").read_text())["entries"]
+    assert any(e["command"] == "mix" and e["outputs"]["dataset"] == f"datasets/{mix.name}" for e in entries)
+    assert (mix / "data" / "main_data.hdf5").read_bytes() == before  # kept as it was
+
+    import shutil
+    shutil.rmtree(mix)
+    shutil.copytree(run / "datasets" / "soa-v0", mix)  # something else under the mix's name
+    _drop_manifest_entries(run, "mix")
+    r = uges("run", str(SMOKE), *RUN_SET, "--run-dir", str(run), check=False)
+    assert r.returncode == 1 and "already exists" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]

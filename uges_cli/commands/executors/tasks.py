@@ -68,7 +68,10 @@ def _manifest_config(run: RunDir, command: str, dataset_dir: str) -> dict[str, A
 
 
 def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None:
-    """``"done"`` if the dataset exists with this config, None if it does not exist.
+    """``"done"`` if the dataset exists with this config, None if it is to be made.
+
+    None also for a mix on disk that the manifest does not record (a run interrupted
+    between writing it and recording it): ``mix`` keeps it if it is exactly this mix.
 
     Raises:
         UgesError: it exists but was made with another config (or outside this run).
@@ -79,6 +82,10 @@ def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None
     recorded = _manifest_config(run, command, rel)
     want = json_round_trip(asdict(cfg))
     if recorded is None:
+        if command == "mix":
+            # Written, then interrupted before the manifest recorded it: mix() keeps it and records it
+            # when its own metadata shows exactly this mix, and refuses anything else under that name.
+            return None
         raise UgesError(f"dataset {run.path / rel} exists but this run's manifest has no {command} entry for it; "
                         f"use another --run-dir")
     diff = sorted(k for k in set(recorded) | set(want)
