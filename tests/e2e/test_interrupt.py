@@ -38,8 +38,11 @@ def _interrupted(args: list[str], marker, within: float = 300) -> tuple[int, str
     Returns the exit code, the output, and the seconds from SIGINT to exit; asserts
     that no process of the group outlives the command for long.
     """
+    # SIGINT as a terminal's foreground job has it: a test run started in the background by a
+    # script inherits SIGINT ignored (POSIX shells do that), and so would the command.
     proc = subprocess.Popen([*UGES, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=_env(), start_new_session=True)
+                            env=_env(), start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + within
         while not marker():
