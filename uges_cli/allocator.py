@@ -48,8 +48,8 @@ USER_SETTINGS = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP
 def user_tuned_malloc(environ: Mapping[str, str] = os.environ) -> bool:
     """Whether the environment sets glibc's trim or mmap behaviour itself (then uges leaves it)."""
     tunables = environ.get("GLIBC_TUNABLES", "")
-    return any(k in environ for k in USER_SETTINGS) or any(
-        f"glibc.malloc.{name}" in tunables for name in ("trim_threshold", "mmap_threshold", "top_pad", "mmap_max"))
+    # MALLOC_TRIM_THRESHOLD_ is glibc.malloc.trim_threshold in GLIBC_TUNABLES, and so on.
+    return any(k in environ or f"glibc.malloc.{k[len('MALLOC_'):-1].lower()}" in tunables for k in USER_SETTINGS)
 
 
 def keep_freed_memory() -> bool:

@@ -215,7 +215,7 @@ class RayExecutor(Executor):
         run on Ray.
         """
         for task in pool.waiting:
-            if isinstance(task, DatasetTask) and not pool.has_warm_idle(shape_of(task)):
+            if isinstance(task, DatasetTask) and pool.warm_idle(shape_of(task)) is None:
                 pool.waiting.remove(task)
                 return HeadStart.start(task)
         return None

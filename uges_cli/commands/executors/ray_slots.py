@@ -253,17 +253,16 @@ class SlotPool:
     def assign(self) -> None:
         """Hand waiting tasks, oldest first, to idle warm slots of their shape."""
         for task in list(self.waiting):
-            slot = next((s for s in self.slots if s.starting is None and s.task is None
-                         and s.shape == shape_of(task)), None)
+            slot = self.warm_idle(shape_of(task))
             if slot is None:
                 continue
             self.waiting.remove(task)
             slot.task, slot.last_step = task, getattr(task, "kind", "train")
             slot.running = slot.actor.run.remote(task)
 
-    def has_warm_idle(self, shape: Shape) -> bool:
-        """Whether a slot of ``shape`` is warm and has no task."""
-        return any(s.starting is None and s.task is None and s.shape == shape for s in self.slots)
+    def warm_idle(self, shape: Shape) -> _Handle | None:
+        """A slot of ``shape`` that is warm and has no task, if there is one."""
+        return next((s for s in self.slots if s.starting is None and s.task is None and s.shape == shape), None)
 
     def busy(self) -> int:
         return sum(s.task is not None for s in self.slots)
