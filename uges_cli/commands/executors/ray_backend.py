@@ -50,6 +50,9 @@ POLL_S = 0.5
 HEAD_POLL_S = 0.2
 #: Bytes of object store for a local instance (Ray's minimum is 75 MiB).
 LOCAL_OBJECT_STORE = 128 * 1024**2
+#: A local instance is this command's alone and has no dashboard, so nothing reads its metrics or
+#: its task events; collecting them took about 3% of a core (measured idle, with two actors).
+LOCAL_SYSTEM_CONFIG = {"enable_metrics_collection": False, "task_events_report_interval_ms": 0}
 
 
 def require_ray() -> None:
@@ -113,7 +116,8 @@ class RayExecutor(Executor):
                 if self.address:
                     ray.init(address=self.address, **quiet)
                 else:  # the tasks exchange only small messages: a small object store is enough
-                    ray.init(num_cpus=self.jobs * self.threads, object_store_memory=LOCAL_OBJECT_STORE, **quiet)
+                    ray.init(num_cpus=self.jobs * self.threads, object_store_memory=LOCAL_OBJECT_STORE,
+                             _system_config=LOCAL_SYSTEM_CONFIG, **quiet)
             except Exception as exc:
                 where = f"the Ray cluster at {self.address}" if self.address else "a local Ray instance"
                 why = one_line(exc).removeprefix("unexpected ")

@@ -8,18 +8,27 @@ created (while the run's first dataset is made), holds what one task declares
 and runs the tasks the driver hands it, one at a time, the way the ``--jobs``
 pool keeps its worker processes.
 
+A slot computes its tasks in a worker process of its own, the ``--jobs``
+pool's (:mod:`.worker_process`), not in the actor's process. A threaded
+actor's main thread wakes a hundred times a second and takes the GIL to look
+for signals, and a cell computing in the actor's other thread took 4% and 14%
+more CPU time than the same cell in a worker process (two sets of 10-12
+alternating runs on a 2-core machine; a plain thread waking as often cost a
+plain process 6%).
+
 The driver's side is :class:`SlotPool`: it starts slots for the tasks that need
 them (one kind of slot per resource shape), hands each task to an idle warm
 slot of its shape, collects the slots' messages, and gives slots back to the
 cluster when no task left needs their shape. A slot buffers the messages of
 the task it runs and hands them over when the driver asks (it is a threaded
-actor: ``drain`` answers while ``run`` works), so the driver takes a task's
+actor: ``drain`` answers while ``run`` relays), so the driver takes a task's
 last messages after its outcome, in order, and nothing is lost.
 """
 
 from __future__ import annotations
 
 import importlib
+import multiprocessing
 import threading
 import time
 import uuid
@@ -27,9 +36,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from uges_cli.commands.executors.base import interrupt_thread
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome, worker_label
-from uges_cli.commands.executors.tasks import WARM_MODULES, run_task
+from uges_cli.commands.executors.tasks import WARM_MODULES
+from uges_cli.commands.executors.worker_process import WorkerProcess, died_outcome
 
 #: A task whose slot died (its process or node lost) is handed to a fresh slot this many times, resuming.
 RETRIES_ON_WORKER_DEATH = 2
@@ -47,12 +56,14 @@ def shape_of(task: Any) -> Shape:
 
 
 class Slot:
-    """One Ray actor (made with ``max_concurrency=2``) that runs tasks one after another.
+    """One Ray actor (made with ``max_concurrency=2``) that runs tasks one after another in its worker process.
 
-    ``run`` works in one of the actor's threads while ``drain`` answers in the
-    other. Every task sets its own torch threads in the thread that computes
-    and seeds what it draws from, so a warm slot gives the same bits as a fresh
-    process.
+    ``run`` hands a task to the worker and relays its messages, in one of the
+    actor's threads, while ``drain`` answers in the other. The worker (forked
+    from the warm actor) is the ``--jobs`` pool's: every task sets its own
+    torch threads and seeds what it draws from, so a warm slot gives the same
+    bits as a fresh process. The worker inherits what Ray gave the actor (its
+    GPU, its thread count) and exits when the actor does.
     """
 
     def __init__(self) -> None:
@@ -62,37 +73,77 @@ class Slot:
                 importlib.import_module(name)
             except Exception:
                 pass
+        # The actor is its workers' fork server: it has imported what tasks use and computes nothing
+        # itself (torch starts no thread on import), so a fork of it starts warm, as the --jobs pool's
+        # workers do, without a second process importing it all again. The worker never calls into
+        # Ray (its threads are not in the fork) and leaves with os._exit, not through Ray's exit hooks.
+        self._ctx = multiprocessing.get_context("fork")
+        self._worker: WorkerProcess | None = self._fresh_worker()
         self.warm_s = time.perf_counter() - t0
         self._lock = threading.Lock()
         self._messages: list[CellMessage] = []
-        self._running: threading.Thread | None = None  # the thread of the task it runs
         self._ended = threading.Event()
+        self._ended.set()
+
+    def _fresh_worker(self) -> WorkerProcess:
+        worker = WorkerProcess.start(self._ctx)
+        worker.wait_ready()
+        return worker
 
     def ready(self) -> tuple[str, float]:
         """Where the slot runs (``host pid N``) and the seconds its imports took: answered once it is warm."""
         return worker_label(), self.warm_s
 
     def run(self, task: Any) -> CellOutcome:
-        """Run one task; its messages wait for :meth:`drain`."""
+        """Run one task in the worker; its messages wait for :meth:`drain`."""
         self._ended.clear()
-        self._running = threading.current_thread()
         try:
-            return run_task(task, self._put)
+            worker = self._assign(task)
+            while True:
+                try:
+                    item = worker.conn.recv()
+                except (EOFError, OSError):  # it died (or was stopped) before it reported an outcome
+                    worker.close()
+                    self._worker = None  # the next task, if any, gets a fresh one
+                    out = died_outcome(task.index, worker.step, worker.proc.exitcode)
+                    self._put(out.steps[-1])
+                    return out
+                if isinstance(item, CellOutcome):
+                    worker.task = None
+                    return item
+                if item.kind == "step":
+                    worker.step = item.step
+                self._put(item)
         finally:
-            self._running = None
             self._ended.set()
 
+    def _assign(self, task: Any) -> WorkerProcess:
+        """Hand ``task`` to the worker; a fresh one if it died while idle (killed from outside)."""
+        worker = self._worker
+        if worker is not None and worker.proc.exitcode is None:
+            try:
+                worker.assign(task)
+                return worker
+            except OSError:  # it died just now
+                pass
+        if worker is not None:
+            worker.close()
+        worker = self._worker = self._fresh_worker()
+        worker.assign(task)
+        return worker
+
     def stop(self, timeout: float) -> bool:
-        """Interrupt the running task, as Ctrl-C would, and wait up to ``timeout`` s for it to unwind.
+        """Stop the running task, as Ctrl-C stops a ``--jobs`` worker's, and wait up to ``timeout`` s for it to unwind.
 
         The driver calls this when the run stops (Ctrl-C, or a dataset failed)
-        before it ends the slot, so the task removes its temporary files and
-        keeps its last checkpoint. True when no task is left running.
+        before it ends the slot: the worker gets SIGTERM, removes its temporary
+        files, keeps its last checkpoint and exits. True when no task is left running.
         """
-        thread = self._running
-        if thread is None:
+        if self._ended.is_set():
             return True
-        return interrupt_thread(thread, self._ended, timeout)
+        if self._worker is not None:
+            self._worker.terminate()
+        return self._ended.wait(timeout)
 
     def drain(self) -> list[CellMessage]:
         """The messages put since the last call, oldest first."""
