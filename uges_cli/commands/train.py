@@ -33,9 +33,8 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -43,13 +42,13 @@ import numpy as np
 import torch
 
 from uges_cli.allocator import keep_freed_memory
-from uges_cli.algos.factory import algo_for, make_learner
+from uges_cli.algos.factory import make_learner
 from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
-from uges_cli.config.train import (ALGOS, CONTINUOUS_ONLY, DISCRETE_ONLY, RESUMABLE_CHANGES, TrainConfig,
-                                    algo_defaults, options_without_effect)
+from uges_cli.config.train import (ALGOS, RESUMABLE_CHANGES, TrainConfig, algo_defaults,
+                                    options_without_effect)
 from uges_cli.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.evaluation import evaluate
@@ -61,7 +60,7 @@ from uges_cli.metrics_log import MetricsLog, median_steps_per_s, read_metrics
 from uges_cli.metrics_log import first_eval as first_eval_in
 from uges_cli.scoring import dataset_reference_scores
 from uges_cli.runs import TRAIN, RunDir, resolve_dataset
-from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED, SAMPLERS
+from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED
 from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
 from uges_cli.sampling.setup import build_sampler, matched_values, threshold_of
 
