@@ -1,8 +1,9 @@
 """One warm worker process and its pipe: where ``--jobs`` and each Ray slot compute their tasks.
 
-Workers come from a fork server that imported what a task uses once (see
-:data:`.tasks.WARM_MODULES`; no process forks after torch has started its
-thread pool), and each runs one task after another, so a task starts warm, in
+Workers are forked from a process that imported what a task uses once (see
+:data:`.tasks.WARM_MODULES`) and has computed nothing, so torch has started no
+thread pool in it: the ``--jobs`` pool's fork server, or a Ray slot's warm
+actor. Each runs one task after another, so a task starts warm, in
 milliseconds. Each worker reports on a pipe of its own (no lock shared with
 other workers), so a worker that crashes or is killed takes nothing else with
 it. Workers never see Ctrl-C (their owner stops them, cleanly, with SIGTERM)
