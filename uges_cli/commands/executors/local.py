@@ -16,7 +16,7 @@ from typing import Any
 from uges_cli.commands.executors.base import Executor, HeadStart, OnMessage
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome
 from uges_cli.commands.executors.tasks import run_task
-from uges_cli.commands.executors.worker_process import WorkerProcess, died_outcome, worker_context
+from uges_cli.commands.executors.worker_process import WorkerProcess, worker_context
 
 #: Seconds the driver waits for a message before it looks again (messages wake it at once).
 POLL_S = 1.0
@@ -131,22 +131,13 @@ class ProcessExecutor(Executor):
 
     @staticmethod
     def _receive(worker: WorkerProcess, graph: Any, workers: list[WorkerProcess], on_message: OnMessage) -> None:
-        try:
-            item = worker.conn.recv()
-        except (EOFError, OSError):  # the worker has ended and everything it sent is read
-            task = worker.task
-            worker.close()
+        item = worker.receive()
+        if worker.ended:  # it died under its task: that task fails, a fresh worker takes the next
             workers.remove(worker)
-            out = died_outcome(task.index, worker.step, worker.proc.exitcode)
-            on_message(out.steps[-1])
-            graph.finish(task.index, out)
-            return
+            on_message(item.steps[-1])
         if isinstance(item, CellOutcome):
-            worker.task = None
             graph.finish(item.cell, item)
             return
-        if item.kind == "step":
-            worker.step = item.step
         on_message(item)
 
 

@@ -38,7 +38,7 @@ from typing import Any, Callable
 
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome, worker_label
 from uges_cli.commands.executors.tasks import WARM_MODULES
-from uges_cli.commands.executors.worker_process import WorkerProcess, died_outcome
+from uges_cli.commands.executors.worker_process import WorkerProcess
 
 #: A task whose slot died (its process or node lost) is handed to a fresh slot this many times, resuming.
 RETRIES_ON_WORKER_DEATH = 2
@@ -100,19 +100,12 @@ class Slot:
         try:
             worker = self._assign(task)
             while True:
-                try:
-                    item = worker.conn.recv()
-                except (EOFError, OSError):  # it died (or was stopped) before it reported an outcome
-                    worker.close()
-                    self._worker = None  # the next task, if any, gets a fresh one
-                    out = died_outcome(task.index, worker.step, worker.proc.exitcode)
-                    self._put(out.steps[-1])
-                    return out
+                item = worker.receive()
+                if worker.ended:  # it died (or was stopped) under the task: the next task gets a fresh one
+                    self._worker = None
+                    self._put(item.steps[-1])
                 if isinstance(item, CellOutcome):
-                    worker.task = None
                     return item
-                if item.kind == "step":
-                    worker.step = item.step
                 self._put(item)
         finally:
             self._ended.set()

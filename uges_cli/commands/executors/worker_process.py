@@ -43,6 +43,7 @@ class WorkerProcess:
         self.task: Any = None  # the task it runs, None while idle
         self.step = "train"  # the step it is in, for the message when it dies
         self.terminated = False  # sent SIGTERM (once: a second one would cut its clean-up short)
+        self.ended = False  # its pipe closed: it exited (or was killed) and everything it sent is read
 
     @classmethod
     def start(cls, ctx: Any) -> "WorkerProcess":
@@ -60,6 +61,24 @@ class WorkerProcess:
     def assign(self, task: Any) -> None:
         self.task, self.step = task, getattr(task, "kind", "train")
         self.conn.send(task)
+
+    def receive(self) -> CellMessage | CellOutcome:
+        """The worker's next message, or its task's outcome.
+
+        When the worker ended without reporting one, the outcome is
+        :func:`died_outcome` and :attr:`ended` is True (the worker is closed).
+        """
+        try:
+            item = self.conn.recv()
+        except (EOFError, OSError):
+            self.close()
+            self.ended = True
+            return died_outcome(self.task.index, self.step, self.proc.exitcode)
+        if isinstance(item, CellOutcome):
+            self.task = None
+        elif item.kind == "step":
+            self.step = item.step
+        return item
 
     def terminate(self) -> None:
         """SIGTERM, once: the worker removes its temporary files, keeps its last checkpoint and exits."""
