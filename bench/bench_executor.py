@@ -11,7 +11,7 @@
 2. With ``--grid``, also ``--jobs N`` and ray on copies of the serial run's
    datasets (collect and mix skipped): the cells alone, against the serial
    run's whole time less its datasets.
-3. Ray's start-up cost: ``ray.init`` + ``ray.shutdown`` of the same local
+3. Ray's start-up cost: start + stop of the same local
    instance, alone (the ray run starts its first dataset while Ray starts),
    and what the ray run itself recorded in its manifest: how long its
    instance took to start and its warm actors to import uges and torch.
@@ -74,9 +74,10 @@ def datasets_only(src: Path, dest: Path) -> None:
 
 
 def ray_startup(cpus: int) -> float:
-    code = ("import time, ray; t = time.perf_counter(); "
-            f"ray.init(num_cpus={cpus}, include_dashboard=False, log_to_driver=False, logging_level='WARNING'); "
-            "ray.shutdown(); print(time.perf_counter() - t)")
+    """Seconds to start and stop the local instance ``uges run --executor ray`` starts (imports excluded)."""
+    code = ("import time, ray; from uges_cli.commands.executors.ray_local import LocalInstance; "
+            f"t = time.perf_counter(); instance = LocalInstance(ray, {cpus}); instance.start(); instance.stop(); "
+            "print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
     return float(out.stdout.strip().splitlines()[-1])
@@ -174,7 +175,7 @@ def main() -> None:
         if "ray" in grid and jobs in grid:
             print(f"  ray vs --jobs {args.jobs}, cells alone: {grid['ray'] / grid[jobs] - 1:+.1%}")
     if t_ray is not None:
-        print(f"  ray start-up (ray.init + shutdown of a {args.jobs}-CPU local instance, alone): {t_ray:.1f} s")
+        print(f"  ray start-up (start + stop of the {args.jobs}-CPU local instance, alone): {t_ray:.1f} s")
         print(f"  the ray run's own record: {executor_record(root / 'ray')}")
     if not all(same.values()):
         sys.exit("results differ between modes")

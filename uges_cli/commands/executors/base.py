@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import multiprocessing
 import queue
 import sys
 import threading
@@ -11,6 +12,7 @@ from typing import Any, Callable
 
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome, one_line
 from uges_cli.commands.executors.tasks import DatasetTask, run_task
+from uges_cli.commands.executors.worker_process import WorkerProcess
 
 OnMessage = Callable[[CellMessage], None]
 #: Seconds the driver waits for its own task to unwind after it is interrupted (it checkpoints and cleans up).
@@ -134,6 +136,102 @@ class HeadStart:
         if ended:
             graph.finish(self.task.index, self.outcome)
         return ended
+
+
+class ForkedHeadStart:
+    """A dataset task started at once in a process forked from the driver: :class:`HeadStart`'s interface.
+
+    For the Ray executor's first dataset, made while the driver starts a local
+    Ray instance (imports Ray, starts its processes, connects); it is forked
+    before Ray is connected, so it holds none of Ray's state. In a thread
+    of the driver that dataset shared Python's lock with that work: a thread
+    spinning in Python alone got 72% of its speed while ``import ray`` ran, 71%
+    while the instance's processes started (Ray's client holds the lock while
+    it waits on them) and 57% during ``ray.init``, and the demo's first
+    collection took 14.8-17.3 s instead of 11.4 s. A fork of the driver starts
+    as fast as a thread (everything is imported; the driver has computed
+    nothing, so torch has no thread pool to lose) and has its own lock. It is a
+    ``--jobs`` worker (:class:`WorkerProcess`): it ignores Ctrl-C, is stopped by
+    SIGTERM (its temporary files removed, its checkpoint kept) and exits with
+    the driver; it writes through its own ``sys.stdout``/``sys.stderr`` (another
+    thread of the driver may hold theirs at the fork). It runs one task and exits.
+    """
+
+    def __init__(self, task: DatasetTask, worker: WorkerProcess):
+        self.task = task
+        self.worker = worker
+        self.messages: list[CellMessage] = []
+        self.outcome: CellOutcome | None = None
+
+    @classmethod
+    def begin(cls, graph: Any) -> "ForkedHeadStart | None":
+        """Take the graph's first ready task and start it in a fork, if it is a dataset task (cells run on workers)."""
+        first = graph.peek_ready()
+        if not isinstance(first, DatasetTask):
+            return None
+        return cls.start(graph.next_ready())
+
+    @classmethod
+    def start(cls, task: DatasetTask) -> "ForkedHeadStart":
+        """Start ``task`` in a process forked from this one."""
+        worker = WorkerProcess.start(multiprocessing.get_context("fork"), fresh_stdio=True)
+        worker.assign(task)
+        return cls(task, worker)
+
+    def _read(self, timeout: float | None) -> None:
+        """Take what the worker sends until its outcome comes, or for up to ``timeout`` s (None: until then)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.outcome is None:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not self.worker.conn.poll(left):
+                return
+            item = self.worker.receive()
+            if isinstance(item, CellOutcome):
+                if self.worker.ended:  # it died (or was stopped) without an outcome: say so, as --jobs does
+                    self.messages.append(item.steps[-1])
+                self.outcome = item
+            else:
+                self.messages.append(item)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait up to ``timeout`` seconds (None: until it ends) for the task to end; True once it has."""
+        self._read(timeout)
+        return self.outcome is not None
+
+    def stop(self, timeout: float = HEAD_STOP_S) -> None:
+        """End the task now (SIGTERM: it unwinds as a ``--jobs`` worker does) and wait up to ``timeout`` for it."""
+        if self.outcome is None:
+            self.worker.terminate()
+            deadline = time.monotonic() + timeout
+            while self.outcome is None and time.monotonic() < deadline:
+                self._read(min(0.5, max(0.0, deadline - time.monotonic())))
+        self._close()
+
+    def pump(self, graph: Any, on_message: OnMessage) -> bool:
+        """Pass on the worker's messages; when it has ended, give its outcome to ``graph``. True once ended."""
+        self._read(0)
+        messages, self.messages = self.messages, []
+        for msg in messages:
+            on_message(msg)
+        if self.outcome is None:
+            return False
+        self._close()
+        graph.finish(self.task.index, self.outcome)
+        return True
+
+    def _close(self) -> None:
+        """Let the worker exit (it has ended, or had its grace): asked, then killed if it does not."""
+        if self.worker.ended:
+            return
+        try:
+            self.worker.conn.send(None)
+        except OSError:
+            pass
+        self.worker.proc.join(5)
+        if self.worker.proc.exitcode is None:
+            self.worker.proc.kill()
+        self.worker.close()
+        self.worker.ended = True
 
 
 def interrupt_thread(thread: threading.Thread, ended: threading.Event, timeout: float) -> bool:

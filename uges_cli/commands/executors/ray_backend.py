@@ -8,11 +8,12 @@ GPU when they train on cuda), so Ray packs as many on each node as fit; the
 driver hands a task to an idle slot of its shape as soon as what it reads is
 complete (:class:`uges_cli.grid_order.TaskGraph`), and collects the slots'
 messages. Without an address, the command starts a private Ray instance sized
-``jobs x threads`` CPUs (no dashboard, no usage statistics, a small object
-store), starts its slots as soon as it is up (they warm up, one after
-another, while the first dataset is made in this process, and so is any
-dataset that is ready before a slot is warm for it) and shuts it all down at
-the end. With one, it connects
+``jobs x threads`` CPUs (no dashboard, no usage statistics, no monitors, a
+small object store: :mod:`.ray_local`) while the first dataset is made in a
+process forked from this one (:class:`.base.ForkedHeadStart`), starts its
+slots as soon as it is up (they warm up one after another; a dataset that is
+ready before a slot is warm for it is made in a thread of this process) and
+shuts it all down at the end. With one, it connects
 to that cluster, asks for slots as the ready tasks need them (an autoscaler
 sees the demand), gives them back when no task left needs their shape, and
 leaves the cluster running.
@@ -26,7 +27,6 @@ resuming from its last checkpoint, to the same result.
 
 from __future__ import annotations
 
-import logging
 import os
 import sys
 import time
@@ -34,8 +34,9 @@ from collections import Counter
 from typing import Any
 
 from uges_cli.errors import UgesError
-from uges_cli.commands.executors.base import Executor, HeadStart, OnMessage
+from uges_cli.commands.executors.base import Executor, ForkedHeadStart, HeadStart, OnMessage
 from uges_cli.commands.executors.cell import one_line
+from uges_cli.commands.executors.ray_local import QUIET, LocalInstance
 from uges_cli.commands.executors.ray_slots import STOP_GRACE_S, SlotPool, shape_of
 from uges_cli.commands.executors.storage import check_token
 from uges_cli.commands.executors.tasks import DatasetTask
@@ -48,11 +49,6 @@ PROBE_TIMEOUT_S = 300
 POLL_S = 0.5
 #: The same while a task runs in the driver's thread (its messages wait in a queue there).
 HEAD_POLL_S = 0.2
-#: Bytes of object store for a local instance (Ray's minimum is 75 MiB).
-LOCAL_OBJECT_STORE = 128 * 1024**2
-#: A local instance is this command's alone and has no dashboard, so nothing reads its metrics or
-#: its task events; collecting them took about 3% of a core (measured idle, with two actors).
-LOCAL_SYSTEM_CONFIG = {"enable_metrics_collection": False, "task_events_report_interval_ms": 0}
 
 
 def require_ray() -> None:
@@ -87,6 +83,7 @@ class RayExecutor(Executor):
         self.address = address
         self.ray: Any = None
         self._owns_connection = False
+        self._instance: LocalInstance | None = None
         self._local = False
         self.startup_s = 0.0
         self.cpus = 0
@@ -111,13 +108,12 @@ class RayExecutor(Executor):
         t0 = time.perf_counter()
         ray = self.ray = import_ray()
         if not ray.is_initialized():
-            quiet = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
             try:
                 if self.address:
-                    ray.init(address=self.address, **quiet)
-                else:  # the tasks exchange only small messages: a small object store is enough
-                    ray.init(num_cpus=self.jobs * self.threads, object_store_memory=LOCAL_OBJECT_STORE,
-                             _system_config=LOCAL_SYSTEM_CONFIG, **quiet)
+                    ray.init(address=self.address, include_dashboard=False, **QUIET)
+                else:
+                    self._instance = LocalInstance(ray, self.jobs * self.threads)
+                    self._instance.start()
             except Exception as exc:
                 where = f"the Ray cluster at {self.address}" if self.address else "a local Ray instance"
                 why = one_line(exc).removeprefix("unexpected ")
@@ -128,8 +124,12 @@ class RayExecutor(Executor):
 
     def __exit__(self, *exc: object) -> None:
         if self._owns_connection and self.ray is not None:
-            self.ray.shutdown()  # stops the instance this command started; only disconnects from a cluster
+            if self._instance is not None:  # the instance this command started: ended
+                self._instance.stop()
+            else:  # a cluster: only disconnected
+                self.ray.shutdown()
         self._owns_connection = False
+        self._instance = None
 
     def describe_plan(self) -> str:
         where = (f"the Ray cluster at {self.address}" if self.address
@@ -162,7 +162,9 @@ class RayExecutor(Executor):
                 raise UgesError(problem)
 
     def run(self, graph: Any, on_message: OnMessage) -> None:
-        head = HeadStart.begin(graph) if self._local else None  # works while the local instance starts
+        # The first dataset works while the local instance starts, in a fork (Ray's start would share this
+        # process's Python lock with it); Ray is not connected yet, so the fork holds none of its state.
+        head = ForkedHeadStart.begin(graph) if self._local else None
         try:
             self._connect()
         except BaseException:
@@ -171,7 +173,7 @@ class RayExecutor(Executor):
             raise
         self._run(graph, on_message, head)
 
-    def _run(self, graph: Any, on_message: OnMessage, head: HeadStart | None) -> None:
+    def _run(self, graph: Any, on_message: OnMessage, head: HeadStart | ForkedHeadStart | None) -> None:
         ray = self.ray
         pool = self.pool = SlotPool(ray, self._local, on_message)
         try:
@@ -216,7 +218,9 @@ class RayExecutor(Executor):
         seconds; a collection or mix that is ready meanwhile runs here, as the
         first dataset did, instead of waiting (the driver holds one of the
         instance's task places while it does: see :meth:`_take`). Cells always
-        run on Ray.
+        run on Ray. It runs in a thread: a fork of a process connected to Ray
+        can crash when it frees one of Ray's objects (seen as SIGSEGV), and
+        the driver's own thread only polls by then.
         """
         for task in pool.waiting:
             if isinstance(task, DatasetTask) and pool.warm_idle(shape_of(task)) is None:
@@ -224,7 +228,7 @@ class RayExecutor(Executor):
                 return HeadStart.start(task)
         return None
 
-    def _take(self, graph: Any, pool: SlotPool, head: HeadStart | None) -> None:
+    def _take(self, graph: Any, pool: SlotPool, head: HeadStart | ForkedHeadStart | None) -> None:
         """Take ready tasks from the graph for the slots.
 
         A private instance takes one per free slot, when it is free, so the
@@ -244,7 +248,7 @@ class RayExecutor(Executor):
             if free is not None:
                 free -= 1
 
-    def _demand(self, graph: Any, pool: SlotPool, head: HeadStart | None) -> tuple[Counter, Counter]:
+    def _demand(self, graph: Any, pool: SlotPool, head: HeadStart | ForkedHeadStart | None) -> tuple[Counter, Counter]:
         """Slots of each shape the run needs now (for tasks waiting and running), and wants (warm, ahead).
 
         A private instance wants one per task left (as many as it holds: they

@@ -46,9 +46,12 @@ class WorkerProcess:
         self.ended = False  # its pipe closed: it exited (or was killed) and everything it sent is read
 
     @classmethod
-    def start(cls, ctx: Any) -> "WorkerProcess":
+    def start(cls, ctx: Any, fresh_stdio: bool = False) -> "WorkerProcess":
+        """Start a worker from ``ctx``; ``fresh_stdio`` where it is forked from a process with other threads
+        (one of them may hold ``sys.stderr``'s lock at the fork: the worker writes through new objects)."""
         ours, theirs = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_worker_main, args=(theirs, os.getpid()), name="uges-worker", daemon=True)
+        proc = ctx.Process(target=_worker_main, args=(theirs, os.getpid(), fresh_stdio), name="uges-worker",
+                           daemon=True)
         proc.start()
         theirs.close()  # the worker holds the only other end: its exit ends the pipe
         return cls(proc, ours)
@@ -138,10 +141,12 @@ def _start_deaf_to_ctrl_c(start: Any) -> None:
         signal.signal(signal.SIGINT, old)
 
 
-def _worker_main(conn: Any, owner_pid: int) -> None:
+def _worker_main(conn: Any, owner_pid: int, fresh_stdio: bool = False) -> None:
     """A worker process: run the tasks its owner sends, one at a time, until it sends None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver decides what Ctrl-C stops
     signal.signal(signal.SIGTERM, _exit_on_term)
+    if fresh_stdio:
+        _fresh_stdio()
     threading.Thread(target=_exit_with_owner, args=(owner_pid,), daemon=True).start()
     while True:
         try:
@@ -154,6 +159,15 @@ def _worker_main(conn: Any, owner_pid: int) -> None:
             conn.send(_PING)
             continue
         conn.send(run_task(task, conn.send))
+
+
+def _fresh_stdio() -> None:
+    """New ``sys.stdout`` and ``sys.stderr`` on the same file descriptors (their locks are new, and free)."""
+    for name, fd in (("stdout", 1), ("stderr", 2)):
+        try:
+            setattr(sys, name, open(fd, "w", buffering=1, closefd=False, errors="backslashreplace"))
+        except OSError:  # no such descriptor (a daemon): keep what there is
+            pass
 
 
 def _exit_on_term(signum: int, frame: Any) -> None:
