@@ -66,7 +66,23 @@ class Executor:
         return f"{self.name}: {self.describe_plan()}"
 
 
-class HeadStart:
+class _FirstDataset:
+    """What both head starts share: how the first one is taken from the graph."""
+
+    @classmethod
+    def begin(cls, graph: Any) -> Any:
+        """Take the graph's first ready task and start it (``cls.start``), if it is a dataset task (cells run on
+        workers); None, and nothing taken, if it is not."""
+        if not isinstance(graph.peek_ready(), DatasetTask):
+            return None
+        return cls.start(graph.next_ready())
+
+    @classmethod
+    def start(cls, task: DatasetTask) -> Any:
+        raise NotImplementedError
+
+
+class HeadStart(_FirstDataset):
     """The first dataset task, run in a thread of the driver while the workers start.
 
     Starting workers (a fork server that imports torch, or a Ray instance) takes
@@ -87,14 +103,6 @@ class HeadStart:
         # running thread as stopped (CPython 3.11), and the driver must not take its task for ended.
         self.ended = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"uges-{task.kind}-{task.name}", daemon=True)
-
-    @classmethod
-    def begin(cls, graph: Any) -> "HeadStart | None":
-        """Take the graph's first ready task and start it here, if it is a dataset task (cells run on workers)."""
-        first = graph.peek_ready()
-        if not isinstance(first, DatasetTask):
-            return None
-        return cls.start(graph.next_ready())
 
     @classmethod
     def start(cls, task: DatasetTask) -> "HeadStart":
@@ -138,12 +146,13 @@ class HeadStart:
         return ended
 
 
-class ForkedHeadStart:
+class ForkedHeadStart(_FirstDataset):
     """A dataset task started at once in a process forked from the driver: :class:`HeadStart`'s interface.
 
     For the Ray executor's first dataset, made while the driver starts a local
-    Ray instance (imports Ray, starts its processes, connects); it is forked
-    before Ray is connected, so it holds none of Ray's state. In a thread
+    Ray instance (imports Ray, starts its processes, connects), where this
+    process has not imported Ray yet: it holds none of Ray's state (a fork of a
+    process that has run Ray can crash). In a thread
     of the driver that dataset shared Python's lock with that work: a thread
     spinning in Python alone got 72% of its speed while ``import ray`` ran, 71%
     while the instance's processes started (Ray's client holds the lock while
@@ -162,14 +171,6 @@ class ForkedHeadStart:
         self.worker = worker
         self.messages: list[CellMessage] = []
         self.outcome: CellOutcome | None = None
-
-    @classmethod
-    def begin(cls, graph: Any) -> "ForkedHeadStart | None":
-        """Take the graph's first ready task and start it in a fork, if it is a dataset task (cells run on workers)."""
-        first = graph.peek_ready()
-        if not isinstance(first, DatasetTask):
-            return None
-        return cls.start(graph.next_ready())
 
     @classmethod
     def start(cls, task: DatasetTask) -> "ForkedHeadStart":

@@ -163,8 +163,11 @@ class RayExecutor(Executor):
 
     def run(self, graph: Any, on_message: OnMessage) -> None:
         # The first dataset works while the local instance starts, in a fork (Ray's start would share this
-        # process's Python lock with it); Ray is not connected yet, so the fork holds none of its state.
-        head = ForkedHeadStart.begin(graph) if self._local else None
+        # process's Python lock with it) where this process has never imported Ray (as a `uges` command has
+        # not): a fork of a process that has run Ray before can crash (seen as SIGSEGV). Else in a thread.
+        head = None
+        if self._local:
+            head = (HeadStart if "ray" in sys.modules else ForkedHeadStart).begin(graph)
         try:
             self._connect()
         except BaseException:

@@ -6,10 +6,11 @@ its cluster-sized rates. A private instance has a fixed size (``jobs x
 threads`` CPUs, nothing to autoscale), sends no worker output to the driver
 (``log_to_driver=False``) and has no dashboard to read metrics or task events,
 so none of that is used. On a 2-core machine it is not free: measured with two
-idle actors, the two monitors took 1.2-1.4 s of CPU while the instance started
-(it started in 3.0-3.5 s instead of 4.3-5.3 s) and about 1 s a minute after;
-the slower raylet timers below halved the raylet's idle CPU (0.8 to 0.5 s a
-minute). That CPU is taken from the first dataset, which every cell waits for.
+idle actors, the two monitors took 1.0-1.5 s of CPU while the instance started
+(it started in 3.0-3.5 s without them, 4.1-5.3 s with) and about 1 s a minute
+after; the slower raylet timers below took the raylet's idle CPU from 0.8-1.0
+to 0.5 s a minute. That CPU is taken from the cells and from the first
+dataset, which every cell waits for.
 
 So the instance is started the way ``ray.init()`` starts one
 (``ray._private.node.Node``, head, with a reaper process that ends it if this
