@@ -221,18 +221,8 @@ class ForkedHeadStart(_FirstDataset):
         return True
 
     def _close(self) -> None:
-        """Let the worker exit (it has ended, or had its grace): asked, then killed if it does not."""
-        if self.worker.ended:
-            return
-        try:
-            self.worker.conn.send(None)
-        except OSError:
-            pass
-        self.worker.proc.join(5)
-        if self.worker.proc.exitcode is None:
-            self.worker.proc.kill()
-        self.worker.close()
-        self.worker.ended = True
+        """Let the worker exit (it has ended, or had its grace)."""
+        self.worker.retire(5.0)
 
 
 def interrupt_thread(thread: threading.Thread, ended: threading.Event, timeout: float) -> bool:

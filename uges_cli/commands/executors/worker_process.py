@@ -93,6 +93,20 @@ class WorkerProcess:
         self.proc.join()
         self.conn.close()
 
+    def retire(self, grace: float) -> None:
+        """Ask the idle worker to exit, kill it if it has not within ``grace`` s, and close it."""
+        if self.ended:
+            return
+        try:
+            self.conn.send(None)
+        except OSError:  # it has gone already
+            pass
+        self.proc.join(grace)
+        if self.proc.exitcode is None:
+            self.proc.kill()
+        self.close()
+        self.ended = True
+
 
 def died_outcome(cell: int, step: str, exitcode: int) -> CellOutcome:
     """The outcome of a worker that ended without reporting one."""
