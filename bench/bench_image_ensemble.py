@@ -2,7 +2,7 @@
 
     python bench/bench_image_ensemble.py [--images 1x48x48 2x100x100] [--critics 10]
         [--quantiles 200] [--hidden 64] [--batch 32] [--steps 20] [--repeats 5] [--threads 2]
-        [--no-d3rlpy]
+        [--no-d3rlpy] [--reference REV | --no-reference]
 
 Side by side in one run, for each image shape (M critics with one CNN each, the
 OffWorld authors' CNN, N quantiles, head ``--hidden``, batch B, 4 actions):
@@ -16,6 +16,11 @@ OffWorld authors' CNN, N quantiles, head ``--hidden``, batch B, 4 actions):
   head       the same learner with the CNN replaced by a stub that costs nothing
              (``HeadOnlyEncoder``): the time of the QR-DQN heads, targets, losses and
              Adam alone, so ``auto`` minus ``head`` is what the CNN costs
+  then, now  the whole learner step as it was at ``--reference`` (default b4bc50f, the
+             code this speed work started from: the commit before the image CNN changed)
+             and as it is in this checkout, each timed by ``image_step_timer.py`` in a
+             fresh process of its own, the old one reading ``git archive REV uges_cli``
+             (``--no-reference`` to skip; needs git and this repository's history)
   d3rlpy     ../shared/tools/d3rlpy-baseline --algo discrete-cql with the same M,
              N and batch (its default pixel encoder, the Nature-DQN CNN, one per
              member), on a synthetic uint8 dataset of that image shape written with
@@ -135,6 +140,32 @@ def d3rlpy_run(path: Path, a) -> float:
     return json.loads(out.strip().splitlines()[-1])["steps_per_s"]
 
 
+def reference_tree(rev: str, root: Path) -> Path:
+    """``uges_cli`` as it was at commit ``rev``, extracted under ``root``; returns the folder to put on
+    PYTHONPATH."""
+    repo = Path(__file__).resolve().parents[1]
+    dest = root / f"uges-{rev}"
+    dest.mkdir()
+    archive = subprocess.run(["git", "-C", str(repo), "archive", rev, "uges_cli"], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
+    return dest
+
+
+def process_run(code: Path, path: Path, spec: str, a) -> tuple[float, float]:
+    """(wall, CPU-time) steps/s of the learner in ``code`` (a folder holding ``uges_cli``), timed in a
+    fresh process by ``image_step_timer.py``."""
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    cmd = [sys.executable, str(Path(__file__).with_name("image_step_timer.py")), str(path), spec,
+           "--threads", str(a.threads), "--steps", str(a.steps), "--warmup", str(a.warmup),
+           "--critics", str(a.critics), "--quantiles", str(a.quantiles), "--hidden", *map(str, a.hidden),
+           "--batch", str(a.batch)]
+    out = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
+                     .stdout.strip().splitlines()[-1])
+    if not Path(out["code"]).resolve().is_relative_to(code.resolve()):
+        raise SystemExit(f"the timer imported {out['code']}, not the uges_cli under {code}")
+    return out["wall"], out["cpu"]
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--images", nargs="+", default=["1x48x48", "2x100x100"])
@@ -147,14 +178,21 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-d3rlpy", action="store_true")
+    p.add_argument("--reference", default="b4bc50f")
+    p.add_argument("--no-reference", action="store_true")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    variants = ["old", "fp32", "auto", "head"] + ([] if a.no_d3rlpy else ["d3rlpy"])
+    variants = (["old", "fp32", "auto", "head"] + ([] if a.no_reference else ["then", "now"])
+                + ([] if a.no_d3rlpy else ["d3rlpy"]))
     print(f"torch {torch.__version__}, {a.threads} threads, M={a.critics}, N={a.quantiles}, head {a.hidden}, "
           f"B={a.batch}, {a.steps} steps x {a.repeats} repeats; auto = "
           f"{DiscreteCQLConfig(precision='auto').precision} -> "
           f"{__import__('uges_cli.nets.precision', fromlist=['x']).resolve_compute_dtype('auto', 'cpu')}")
     with tempfile.TemporaryDirectory() as tmp:
+        trees = {} if a.no_reference else {"then": reference_tree(a.reference, Path(tmp)),
+                                            "now": Path(__file__).resolve().parents[1]}
+        if trees:
+            print(f"then = uges_cli at {a.reference}, now = this checkout; each in a fresh process")
         for spec in a.images:
             shape = tuple(int(x) for x in spec.split("x"))
             path = image_dataset(Path(tmp), shape)
@@ -165,6 +203,10 @@ def main() -> None:
                 for v in variants:
                     if v == "d3rlpy":
                         wall[v].append(d3rlpy_run(path, a))
+                    elif v in trees:
+                        w, c = process_run(trees[v], path, spec, a)
+                        wall[v].append(w)
+                        cpu[v].append(c)
                     else:
                         w, c = uges_run(data, v, a, shape)
                         wall[v].append(w)
@@ -178,6 +220,9 @@ def main() -> None:
                 print(f"  {v:>7} {med[v]:7.2f} {spread:>15} {c}")
             print(f"  fp32/old  wall {med['fp32'] / med['old']:.2f}x  cpu {cmed['fp32'] / cmed['old']:.2f}x")
             print(f"  auto/old  wall {med['auto'] / med['old']:.2f}x  cpu {cmed['auto'] / cmed['old']:.2f}x")
+            if trees:
+                print(f"  now/then  wall {med['now'] / med['then']:.2f}x  cpu {cmed['now'] / cmed['then']:.2f}x"
+                      f"  (the whole step against the code at {a.reference})")
             share = (1 / med["head"]) / (1 / med["auto"])
             print(f"  head share of an auto step (heads, targets, losses, Adam; wall): {100 * share:.0f}%; "
                   f"CNN: auto {1000 / med['auto'] - 1000 / med['head']:.1f} ms, "
