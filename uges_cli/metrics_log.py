@@ -32,6 +32,13 @@ class MetricsLog:
                 continue  # a line cut by the interruption
         atomic_write_text(self.path, "".join(k + "\n" for k in keep))
 
+    def record_at(self, kind: str, step: int) -> dict[str, Any] | None:
+        """The last ``kind`` record at ``step``, or None when there is none."""
+        if not self.path.exists():
+            return None
+        found = [r for r in read_metrics(self.path) if r.get("kind") == kind and r.get("step") == step]
+        return found[-1] if found else None
+
     def write(self, record: dict[str, Any]) -> None:
         """Append one record."""
         with open(self.path, "a") as f:

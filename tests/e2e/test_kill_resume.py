@@ -187,6 +187,16 @@ def test_train_killed_then_resumed_matches_including_metrics(sources, train_ref,
     assert_same_run(train_ref, run)
 
 
+def test_train_resumed_after_its_last_step_adds_nothing(sources, tmp_path):
+    # The state a kill leaves between the final checkpoint and the end of the command (the final
+    # evaluation may already be in metrics.jsonl): resuming reuses that evaluation, not a second line.
+    run = _copy_run(sources, tmp_path / "done")
+    uges(*TRAIN, "--run-dir", str(run))
+    finished = _copy_run(run, tmp_path / "finished")
+    uges(*TRAIN, "--resume", "--run-dir", str(run))
+    assert_same_run(finished, run)
+
+
 def test_train_killed_before_its_first_checkpoint_reruns_plainly(sources, train_ref, tmp_path):
     rng = random.Random(SEED + 2)
     ref = train_ref

@@ -210,6 +210,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     decisions = DecisionLog(out / DECISIONS_FILE, cfg.sampler, threshold_of(cfg).describe())
     log = MetricsLog(out / "metrics.jsonl")
     start = 0
+    final_eval_kept = None
     if checkpoint is not None:
         learner.load_state_dict(checkpoint["learner"])
         sampler.load_state_dict(json.loads(checkpoint["sampler"]))
@@ -217,6 +218,10 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         start = int(checkpoint["step"])
         log.truncate_after(start)
         decisions.resume_from(start)
+        if start >= cfg.steps:
+            # The final evaluation comes after the last checkpoint, so a run stopped after its
+            # last step may have written it already: reuse it rather than add a second line.
+            final_eval_kept = log.record_at("eval", cfg.steps)
     else:
         if restart:
             safe_rmtree(out, run.path / TRAIN)
@@ -262,7 +267,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         atomic_save(ckpt_path, lambda tmp: torch.save(state, tmp))
 
     first_eval = None
-    last_eval = None
+    last_eval = final_eval_kept
     live = open_loggers(cfg.loggers, out, run_name=name, config=resolved,
                         resume_step=start if checkpoint is not None else None)
     try:
