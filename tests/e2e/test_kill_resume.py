@@ -197,6 +197,18 @@ def test_train_resumed_after_its_last_step_adds_nothing(sources, tmp_path):
     assert_same_run(finished, run)
 
 
+def test_train_killed_then_resumed_in_a_moved_run_directory(sources, train_ref, tmp_path):
+    import shutil
+
+    run = _copy_run(sources, tmp_path / "here")
+    last = run / "train" / "t" / "last.pt"  # a checkpoint to resume from, not a folder to restart
+    assert killed([*TRAIN, "--run-dir", str(run)], last.exists, random.Random(SEED + 3), max_delay=0.0)
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.move(run, moved)
+    uges(*TRAIN, "--resume", "--run-dir", str(moved))
+    assert_same_run(train_ref, moved)
+
+
 def test_train_killed_before_its_first_checkpoint_reruns_plainly(sources, train_ref, tmp_path):
     rng = random.Random(SEED + 2)
     ref = train_ref

@@ -86,8 +86,11 @@ ProgressFn = Callable[[dict[str, Any]], None]
 def _comparable(d: dict[str, Any]) -> dict[str, Any]:
     # The name is the folder the checkpoint was found in, so it matches by construction; a run
     # started without --name saved name=None, and its resume names the folder explicitly.
-    # Options the run's sampler does not read cannot change its result.
-    ignored = set(RESUMABLE_CHANGES) | {"name"} | options_without_effect(d.get("sampler"))
+    # Options the run's sampler does not read cannot change its result. Where the dataset lies
+    # is not what it holds (dataset_hash is compared), so a run directory that was moved or
+    # copied elsewhere still resumes.
+    ignored = (set(RESUMABLE_CHANGES) | {"name", "dataset_path"}
+               | options_without_effect(d.get("sampler")))
     return {k: v for k, v in d.items() if k not in ignored}
 
 
