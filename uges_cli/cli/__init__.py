@@ -15,14 +15,18 @@ demo), on the app of :mod:`~uges_cli.cli.typer_app`; what they print is in
 
 from __future__ import annotations
 
+import signal
+
 # Importing the command modules registers their commands, in the order ``uges --help`` lists them.
 from uges_cli.cli import step_commands  # noqa: F401
 from uges_cli.cli import recipe_commands  # noqa: F401
 from uges_cli.cli.typer_app import app
+from uges_cli.interrupts import redeliver_when_dropped
 
 
 def main() -> None:
     """Console-script entry point."""
+    redeliver_when_dropped(KeyboardInterrupt, signal.SIGINT)  # a Ctrl-C that lands in a weakref callback still stops it
     app()
 
 

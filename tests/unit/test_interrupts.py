@@ -1,0 +1,121 @@
+"""An interruption that lands inside a ``__del__`` (or a weakref callback) still stops the process, quietly.
+
+Each check runs a short script in a fresh interpreter: the signal is sent while
+a ``__del__`` runs, so that its handler raises there, where Python cannot let
+an exception out. Every check also runs without the redelivery, to show that
+the fault it guards against is real on this Python.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+#: An object whose ``__del__`` sends SIGNUM to this process and runs until its handler has run (inside it).
+DROP_IN_DEL = """
+import os, signal, sys, time
+class DropsIt:
+    def __del__(self):
+        os.kill(os.getpid(), SIGNUM)
+        t = time.monotonic()
+        while time.monotonic() - t < 0.3:  # the handler runs at one of these instructions
+            pass
+"""
+
+
+def _run(script: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(script)], capture_output=True, text=True,
+                          timeout=60)
+
+
+@pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
+def test_ctrl_c_dropped_in_a_del_still_stops_the_command(redeliver):
+    script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGINT") + f"""
+from uges_cli.interrupts import redeliver_when_dropped
+if {redeliver}:
+    redeliver_when_dropped(KeyboardInterrupt, signal.SIGINT)
+try:
+    DropsIt()  # dropped at once: its __del__ runs here
+    time.sleep(3)
+    print("went on")
+except KeyboardInterrupt:
+    print("stopped")
+"""
+    r = _run(script)
+    if redeliver:
+        assert r.stdout.strip() == "stopped", r.stdout + r.stderr
+        assert "Exception ignored" not in r.stderr and "Traceback" not in r.stderr, r.stderr
+    else:  # Python alone loses the Ctrl-C, with a traceback
+        assert r.stdout.strip() == "went on" and "Exception ignored" in r.stderr, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
+def test_a_workers_sigterm_dropped_in_a_del_still_ends_its_task(redeliver):
+    # The worker's own loop, in this process's main thread, on a pipe whose other end is here.
+    script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGTERM") + f"""
+import multiprocessing
+from uges_cli.commands.executors import worker_process
+if not {redeliver}:
+    worker_process.redeliver_when_dropped = lambda *a: None
+
+def task_that_drops_it(task, emit):
+    DropsIt()
+    for _ in range(300):  # 3 s of work, in steps
+        time.sleep(0.01)
+    emit("went on")
+    return "done"
+
+worker_process.run_task = task_that_drops_it
+ours, theirs = multiprocessing.Pipe()
+ours.send("a task")
+ours.send(None)
+worker_process._worker_main(theirs, os.getppid())
+print("finished its task")
+"""
+    r = _run(script)
+    if redeliver:
+        assert r.returncode == 143, (r.returncode, r.stdout + r.stderr)
+        assert "finished" not in r.stdout and "Exception ignored" not in r.stderr, r.stdout + r.stderr
+    else:  # Python alone lets the worker run its task to the end, with a traceback
+        assert r.returncode == 0 and "finished its task" in r.stdout and "Exception ignored" in r.stderr, (
+            r.returncode, r.stdout + r.stderr)
+
+
+def test_a_worker_whose_owner_has_gone_ends_quietly():
+    # Its owner closed the pipe (the command exited): the worker's next report ends it without a traceback.
+    script = """
+import multiprocessing, os
+from uges_cli.commands.executors import worker_process
+
+def task(task, emit):
+    ours.close()
+    emit("progress")
+    print("went on")
+    return "done"
+
+worker_process.run_task = task
+ours, theirs = multiprocessing.Pipe()
+ours.send("a task")
+worker_process._worker_main(theirs, os.getppid())
+"""
+    r = _run(script)
+    assert r.returncode == 143, (r.returncode, r.stdout + r.stderr)
+    assert "went on" not in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
+
+
+def test_other_unraisable_exceptions_are_still_reported():
+    r = _run("""
+import signal
+from uges_cli.interrupts import redeliver_when_dropped
+redeliver_when_dropped(KeyboardInterrupt, signal.SIGINT)
+class Broken:
+    def __del__(self):
+        raise ValueError("a real bug")
+Broken()
+print("went on")
+""")
+    assert r.returncode == 0 and "went on" in r.stdout
+    assert "Exception ignored" in r.stderr and "a real bug" in r.stderr, r.stderr
