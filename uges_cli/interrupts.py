@@ -9,6 +9,8 @@ lost and the command would go on; a worker's SIGTERM (SystemExit) too, and the
 worker would run on into a closed pipe. :func:`redeliver_when_dropped` makes
 such an interruption quiet and sends the same signal again a moment later,
 from another thread, so that it lands after the callback.
+(:func:`uges_cli.commands.executors.base.interrupt_thread` does the same for the
+KeyboardInterrupt it raises in one of the command's worker threads.)
 """
 
 from __future__ import annotations
