@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -133,8 +134,6 @@ def sources(tmp_path_factory):
 
 
 def _copy_run(src: Path, dest: Path) -> Path:
-    import shutil
-
     shutil.copytree(src, dest)
     return dest
 
@@ -198,8 +197,6 @@ def test_train_resumed_after_its_last_step_adds_nothing(sources, tmp_path):
 
 
 def test_train_killed_then_resumed_in_a_moved_run_directory(sources, train_ref, tmp_path):
-    import shutil
-
     run = _copy_run(sources, tmp_path / "here")
     last = run / "train" / "t" / "last.pt"  # a checkpoint to resume from, not a folder to restart
     assert killed([*TRAIN, "--run-dir", str(run)], last.exists, random.Random(SEED + 3), max_delay=0.0)
@@ -278,7 +275,6 @@ def test_uges_run_keeps_a_mix_written_but_not_yet_recorded(tmp_path):
     assert any(e["command"] == "mix" and e["outputs"]["dataset"] == f"datasets/{mix.name}" for e in entries)
     assert (mix / "data" / "main_data.hdf5").read_bytes() == before  # kept as it was
 
-    import shutil
     shutil.rmtree(mix)
     shutil.copytree(run / "datasets" / "soa-v0", mix)  # something else under the mix's name
     _drop_manifest_entries(run, "mix")

@@ -34,9 +34,9 @@ def _run(script: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
 def test_ctrl_c_dropped_in_a_del_still_stops_the_command(redeliver):
     script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGINT") + f"""
-from uges_cli.interrupts import redeliver_when_dropped
+from uges_cli.interrupts import redeliver_when_dropped, send_signal
 if {redeliver}:
-    redeliver_when_dropped(KeyboardInterrupt, signal.SIGINT)
+    redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))
 try:
     DropsIt()  # dropped at once: its __del__ runs here
     time.sleep(3)
@@ -109,8 +109,8 @@ worker_process._worker_main(theirs, os.getppid())
 def test_other_unraisable_exceptions_are_still_reported():
     r = _run("""
 import signal
-from uges_cli.interrupts import redeliver_when_dropped
-redeliver_when_dropped(KeyboardInterrupt, signal.SIGINT)
+from uges_cli.interrupts import redeliver_when_dropped, send_signal
+redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))
 class Broken:
     def __del__(self):
         raise ValueError("a real bug")
@@ -119,3 +119,43 @@ print("went on")
 """)
     assert r.returncode == 0 and "went on" in r.stdout
     assert "Exception ignored" in r.stderr and "a real bug" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
+def test_ctrl_c_raised_in_a_thread_inside_its_del_still_stops_it(redeliver):
+    # How the command stops the thread that makes a dataset for it (interrupt_thread).
+    r = _run(f"""
+import threading, time
+from uges_cli.commands.executors import base
+if not {redeliver}:
+    base.redeliver_when_dropped = lambda *a: (lambda: None)
+inside, ended, how = threading.Event(), threading.Event(), []
+
+class DropsIt:
+    def __del__(self):
+        inside.set()
+        t = time.monotonic()
+        while time.monotonic() - t < 0.5:  # the exception is raised at one of these instructions
+            pass
+
+def task():
+    try:
+        DropsIt()
+        time.sleep(3)
+        how.append("went on")
+    except KeyboardInterrupt:
+        how.append("stopped")
+    ended.set()
+
+thread = threading.Thread(target=task)
+thread.start()
+inside.wait()
+base.interrupt_thread(thread, ended, 10)
+thread.join()
+print(how[0])
+""")
+    if redeliver:
+        assert r.stdout.strip() == "stopped", r.stdout + r.stderr
+        assert "Exception ignored" not in r.stderr, r.stderr
+    else:
+        assert r.stdout.strip() == "went on" and "Exception ignored" in r.stderr, r.stdout + r.stderr

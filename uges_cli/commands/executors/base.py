@@ -5,7 +5,6 @@ from __future__ import annotations
 import ctypes
 import multiprocessing
 import queue
-import sys
 import threading
 import time
 from typing import Any, Callable
@@ -13,6 +12,7 @@ from typing import Any, Callable
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome, one_line
 from uges_cli.commands.executors.tasks import DatasetTask, run_task
 from uges_cli.commands.executors.worker_process import WorkerProcess
+from uges_cli.interrupts import redeliver_when_dropped
 
 OnMessage = Callable[[CellMessage], None]
 #: Seconds the driver waits for its own task to unwind after it is interrupted (it checkpoints and cleans up).
@@ -232,31 +232,17 @@ def interrupt_thread(thread: threading.Thread, ended: threading.Event, timeout: 
     task unwinds as an interrupted serial run does: the atomic writers remove
     their temporary files, a training run keeps its last checkpoint. Where it
     lands in a callback that cannot raise (a weakref callback, a ``__del__``),
-    Python would drop it with a warning: it is raised again, after the
-    callback, until ``ended`` is set. True once it is.
+    it is raised again after the callback (:mod:`uges_cli.interrupts`), until
+    this returns. True once ``ended`` is set.
     """
     if ended.is_set():
         return True
-    dropped = threading.Event()
-    previous = sys.unraisablehook
-
-    def hook(unraisable: Any) -> None:
-        if threading.current_thread() is thread and isinstance(unraisable.exc_value, KeyboardInterrupt):
-            dropped.set()  # raised again from the caller's thread (raising here would be dropped too)
-            return
-        previous(unraisable)
-
-    sys.unraisablehook = hook
+    again = redeliver_when_dropped(KeyboardInterrupt, lambda: _raise_in(thread, KeyboardInterrupt), thread)
     try:
         _raise_in(thread, KeyboardInterrupt)
-        deadline = time.monotonic() + timeout
-        while not ended.wait(0.1) and time.monotonic() < deadline:
-            if dropped.is_set():
-                dropped.clear()
-                _raise_in(thread, KeyboardInterrupt)
+        return ended.wait(timeout)
     finally:
-        sys.unraisablehook = previous
-    return ended.is_set()
+        again()
 
 
 def _raise_in(thread: threading.Thread, exc_type: type[BaseException]) -> None:

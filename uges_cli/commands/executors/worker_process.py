@@ -26,7 +26,7 @@ from typing import Any
 
 from uges_cli.commands.executors.cell import CellMessage, CellOutcome
 from uges_cli.commands.executors.tasks import WARM_MODULES, run_task
-from uges_cli.interrupts import redeliver_when_dropped
+from uges_cli.interrupts import redeliver_when_dropped, send_signal
 
 #: What a worker answers with the same, once it runs (it was forked after the fork server's imports).
 _PING = "ping"
@@ -160,7 +160,7 @@ def _worker_main(conn: Any, owner_pid: int, fresh_stdio: bool = False) -> None:
     """A worker process: run the tasks its owner sends, one at a time, until it sends None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver decides what Ctrl-C stops
     signal.signal(signal.SIGTERM, _exit_on_term)
-    redeliver_when_dropped(SystemExit, signal.SIGTERM)  # a SIGTERM that lands in a weakref callback still ends it
+    redeliver_when_dropped(SystemExit, send_signal(signal.SIGTERM))  # a SIGTERM that lands in a weakref callback still ends it
     if fresh_stdio:
         _fresh_stdio()
     threading.Thread(target=_exit_with_owner, args=(owner_pid,), daemon=True).start()
