@@ -1,4 +1,4 @@
-"""glibc's default malloc thresholds against uges's (``uges_cli.allocator``), per learner step.
+"""glibc's default malloc thresholds against uges's (``uges_cli.nets.kernels.allocator``), per learner step.
 
     python bench/bench_allocator.py [--steps 100] [--repeats 3] [--threads 1]
                                     [--learners qrdqn image cql-sac]
@@ -31,7 +31,7 @@ CHILD = r"""
 import hashlib, json, resource, sys, time
 args = json.loads(sys.argv[1])
 if args["setting"] == "uges":
-    from uges_cli.allocator import keep_freed_memory
+    from uges_cli.nets.kernels.allocator import keep_freed_memory
     assert keep_freed_memory(), "mallopt refused"
 import numpy as np, torch
 torch.set_num_threads(args["threads"])

@@ -46,8 +46,8 @@ from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 from uges_cli.commands.collect import CollectConfig, collect
 from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.data.replay import ReplayData
-from uges_cli.nets.precision import cpu_has_fast_bf16
-from uges_cli.runs import RunDir
+from uges_cli.nets.kernels.precision import cpu_has_fast_bf16
+from uges_cli.run.run_dir import RunDir
 from uges_cli.sampling import Threshold, make_sampler
 
 BASELINE = Path(__file__).resolve().parents[2] / "shared" / "tools" / "d3rlpy-baseline"

@@ -75,7 +75,7 @@ def datasets_only(src: Path, dest: Path) -> None:
 
 def ray_startup(cpus: int) -> float:
     """Seconds to start and stop the local instance ``uges run --executor ray`` starts (imports excluded)."""
-    code = ("import time, ray; from uges_cli.commands.executors.ray_local import LocalInstance; "
+    code = ("import time, ray; from uges_cli.run.executors.ray_local import LocalInstance; "
             f"t = time.perf_counter(); instance = LocalInstance(ray, {cpus}); instance.start(); instance.stop(); "
             "print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,

@@ -187,7 +187,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {a.threads} threads, M={a.critics}, N={a.quantiles}, head {a.hidden}, "
           f"B={a.batch}, {a.steps} steps x {a.repeats} repeats; auto = "
           f"{DiscreteCQLConfig(precision='auto').precision} -> "
-          f"{__import__('uges_cli.nets.precision', fromlist=['x']).resolve_compute_dtype('auto', 'cpu')}")
+          f"{__import__('uges_cli.nets.kernels.precision', fromlist=['x']).resolve_compute_dtype('auto', 'cpu')}")
     with tempfile.TemporaryDirectory() as tmp:
         trees = {} if a.no_reference else {"then": reference_tree(a.reference, Path(tmp)),
                                             "now": Path(__file__).resolve().parents[1]}

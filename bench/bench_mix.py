@@ -61,7 +61,7 @@ def _imports():
     from uges_cli.commands.mix import MixConfig, mix
     from uges_cli.data.minari_read import open_dataset
     from uges_cli.data.minari_write import write_dataset
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     return gym, MixConfig, mix, open_dataset, write_dataset, RunDir
 

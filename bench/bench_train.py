@@ -29,7 +29,7 @@ from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.commands.collect import CollectConfig, collect
 from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.data.replay import ReplayData
-from uges_cli.runs import RunDir
+from uges_cli.run.run_dir import RunDir
 from uges_cli.sampling import Threshold, make_sampler
 
 BASELINE = Path(__file__).resolve().parents[2] / "shared" / "tools" / "d3rlpy-baseline"

@@ -6,7 +6,7 @@ import pygame
 import pytest
 from typer.testing import CliRunner
 
-from uges_cli import teleop
+from uges_cli.rollout import teleop
 from uges_cli.cli import app
 from uges_cli.data.minari_read import open_dataset
 from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, RIGHT
@@ -131,7 +131,7 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
 
     import gymnasium as gym
 
-    from uges_cli.rollout import episode_seed
+    from uges_cli.rollout.core import episode_seed
 
     if shutil.which("xdotool") is None:
         pytest.skip("xdotool is not installed (Debian: apt-get install xdotool); CI installs it")

@@ -34,7 +34,7 @@ def trained(tmp_path_factory) -> Path:
     from uges_cli.commands.collect import CollectConfig, collect
     from uges_cli.commands.mix import MixConfig, mix
     from uges_cli.commands.train import TrainConfig, train
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     run = RunDir(tmp_path_factory.mktemp("trained") / "run")
     collect(CollectConfig(policy="random", successful=2, seed=1, name="soa", env_options={"obs": "state"}), run)
@@ -126,7 +126,7 @@ def test_eval_bad_input(run_copy, tmp_path):
 
 
 def test_eval_mp4_needs_an_ffmpeg_backend(run_copy, tmp_path):
-    from uges_cli.video import mp4_available
+    from uges_cli.rollout.video import mp4_available
 
     mp4 = tmp_path / "x.mp4"
     r = invoke("eval", run_copy / "train" / "mix-naive-s0", "--episodes", 1, "--video", mp4)

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.commands.train import TrainConfig, read_metrics, train
-from uges_cli.runs import RunDir
+from uges_cli.run.run_dir import RunDir
 
 runner = CliRunner()
 TINY = ["--critics", "2", "--quantiles", "8", "--hidden", "32,32", "--batch-size", "16",

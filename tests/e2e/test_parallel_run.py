@@ -24,10 +24,10 @@ from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
-from uges_cli.commands.executors import ProcessExecutor, make_executor
-from uges_cli.commands.executors.cell import worker_label
-from uges_cli.recipes import load_recipe
-from uges_cli.runs import RunDir
+from uges_cli.run.executors import ProcessExecutor, make_executor
+from uges_cli.run.executors.cell import worker_label
+from uges_cli.run.recipes import load_recipe
+from uges_cli.run.run_dir import RunDir
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 #: A checkpoint at every log line, so that a cell killed mid-training has one to resume from.
@@ -176,7 +176,7 @@ def test_the_pool_runs_datasets_and_cells_two_at_a_time_in_two_processes(serial,
 def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
     ray = pytest.importorskip("ray")
     from uges_cli.errors import UgesError
-    from uges_cli.commands.executors.ray_backend import RayExecutor
+    from uges_cli.run.executors.ray_backend import RayExecutor
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)

@@ -19,9 +19,9 @@ from typer.testing import CliRunner
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
 from uges_cli.errors import UgesError
-from uges_cli.commands.executors import InProcessExecutor
-from uges_cli.recipes import load_recipe
-from uges_cli.runs import RunDir
+from uges_cli.run.executors import InProcessExecutor
+from uges_cli.run.recipes import load_recipe
+from uges_cli.run.run_dir import RunDir
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 runner = CliRunner()

@@ -1,4 +1,4 @@
-"""uges_cli.allocator: freed memory stays in the process, and user settings win."""
+"""uges_cli.nets.kernels.allocator: freed memory stays in the process, and user settings win."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from uges_cli.allocator import user_tuned_malloc
+from uges_cli.nets.kernels.allocator import user_tuned_malloc
 
 # Allocates and frees a 40 MB buffer (above glibc's largest dynamic mmap threshold, 32 MB, so by
 # default every allocation is a fresh mapping whose pages fault in again) and counts the page faults.
@@ -16,7 +16,7 @@ PROBE = r"""
 import json, resource, sys
 import numpy as np
 if sys.argv[1] == "tuned":
-    from uges_cli.allocator import keep_freed_memory
+    from uges_cli.nets.kernels.allocator import keep_freed_memory
     applied = keep_freed_memory()
 else:
     applied = None

@@ -4,9 +4,9 @@ chunked and autograd paths agree step for step."""
 import pytest
 import torch
 
-import uges_cli.nets.chunked as chunked
+import uges_cli.nets.kernels.chunked as chunked
 from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
-from uges_cli.nets.chunked import chunked_ensemble_mlp, default_chunk_rows
+from uges_cli.nets.kernels.chunked import chunked_ensemble_mlp, default_chunk_rows
 from uges_cli.nets.ensemble import VectorizedMLP
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -253,7 +253,7 @@ def test_cql_is_conservative_on_unseen_actions():
 
 
 def test_precision_sets_the_cnn_arithmetic_only_for_images():
-    from uges_cli.nets.precision import cpu_has_fast_bf16
+    from uges_cli.nets.kernels.precision import cpu_has_fast_bf16
 
     img = DiscreteCQLLearner((1, 48, 48), 4, DiscreteCQLConfig(n_critics=2, n_quantiles=4, hidden_sizes=(8,),
                                                                precision="bf16"))

@@ -18,9 +18,9 @@ SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 _SCENARIO = textwrap.dedent('''
     import dataclasses, json, os, sys, time
     from pathlib import Path
-    from uges_cli.commands.executors.base import ForkedHeadStart
-    from uges_cli.commands.executors.tasks import DatasetTask
-    from uges_cli.recipes import load_recipe
+    from uges_cli.run.executors.base import ForkedHeadStart
+    from uges_cli.run.executors.tasks import DatasetTask
+    from uges_cli.run.recipes import load_recipe
 
     smoke, run, mode = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
     assert "ray" not in sys.modules

@@ -5,8 +5,8 @@ from types import SimpleNamespace
 import pytest
 
 from uges_cli.errors import UsageError
-from uges_cli.grid_order import TaskGraph, matched_run, waves
-from uges_cli.recipes import loads_recipe
+from uges_cli.run.graph import TaskGraph, matched_run, waves
+from uges_cli.run.recipes import loads_recipe
 
 RECIPE = """
 [collect.soa]

@@ -6,8 +6,8 @@ import pickle
 import pytest
 import torch
 
-from uges_cli.checkpoints import CheckpointError, describe_file, load_checkpoint
-from uges_cli.textfiles import UnreadableFile, read_json, read_jsonl, read_text
+from uges_cli.storage.checkpoints import CheckpointError, describe_file, load_checkpoint
+from uges_cli.storage.textfiles import UnreadableFile, read_json, read_jsonl, read_text
 
 GOOD = {"format": 1, "step": 60, "config": "{}", "learner": {"w": torch.zeros(3)}, "sampler": "{}",
         "torch_rng": torch.get_rng_state()}

@@ -15,9 +15,11 @@ import textwrap
 import numpy as np
 import pytest
 
-from uges_cli import fs_space, fsutil
+from uges_cli.storage import space as fs_space
+
+from uges_cli.storage import atomic as fsutil
 from uges_cli.errors import DiskError, UgesError
-from uges_cli.fsutil import (
+from uges_cli.storage.atomic import (
     atomic_dir, atomic_save, atomic_write_json, atomic_write_text, disk_error, guard_writes, hdf5_room,
     release_reserve, reserve_space, write_failure,
 )
@@ -203,7 +205,7 @@ def test_real_full_disk_hdf5_is_refused_before_hdf5_writes(tiny_tmpfs):
     script = textwrap.dedent(f"""
         import h5py, numpy as np, sys
         from pathlib import Path
-        from uges_cli.fsutil import atomic_dir, reserve_space, hdf5_room
+        from uges_cli.storage.atomic import atomic_dir, reserve_space, hdf5_room
         from uges_cli.errors import DiskError
         data = np.zeros((4 * 2**20) // 8)
         try:

@@ -3,9 +3,9 @@
 import pytest
 
 from uges_cli.errors import UsageError
-from uges_cli.fsutil import safe_rmtree
-from uges_cli.names import MAX_NAME, check_name, safe_child
-from uges_cli.runs import safe_child as safe_child_from_runs
+from uges_cli.storage.atomic import safe_rmtree
+from uges_cli.storage.names import MAX_NAME, check_name, safe_child
+from uges_cli.run.run_dir import safe_child as safe_child_from_runs
 
 
 @pytest.mark.parametrize("name", [
@@ -86,7 +86,7 @@ def test_safe_rmtree_refuses_outside_root(tmp_path):
 
 
 def test_run_places_refuse_escaping_names(tmp_path):
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     run = RunDir(tmp_path / "run")
     assert run.train_dir("naive-s0") == tmp_path / "run" / "train" / "naive-s0"
@@ -104,7 +104,7 @@ def test_run_places_refuse_escaping_names(tmp_path):
 @pytest.mark.parametrize("content", [b"{not json", b"\x89PNG\r\n\x1a\n\x00", b"[1, 2]", b'{"entries": 3}'])
 def test_prepare_to_write_refuses_a_damaged_manifest_before_writing(tmp_path, content):
     from uges_cli.errors import UgesError
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     (tmp_path / "manifest.json").write_bytes(content)
     with pytest.raises(UgesError, match="manifest.json is not") as info:

@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from uges_cli import fs_temps
+from uges_cli.storage import temps as fs_temps
 from uges_cli.errors import UgesError
-from uges_cli.fs_temps import _host_tag
-from uges_cli.fsutil import (
+from uges_cli.storage.temps import _host_tag
+from uges_cli.storage.atomic import (
     WRITER_LOCK, atomic_dir, atomic_write_text, clean_stale_temps, exclusive_folder, folder_in_use,
     temp_prefix, writer_token,
 )
@@ -44,7 +44,7 @@ def test_killed_dataset_writer_is_cleaned_and_old_output_kept(tmp_path):
     (ds / "mix-v0" / "data" / "metadata.json").write_text("{}")
     _run_and_die(f"""
         from pathlib import Path
-        from uges_cli.fsutil import atomic_dir
+        from uges_cli.storage.atomic import atomic_dir
         with atomic_dir(Path({str(ds / 'mix-v0')!r}), force=True, what="dataset") as tmp:
             (tmp / "data").mkdir()
             (tmp / "data" / "main_data.hdf5").write_bytes(b"x" * 10000)
@@ -62,7 +62,7 @@ def test_ten_kills_leave_nothing_after_one_clean(tmp_path):
     for i in range(3):
         _run_and_die(f"""
             from pathlib import Path
-            from uges_cli.fsutil import atomic_dir, atomic_save
+            from uges_cli.storage.atomic import atomic_dir, atomic_save
             d = Path({str(tmp_path)!r})
             with atomic_dir(d / "datasets" / "m{i}-v0", what="dataset") as tmp:
                 atomic_save(d / "train" / "r" / "last.pt", lambda t: (open(t, "wb").write(b"half"), die()))
@@ -78,7 +78,7 @@ def test_live_writer_is_never_touched(tmp_path):
     script = textwrap.dedent(f"""
         import time
         from pathlib import Path
-        from uges_cli.fsutil import atomic_dir
+        from uges_cli.storage.atomic import atomic_dir
         with atomic_dir(Path({str(tmp_path / 'datasets' / 'live-v0')!r}), what="dataset") as tmp:
             (tmp / "part").write_text("being written")
             Path({str(ready)!r}).write_text("1")
@@ -149,7 +149,7 @@ def test_interrupted_swap_puts_the_old_output_back(tmp_path):
 def test_stale_text_temp_files_are_removed(tmp_path):
     _run_and_die(f"""
         import tempfile
-        from uges_cli.fsutil import temp_prefix
+        from uges_cli.storage.atomic import temp_prefix
         from pathlib import Path
         tempfile.mkstemp(prefix=temp_prefix(Path("manifest.json")), suffix=".tmp", dir={str(tmp_path)!r})
         die()
@@ -175,7 +175,7 @@ def test_a_folder_has_one_writer_and_a_dead_one_does_not_block(tmp_path):
     script = textwrap.dedent(f"""
         import time
         from pathlib import Path
-        from uges_cli.fsutil import exclusive_folder
+        from uges_cli.storage.atomic import exclusive_folder
         with exclusive_folder(Path({str(tmp_path)!r}), "training run"):
             Path({str(ready)!r}).write_text("1")
             time.sleep(60)

@@ -117,7 +117,7 @@ def test_killed_before_first_checkpoint_a_plain_rerun_works(run):
 
 def test_library_callers_get_the_same_guard(run):
     from uges_cli.errors import UsageError
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     with pytest.raises(UsageError, match="invalid training run name"):
         RunDir(run).train_dir("../../escape")

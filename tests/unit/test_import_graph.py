@@ -95,7 +95,7 @@ def test_the_graph_reader_sees_a_cycle_and_a_lazy_import(tmp_path):
     src = tmp_path / "mod.py"
     src.write_text("def f():\n    from uges_cli.envs import make\n    from .runs import RunDir\n")
     known = set(modules())
-    assert imports_of("uges_cli.x", src, known) == {"uges_cli.envs.make", "uges_cli.runs"}
+    assert imports_of("uges_cli.x", src, known) == {"uges_cli.envs.make", "uges_cli.run.run_dir"}
 
 
 def test_no_import_cycle_among_uges_modules():

@@ -34,7 +34,7 @@ def _run(script: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
 def test_ctrl_c_dropped_in_a_del_still_stops_the_command(redeliver):
     script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGINT") + f"""
-from uges_cli.interrupts import redeliver_when_dropped, send_signal
+from uges_cli.run.executors.interrupts import redeliver_when_dropped, send_signal
 if {redeliver}:
     redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))
 try:
@@ -57,7 +57,7 @@ def test_a_workers_sigterm_dropped_in_a_del_still_ends_its_task(redeliver):
     # The worker's own loop, in this process's main thread, on a pipe whose other end is here.
     script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGTERM") + f"""
 import multiprocessing
-from uges_cli.commands.executors import worker_process
+from uges_cli.run.executors import worker_process
 if not {redeliver}:
     worker_process.redeliver_when_dropped = lambda *a: None
 
@@ -88,7 +88,7 @@ def test_a_worker_whose_owner_has_gone_ends_quietly():
     # Its owner closed the pipe (the command exited): the worker's next report ends it without a traceback.
     script = """
 import multiprocessing, os
-from uges_cli.commands.executors import worker_process
+from uges_cli.run.executors import worker_process
 
 def task(task, emit):
     ours.close()
@@ -109,7 +109,7 @@ worker_process._worker_main(theirs, os.getppid())
 def test_other_unraisable_exceptions_are_still_reported():
     r = _run("""
 import signal
-from uges_cli.interrupts import redeliver_when_dropped, send_signal
+from uges_cli.run.executors.interrupts import redeliver_when_dropped, send_signal
 redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))
 class Broken:
     def __del__(self):
@@ -126,7 +126,7 @@ def test_ctrl_c_raised_in_a_thread_inside_its_del_still_stops_it(redeliver):
     # How the command stops the thread that makes a dataset for it (interrupt_thread).
     r = _run(f"""
 import threading, time
-from uges_cli.commands.executors import base
+from uges_cli.run.executors import base
 if not {redeliver}:
     base.redeliver_when_dropped = lambda *a: (lambda: None)
 inside, ended, how = threading.Event(), threading.Event(), []

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from uges_cli import loggers
+from uges_cli.report import loggers
 from uges_cli.errors import UgesError, UsageError
 
 TRAIN = {"kind": "train", "step": 10, "loss": 1.5, "td_loss": 1.0, "cql_loss": 0.5, "q_mean": 0.2, "sigma": 0.03,

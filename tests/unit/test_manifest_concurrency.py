@@ -4,8 +4,8 @@ import json
 import multiprocessing
 import threading
 
-from uges_cli.commands.executors.storage import check_token, storage_token
-from uges_cli.runs import RunDir
+from uges_cli.run.executors.storage import check_token, storage_token
+from uges_cli.run.run_dir import RunDir
 
 PER_WRITER = 8
 

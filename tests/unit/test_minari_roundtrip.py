@@ -133,7 +133,7 @@ def test_info_mix_and_train_find_datasets_in_the_minari_root(minari_root, rng, t
     from typer.testing import CliRunner
 
     from uges_cli.cli import app
-    from uges_cli.runs import RunDir, resolve_dataset
+    from uges_cli.run.run_dir import RunDir, resolve_dataset
 
     import minari
 
@@ -153,7 +153,7 @@ def test_info_mix_and_train_find_datasets_in_the_minari_root(minari_root, rng, t
 
 
 def test_success_rule_is_undefined_for_a_dense_task_without_a_threshold():
-    from uges_cli.rollout import SuccessRule
+    from uges_cli.rollout.core import SuccessRule
 
     assert SuccessRule()(123.0, {}, True) is None  # complete, but nothing says it succeeded
     assert SuccessRule()(0.0, {"is_success": True}, False) is True  # a sparse task's own flag

@@ -30,7 +30,7 @@ from uges_cli.data.mixing import (
 )
 from uges_cli.data.transitions import flatten
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.runs import RunDir
+from uges_cli.run.run_dir import RunDir
 
 SOA_TAG, EXPERT_TAG = 1.0, 2.0
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from uges_cli.commands.report import report
-from uges_cli.reporting import ReportOptions, RunRecord, build_report
-from uges_cli.reporting.figures import (
+from uges_cli.report import ReportOptions, RunRecord, build_report
+from uges_cli.report.figures import (
     curves_figure,
     overview_figure,
     report_figures,

@@ -22,7 +22,7 @@ _CHECK = textwrap.dedent('''
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
     import ray
     from ray._private import ray_constants
-    from uges_cli.commands.executors.ray_local import LocalInstance
+    from uges_cli.run.executors.ray_local import LocalInstance
 
     def alive(pid):  # a zombie (ended, not yet reaped) does not count
         try:

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from uges_cli.commands.executors.ray_slots import Slot
-from uges_cli.commands.executors.tasks import DatasetTask
-from uges_cli.recipes import load_recipe
+from uges_cli.run.executors.ray_slots import Slot
+from uges_cli.run.executors.tasks import DatasetTask
+from uges_cli.run.recipes import load_recipe
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 

@@ -13,10 +13,10 @@ from __future__ import annotations
 import types
 from dataclasses import dataclass
 
-from uges_cli.commands.executors.cell import CellMessage, CellOutcome
-from uges_cli.commands.executors.ray_backend import RayExecutor
-from uges_cli.commands.executors.ray_slots import RETRIES_ON_WORKER_DEATH
-from uges_cli.grid_order import TaskGraph
+from uges_cli.run.executors.cell import CellMessage, CellOutcome
+from uges_cli.run.executors.ray_backend import RayExecutor
+from uges_cli.run.executors.ray_slots import RETRIES_ON_WORKER_DEATH
+from uges_cli.run.graph import TaskGraph
 
 
 class FakeRayError(Exception):
@@ -189,9 +189,9 @@ def test_messages_come_in_order_before_the_outcome():
 
 
 def test_a_ready_dataset_runs_in_the_driver_while_no_slot_is_warm_for_it(monkeypatch):
-    from uges_cli.commands.executors import ray_backend
-    from uges_cli.commands.executors.ray_slots import SlotPool, _Handle
-    from uges_cli.commands.executors.tasks import DatasetTask
+    from uges_cli.run.executors import ray_backend
+    from uges_cli.run.executors.ray_slots import SlotPool, _Handle
+    from uges_cli.run.executors.tasks import DatasetTask
 
     started = []
     monkeypatch.setattr(ray_backend.HeadStart, "start", classmethod(lambda cls, task: started.append(task) or task))

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from uges_cli.errors import UsageError
-from uges_cli.recipes import apply_overrides, demo_recipe, load_recipe, loads_recipe, parse_value
+from uges_cli.run.recipes import apply_overrides, demo_recipe, load_recipe, loads_recipe, parse_value
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 

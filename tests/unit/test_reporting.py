@@ -11,9 +11,9 @@ import pytest
 
 from uges_cli.commands.report import report
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.reporting import ReportOptions, RunRecord, build_report, parse_formats
-from uges_cli.reporting.runs import load_runs, read_jsonl
-from uges_cli.reporting.stats import (
+from uges_cli.report import ReportOptions, RunRecord, build_report, parse_formats
+from uges_cli.report.runs import load_runs, read_jsonl
+from uges_cli.report.report_stats import (
     align_curves,
     area_under_curve,
     bootstrap_auc_ci,

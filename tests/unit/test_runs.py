@@ -6,7 +6,7 @@ import pytest
 from conftest import make_episode, write_synthetic
 
 from uges_cli.errors import UgesError
-from uges_cli.runs import RunDir, resolve_dataset
+from uges_cli.run.run_dir import RunDir, resolve_dataset
 
 
 def test_resolve_by_name_id_and_path(tmp_path, rng):

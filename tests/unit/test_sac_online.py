@@ -12,7 +12,7 @@ from uges_cli.agents.sac_agent import AGENT_JSON, load_sac_agent, resolve_refere
 from uges_cli.agents.sac_online import SACAgentConfig, train_sac
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.policies import SACPolicy, make_policy
+from uges_cli.rollout.policies import SACPolicy, make_policy
 
 RANDOM = {"return_mean": -100.0, "means": "uniformly random actions, 10 episodes"}
 EXPERT = {"step": 10_000, "confirm_return": 300.0, "confirm_episodes": 10}

@@ -1,11 +1,11 @@
-"""uges_cli.stats: rliable's definitions on hand-computed cases, intervals that cover, verdicts."""
+"""uges_cli.report.stats: rliable's definitions on hand-computed cases, intervals that cover, verdicts."""
 
 import math
 
 import numpy as np
 import pytest
 
-from uges_cli import stats
+from uges_cli.report import stats
 
 
 def test_iqm_is_the_quarter_trimmed_mean():

@@ -10,11 +10,11 @@ import numpy as np
 import pygame
 import pytest
 
-from uges_cli import teleop
+from uges_cli.rollout import teleop
 from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, RIGHT
 from uges_cli.envs.monolith_expert import expert_action
 from uges_cli.errors import UgesError
-from uges_cli.rollout import episode_seed
+from uges_cli.rollout.core import episode_seed
 
 ACTION_KEYS = {LEFT: pygame.K_LEFT, RIGHT: pygame.K_RIGHT, FORWARD: pygame.K_UP, BACKWARD: pygame.K_DOWN}
 
@@ -231,7 +231,7 @@ _XVFB_DRIVER = r'''
 import sys, threading, time
 import gymnasium as gym, pygame
 import uges_cli
-from uges_cli import teleop
+from uges_cli.rollout import teleop
 
 keys = [int(k) for k in sys.argv[1].split(",")]
 env = gym.make("uges/Monolith-v0", obs="rgbd", image_size=32)

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from uges_cli.agents.replay import ReplayBuffer
-from uges_cli.rollout import episode_seed
+from uges_cli.rollout.core import episode_seed
 
 C = TypeVar("C")
 METRICS_FILE = "metrics.jsonl"

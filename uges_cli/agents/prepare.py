@@ -19,8 +19,8 @@ from uges_cli.agents.qrdqn_agent import AGENT_FILE, agent_file, env_facts, load_
 from uges_cli.agents.sac_agent import AGENT_JSON, DEFAULT_TOLERANCE, Reference, load_sac_agent
 from uges_cli.config.collect import DEFAULT_TARGET, CollectConfig
 from uges_cli.errors import UgesError
-from uges_cli.fsutil import file_sha256
-from uges_cli.runs import RunDir
+from uges_cli.storage.atomic import file_sha256
+from uges_cli.run.run_dir import RunDir
 
 
 @dataclass
@@ -28,7 +28,7 @@ class PreparedAgent:
     """What a collection needs to know about its agent."""
 
     agent: Any
-    """What :func:`uges_cli.policies.make_policy` takes: a loaded ``SOAAgent`` or the chosen ``SACActor``."""
+    """What :func:`uges_cli.rollout.policies.make_policy` takes: a loaded ``SOAAgent`` or the chosen ``SACActor``."""
     key: str
     """Where its facts go in the dataset's metadata and the manifest entry (``soa_agent``, ``sac_agent``)."""
     facts: dict[str, Any]

@@ -12,7 +12,7 @@ Here that is made precise:
   to 95% is not sub-optimal. Every ``eval_every`` env steps the agent's policy
   (epsilon-greedy with ``rollout_epsilon``, exactly as it will collect) is
   evaluated on ``eval_episodes`` fixed-seed episodes (batched
-  :func:`uges_cli.evaluation.evaluate`). A checkpoint is a *candidate* when that
+  :func:`uges_cli.rollout.evaluation.evaluate`). A checkpoint is a *candidate* when that
   mean return lies in ``[target, target + tolerance] x optimal`` (default
   0.60..0.75 x optimal), and is *accepted* when its mean on ``confirm_episodes``
   fresh episodes (other seeds) lies in the band too
@@ -91,18 +91,18 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.allocator import keep_freed_memory
+from uges_cli.nets.kernels.allocator import keep_freed_memory
 from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
-from uges_cli.agents.storage import atomic_torch_save, torch_load
+from uges_cli.storage.torch_files import atomic_torch_save, torch_load
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.evaluation import EVAL_SEED, evaluate
-from uges_cli.fsutil import atomic_write_json, atomic_write_text, to_json
-from uges_cli.rollout import episode_seed
+from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
+from uges_cli.storage.atomic import atomic_write_json, atomic_write_text, to_json
+from uges_cli.rollout.core import episode_seed
 
 TRAINING_FORMAT = "uges-soa-training"
 TRAINING_FILE = "training.pt"
@@ -143,7 +143,7 @@ class _SOATrainer(OnlineTrainer):
         self.env_id = env_id or cfg.env
         self.n_actions = int(self.env.action_space.n)
         self.image = len(self.obs_shape) == 3
-        if not self.image:  # vector observations: freed step memory is kept (see uges_cli.allocator)
+        if not self.image:  # vector observations: freed step memory is kept (see uges_cli.nets.kernels.allocator)
             keep_freed_memory()
         self.attempt = 0  # fresh starts after an overshoot (see after_step)
         self.lcfg = self.attempt_config(0)
@@ -261,7 +261,7 @@ class _SOATrainer(OnlineTrainer):
     def evaluate(self, learner: DiscreteCQLLearner, episodes: int, seed: int) -> float:
         """Mean return of ``learner``'s policy (``rollout_epsilon``) on ``episodes`` seeded episodes.
 
-        Runs batched :func:`uges_cli.evaluation.evaluate` in chunks of ``eval_envs``
+        Runs batched :func:`uges_cli.rollout.evaluation.evaluate` in chunks of ``eval_envs``
         env copies (making 200 camera envs at once would take long and much memory);
         chunk c has base seed ``episode_seed(seed, c)``, so the episode set is fixed.
         """

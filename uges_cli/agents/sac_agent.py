@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from uges_cli.agents.online import first_confirmed
-from uges_cli.agents.storage import torch_load
+from uges_cli.storage.torch_files import torch_load
 from uges_cli.algos.cql_sac import policy_from_state
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.evaluation import EVAL_SEED, evaluate
-from uges_cli.fsutil import atomic_write_json, to_json
+from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
+from uges_cli.storage.atomic import atomic_write_json, to_json
 
 AGENT_FORMAT = "uges-sac-agent"
 AGENT_VERSION = 1

@@ -39,7 +39,7 @@ from uges_cli.algos.qrdqn import (
     quantile_midpoints,
 )
 from uges_cli.nets.ensemble import EnsembleQuantileCritic
-from uges_cli.nets.precision import PRECISIONS, resolve_compute_dtype
+from uges_cli.nets.kernels.precision import PRECISIONS, resolve_compute_dtype
 from uges_cli.nets.sigma import ensemble_sigma
 
 __all__ = ["discrete_cql_penalty", "ensemble_sigma", "DiscreteCQLConfig", "DiscreteCQLLearner"]

@@ -21,7 +21,7 @@ import signal
 from uges_cli.cli import step_commands  # noqa: F401
 from uges_cli.cli import recipe_commands  # noqa: F401
 from uges_cli.cli.typer_app import app
-from uges_cli.interrupts import redeliver_when_dropped, send_signal
+from uges_cli.run.executors.interrupts import redeliver_when_dropped, send_signal
 
 
 def main() -> None:

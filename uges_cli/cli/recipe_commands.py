@@ -23,16 +23,16 @@ def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[
     """Run a recipe with a line per step above one live view of the grid, then print the report.
 
     ``again``: the command line that continues the run after Ctrl-C, less ``--run-dir``.
-    ``jobs``, ``executor``, ``address``: where the cells run (:func:`uges_cli.commands.executors.make_executor`).
+    ``jobs``, ``executor``, ``address``: where the cells run (:func:`uges_cli.run.executors.make_executor`).
     A failed cell is listed with its error after the others finish, and the command exits 1.
     """
     import torch
 
     from uges_cli.commands.run import run_recipe
     from uges_cli.errors import UgesError
-    from uges_cli.commands.executors import make_executor
+    from uges_cli.run.executors import make_executor
     from uges_cli.cli.grid_progress import GridProgress, print_recipe_outcome, print_recipe_plan
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     set_torch_threads(threads)
     cells = make_executor(executor, jobs, torch.get_num_threads(), address)  # threads 0: torch's default, made explicit
@@ -73,7 +73,7 @@ def run_command(
     cells run --jobs at a time (on this machine, or on Ray with --executor ray); a
     failed cell does not stop the others. Prints the report folder on stdout.
     """
-    from uges_cli.recipes import load_recipe
+    from uges_cli.run.recipes import load_recipe
 
     _run_recipe_live(load_recipe(recipe, set_ or []), run_dir, threads, ["uges", "run", str(recipe), *_sets(set_)],
                      jobs, executor, address)
@@ -94,7 +94,7 @@ def demo(
     No downloads; a few minutes on 2 CPU cores; ends with the comparison table and the
     plot's path (the report folder on stdout).
     """
-    from uges_cli.recipes import demo_recipe
+    from uges_cli.run.recipes import demo_recipe
 
     _run_recipe_live(demo_recipe(set_ or []), run_dir, threads, ["uges", "demo", *_sets(set_)], jobs, executor, address)
 

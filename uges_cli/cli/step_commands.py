@@ -40,7 +40,7 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     """
     from uges_cli.commands.collect import collect as run_collect, import_dataset
     from uges_cli.config.collect import ImportConfig, collect_config
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     cfg = collect_config(given)
     importing = isinstance(cfg, ImportConfig)
@@ -60,7 +60,7 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
 def info(ctx: typer.Context, given: dict) -> None:
     """Show what a dataset or a run directory holds."""
     from uges_cli.commands.info import RunSummary, info as run_info
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     cfg = InfoConfig(**given)
     summary = run_info(cfg.target, RunDir(cfg.run_dir) if cfg.run_dir else None)
@@ -80,7 +80,7 @@ def mix(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     trainer can split the mix back into D_SOA and D_H. Prints each dataset's path on stdout.
     """
     from uges_cli.commands.mix import mix as run_mix
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     cfg = MixConfig(**given)
     cfg.validate()
@@ -109,7 +109,7 @@ def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: in
     """
     from uges_cli.commands.train import train as run_train
     from uges_cli.config.train import resume_hint, train_config
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     cfg, run, saved_threads = train_config(given, train_run, RunDir(run_dir))
     if saved_threads is not None and not was_given(ctx, "threads"):
@@ -172,7 +172,7 @@ def export_command(ctx: typer.Context, given: dict) -> None:
     deterministic actor. Observation preprocessing is inside, so the file takes
     observations as the env returns them. Prints the file's path on stdout.
     """
-    from uges_cli.export import export_policy
+    from uges_cli.commands.export import export_policy
 
     cfg = ExportConfig(**given)
     path = export_policy(Path(cfg.target), cfg.format, out=cfg.out, step=cfg.checkpoint, force=cfg.force)

@@ -97,7 +97,7 @@ def print_report(res) -> None:
     """The comparison table and the sample-complexity measures, on stderr."""
     from rich import box
 
-    from uges_cli.reporting.text import headline, score_rows
+    from uges_cli.report.text import headline, score_rows
 
     rep = res.report
     o = rep.options
@@ -303,7 +303,7 @@ class TrainProgress(LiveView):
         if not self.progress.live.is_started:
             self.progress.start()
         if rec["kind"] == "eval":
-            from uges_cli.evaluation import success_text
+            from uges_cli.rollout.evaluation import success_text
 
             self.last["eval"] = f"eval return {rec['return_mean']:.2f} success {success_text(rec.get('success_rate'))}"
         else:
@@ -313,7 +313,7 @@ class TrainProgress(LiveView):
 
 
 def print_trained(result) -> None:
-    from uges_cli.evaluation import success_text
+    from uges_cli.rollout.evaluation import success_text
 
     t = Table(title=f"trained {result.path.name}")
     for col in ("", "return", "success", "normalized"):
@@ -328,7 +328,7 @@ def print_trained(result) -> None:
 
 
 def print_evaluated(outs, episodes: int) -> None:
-    from uges_cli.evaluation import success_text
+    from uges_cli.rollout.evaluation import success_text
 
     t = Table(title=f"evaluation, {episodes} episodes each")
     for col in ("training run", "step", "return", "success", "length", "normalized"):
@@ -346,7 +346,7 @@ def print_evaluated(outs, episodes: int) -> None:
 def train_record_detail(rec: dict) -> str:
     """The short text a progress bar shows for one metrics record ("" for other kinds)."""
     if rec.get("kind") == "eval":
-        from uges_cli.evaluation import success_text
+        from uges_cli.rollout.evaluation import success_text
 
         return f"eval return {rec['return_mean']:.2f}, success {success_text(rec.get('success_rate'))}"
     if rec.get("kind") == "train":

@@ -6,14 +6,14 @@ Three ways in, one way out (a new dataset of the run, written atomically):
 * :func:`collect` with ``policy="soa"``: the sub-optimal agent (trained here
   first unless the run already has a matching one, or ``agent`` names one),
   rolled out in ``lockstep_envs`` envs at once so that its network runs once per
-  step for all of them (:func:`uges_cli.rollout.collect_episodes`), prepared by
+  step for all of them (:func:`uges_cli.rollout.core.collect_episodes`), prepared by
   :func:`uges_cli.agents.prepare.prepare_agent`:
   QR-DQN on discrete envs (Monolith), a snapshot of a SAC training run on
   Box-action (MuJoCo) envs;
 * :func:`collect` with ``policy="expert"`` (Box-action envs only): the final
   snapshot of that SAC training run, rolled out the same way;
 * :func:`collect` with ``policy="human"``: the teleop recorder
-  (:mod:`uges_cli.teleop`), episodes labelled ``human`` with the operator's name;
+  (:mod:`uges_cli.rollout.teleop`), episodes labelled ``human`` with the operator's name;
 * :func:`import_dataset`: an existing Minari dataset relabelled with a source
   label (:mod:`uges_cli.data.importing`).
 """
@@ -36,9 +36,9 @@ from uges_cli.data.validate import checked
 from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import reference_scores
 from uges_cli.errors import UgesError
-from uges_cli.policies import COLLECT_POLICIES, check_policy_env, make_policy
-from uges_cli.rollout import SuccessRule, collect_episodes
-from uges_cli.runs import RunDir, default_author
+from uges_cli.rollout.policies import COLLECT_POLICIES, check_policy_env, make_policy
+from uges_cli.rollout.core import SuccessRule, collect_episodes
+from uges_cli.run.run_dir import RunDir, default_author
 
 from uges_cli.config.collect import (  # noqa: E402  (the options live in uges_cli.config)
     KNOWN_REPORTS_SUCCESS, CollectConfig, ImportConfig)
@@ -132,7 +132,7 @@ def collect(
         author = cfg.author or default_author()
         extra_meta: dict[str, Any] = {}
         if human:
-            from uges_cli import teleop
+            from uges_cli.rollout import teleop
 
             check_policy_env("human", env)
             operator = (cfg.operator or cfg.author or default_author()).strip()
@@ -235,7 +235,7 @@ def _check_success_defined(cfg: CollectConfig) -> None:
 
 def _with_greedy(policy: Any, cfg: CollectConfig, prepared: Any, description: str, notes: list[str]) -> str:
     """Measure the Monolith SOA greedily, record it next to its epsilon-greedy score, and say so."""
-    from uges_cli.policies import soa_greedy_scores
+    from uges_cli.rollout.policies import soa_greedy_scores
 
     greedy = soa_greedy_scores(policy, cfg.env, dict(cfg.env_options))
     prepared.facts["greedy"] = greedy  # the dataset's soa_agent metadata and the manifest entry

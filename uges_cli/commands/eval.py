@@ -5,7 +5,7 @@ training run (``RUN/train/<name>``: its ``last.pt``) or a checkpoint file
 (``last.pt`` or ``checkpoints/NNNNNNN.pt``). The learner is rebuilt from the
 checkpoint's resolved training config (env id and options included) the way
 ``uges train`` builds it, and its greedy policy runs E episodes from the fixed
-evaluation seeds of :mod:`uges_cli.evaluation`, so evaluations of different runs
+evaluation seeds of :mod:`uges_cli.rollout.evaluation`, so evaluations of different runs
 are paired. By default (``--starts held-out``) those are starts no training run
 saw, neither in its data nor in its training-time evaluations, so a final score
 is not read on the starts its learning curve was measured on.
@@ -29,12 +29,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from uges_cli.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.evaluation import EVAL_STARTS, EvalResult, evaluate
-from uges_cli.fsutil import atomic_write_json, refuse_existing
-from uges_cli.video import check_writable, record_episode, video_path
-from uges_cli.runs import EVAL, TRAIN, RunDir
+from uges_cli.rollout.evaluation import EVAL_STARTS, EvalResult, evaluate
+from uges_cli.storage.atomic import atomic_write_json, refuse_existing
+from uges_cli.rollout.video import check_writable, record_episode, video_path
+from uges_cli.run.run_dir import EVAL, TRAIN, RunDir
 
 from uges_cli.config.eval import VIDEO_SUFFIXES, EvalConfig  # noqa: E402
 
@@ -169,7 +169,7 @@ def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
     A dataset that is gone leaves the env's own references; one that is there but
     unreadable is an error rather than a silent change of scale.
     """
-    from uges_cli.scoring import dataset_reference_scores
+    from uges_cli.report.scoring import dataset_reference_scores
     from uges_cli.data.minari_read import open_dataset
     from uges_cli.envs.reference import reference_scores
 

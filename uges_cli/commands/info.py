@@ -10,7 +10,7 @@ from uges_cli.data.dataset_stats import DatasetStats
 from uges_cli.data.minari_ids import is_dataset_dir
 from uges_cli.data.minari_read import open_dataset
 from uges_cli.errors import UgesError
-from uges_cli.runs import RunDir, resolve_dataset
+from uges_cli.run.run_dir import RunDir, resolve_dataset
 
 
 @dataclass

@@ -48,8 +48,8 @@ from uges_cli.data.mixing import (
 )
 from uges_cli.config.mix import MixConfig
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.fsutil import to_json
-from uges_cli.runs import RunDir, default_author, resolve_dataset
+from uges_cli.storage.atomic import to_json
+from uges_cli.run.run_dir import RunDir, default_author, resolve_dataset
 
 
 @dataclass

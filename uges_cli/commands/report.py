@@ -1,7 +1,7 @@
 """``uges report``: compare training runs across samplers, seeds and amounts of expert data.
 
 Reads every training run under the given run directories (or the training runs
-given directly), computes what :mod:`uges_cli.reporting` describes, and writes into
+given directly), computes what :mod:`uges_cli.report` describes, and writes into
 ``<first run>/report/`` (or ``--out``), replacing the folder as a whole with
 ``--force``:
 
@@ -16,7 +16,7 @@ given directly), computes what :mod:`uges_cli.reporting` describes, and writes i
     report.json            all of it, with the curves, the options and both measures
     summary.md             a short summary, with the command that regenerates it, and the
                            statistics section's verdict lines
-    stats.json             the statistics section (:mod:`uges_cli.reporting.verdicts`):
+    stats.json             the statistics section (:mod:`uges_cli.report.verdicts`):
                            IQM with stratified-bootstrap intervals, probability of
                            improvement at several horizons, steps to the threshold on the
                            evaluation grid, the expert-data multiplier, each with a verdict
@@ -32,12 +32,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-from uges_cli.fsutil import atomic_dir, to_json
-from uges_cli.reporting.figures import report_figures, save_figure
-from uges_cli.reporting.groups import METRICS, Report, ReportOptions, build_report, finite_json, parse_formats
-from uges_cli.reporting.runs import REPORT_DIR, default_out, load_runs
-from uges_cli.reporting.text import csv_text, headline, regenerate_command, score_rows, summary_md
-from uges_cli.reporting.verdicts import build_section, profiles_figure, timing_figure
+from uges_cli.storage.atomic import atomic_dir, to_json
+from uges_cli.report.figures import report_figures, save_figure
+from uges_cli.report.groups import METRICS, Report, ReportOptions, build_report, finite_json, parse_formats
+from uges_cli.report.runs import REPORT_DIR, default_out, load_runs
+from uges_cli.report.text import csv_text, headline, regenerate_command, score_rows, summary_md
+from uges_cli.report.verdicts import build_section, profiles_figure, timing_figure
 
 
 @dataclass

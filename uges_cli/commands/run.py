@@ -3,10 +3,10 @@
 A recipe is a grid: its datasets (each ``[collect.*]`` entry, each output of the
 mix), then its *cells*, one per dataset x sampler x seed (a training run and its
 final evaluation), then the report. The datasets and cells are tasks of one
-graph (:class:`uges_cli.grid_order.TaskGraph`: a mix after the collections it
+graph (:class:`uges_cli.run.graph.TaskGraph`: a mix after the collections it
 draws from, a cell after its dataset, a matched control after its run) that an
 executor runs one at a time in this process, or several at a time in worker
-processes or as Ray tasks (:mod:`uges_cli.commands.executors`), each as soon as
+processes or as Ray tasks (:mod:`uges_cli.run.executors`), each as soon as
 what it reads is complete. A human-teleoperated collection runs in this process
 first (it needs the terminal). Each step first checks whether its output is
 already there:
@@ -47,14 +47,14 @@ from typing import Any, Callable
 from uges_cli.commands.report import ReportResult, report
 from uges_cli.commands.train import TrainConfig
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.commands.executors import CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor, train_status
-from uges_cli.commands.executors.cell import complete_outcome
-from uges_cli.commands.executors.storage import storage_token
-from uges_cli.commands.executors.tasks import DatasetTask, dataset_status, run_task
-from uges_cli.fsutil import atomic_write_json
-from uges_cli.grid_order import TaskGraph, matched_run, waves
-from uges_cli.recipes import Recipe
-from uges_cli.runs import RunDir
+from uges_cli.run.executors import CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor, train_status
+from uges_cli.run.executors.cell import complete_outcome
+from uges_cli.run.executors.storage import storage_token
+from uges_cli.run.executors.tasks import DatasetTask, dataset_status, run_task
+from uges_cli.storage.atomic import atomic_write_json
+from uges_cli.run.graph import TaskGraph, matched_run, waves
+from uges_cli.run.recipes import Recipe
+from uges_cli.run.run_dir import RunDir
 
 RECIPE_FILE = "recipe.json"
 
@@ -222,7 +222,7 @@ class _Plan:
     """The run's tasks: datasets first (collect entries, then mix outputs), then the cells in grid order.
 
     ``deps`` says what each task reads; ``cost`` (in training steps, where the
-    work is) orders the ready tasks (see :class:`uges_cli.grid_order.TaskGraph`).
+    work is) orders the ready tasks (see :class:`uges_cli.run.graph.TaskGraph`).
     """
 
     def __init__(self, recipe: Recipe, run: RunDir, threads: int, token: tuple[str, str] | None):

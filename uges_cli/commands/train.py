@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from uges_cli.allocator import keep_freed_memory
+from uges_cli.nets.kernels.allocator import keep_freed_memory
 from uges_cli.algos.factory import make_learner
 from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
@@ -49,17 +49,17 @@ from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
 from uges_cli.config.train import (ALGOS, RESUMABLE_CHANGES, TrainConfig, algo_defaults,
                                     options_without_effect)
-from uges_cli.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import DiskError, UgesError, UsageError
-from uges_cli.evaluation import evaluate
+from uges_cli.rollout.evaluation import evaluate
 from uges_cli.envs.make import make_env
-from uges_cli.fsutil import (atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree,
+from uges_cli.storage.atomic import (atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree,
                              write_failure)
-from uges_cli.loggers import check_available as check_loggers, open_loggers
-from uges_cli.metrics_log import MetricsLog, median_steps_per_s, read_metrics
-from uges_cli.metrics_log import first_eval as first_eval_in
-from uges_cli.scoring import dataset_reference_scores
-from uges_cli.runs import TRAIN, RunDir, resolve_dataset
+from uges_cli.report.loggers import check_available as check_loggers, open_loggers
+from uges_cli.report.metrics_log import MetricsLog, median_steps_per_s, read_metrics
+from uges_cli.report.metrics_log import first_eval as first_eval_in
+from uges_cli.report.scoring import dataset_reference_scores
+from uges_cli.run.run_dir import TRAIN, RunDir, resolve_dataset
 from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED
 from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
 from uges_cli.sampling.setup import build_sampler, matched_values, threshold_of
@@ -205,7 +205,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
 
     sampler = build_sampler(cfg, soa_pool, data.roles.expert, episode_of=data.transitions.episode,
                             rewards=data.transitions.rewards, run_dir_of=run_dir_of)
-    if data.observations.ndim == 2:  # vector observations: freed step memory is kept (see uges_cli.allocator)
+    if data.observations.ndim == 2:  # vector observations: freed step memory is kept (see uges_cli.nets.kernels.allocator)
         keep_freed_memory()
     torch.manual_seed(cfg.seed)
     learner = make_learner(cfg, tuple(data.observations.shape[1:]), reader.action_space)

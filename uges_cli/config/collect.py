@@ -116,7 +116,7 @@ class CollectConfig:
 
         Everything is checked before anything touches the disk.
         """
-        from uges_cli.policies import COLLECT_POLICIES
+        from uges_cli.rollout.policies import COLLECT_POLICIES
 
         if self.policy not in COLLECT_POLICIES:
             raise UsageError(f"unknown policy {self.policy!r} (known: {', '.join(COLLECT_POLICIES)})")
@@ -142,7 +142,7 @@ class CollectConfig:
             raise UsageError("--operator must not be empty")
         if not 0 < self.window_scale <= 4:
             raise UsageError(f"--window-scale must be in (0, 4], got {self.window_scale}")
-        from uges_cli.teleop import check_display
+        from uges_cli.rollout.teleop import check_display
 
         check_display()  # before anything is made: no display, no session
 

@@ -35,12 +35,12 @@ class EvalConfig:
     def validate(self) -> None:
         """Raise UsageError on bad values."""
         check_bounds(self)
-        from uges_cli.evaluation import EVAL_STARTS
+        from uges_cli.rollout.evaluation import EVAL_STARTS
 
         if self.starts not in EVAL_STARTS:
             raise UsageError(f"--starts must be one of {', '.join(EVAL_STARTS)}, got {self.starts!r}")
         if self.video is not None:
-            from uges_cli.video import video_path
+            from uges_cli.rollout.video import video_path
 
             video_path(self.video)  # .gif, .mp4 or a folder
         from uges_cli.config.train import check_device

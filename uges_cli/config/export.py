@@ -15,7 +15,7 @@ FORMATS = {"torchscript": ".pt", "onnx": ".onnx"}
 class ExportConfig:
     """Options of ``uges export`` (each field's help says what it is).
 
-    The checks of ``format`` and ``checkpoint`` are :func:`uges_cli.export.export_policy`'s,
+    The checks of ``format`` and ``checkpoint`` are :func:`uges_cli.commands.export.export_policy`'s,
     which library callers reach without this class.
     """
 

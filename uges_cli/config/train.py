@@ -47,7 +47,7 @@ def parse_widths(text: str) -> list[int]:
 
 
 def _logger_names(values: list[str]) -> list[str]:
-    from uges_cli.loggers import parse_loggers
+    from uges_cli.report.loggers import parse_loggers
 
     return parse_loggers(values)
 
@@ -306,7 +306,7 @@ def train_config(given: dict[str, Any], train_run: str | None, run):
     """
     from pathlib import Path
 
-    from uges_cli.runs import RunDir
+    from uges_cli.run.run_dir import RunDir
 
     if train_run is not None and not given.get("resume"):
         raise UsageError(f"{train_run}: a training run folder is for --resume (uges train --resume {train_run})")
@@ -323,7 +323,7 @@ def resume_hint(cfg: TrainConfig, run) -> str | None:
     import shlex
 
     from uges_cli.data.minari_ids import base_name
-    from uges_cli.runs import resolve_dataset
+    from uges_cli.run.run_dir import resolve_dataset
 
     name = cfg.name or cfg.run_name(base_name(resolve_dataset(cfg.dataset, run).name))
     folder = run.train_dir(name)

@@ -41,7 +41,7 @@ from uges_cli.data.minari_ids import is_dataset_dir, minari_local_path
 from uges_cli.data.minari_read import DatasetReader, episodes_with_infos, open_dataset
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.rollout import SuccessRule
+from uges_cli.rollout.core import SuccessRule
 
 __all__ = [
     "SUCCESS_INFO_KEYS",

@@ -8,7 +8,7 @@ from uges_cli.nets.ensemble import (
     VectorizedLinear,
     VectorizedMLP,
 )
-from uges_cli.nets.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
+from uges_cli.nets.kernels.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
 from uges_cli.nets.sigma import ensemble_sigma
 
 __all__ = [

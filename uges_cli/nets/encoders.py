@@ -13,7 +13,7 @@ grouped convolutions (``groups=M``), so member m owns channels
 ``[16 m, 16 m + 16)`` and no member's weights touch another's activations. It
 returns ``[M, B, F]``. Three ways to run it from the same weights (``impl``):
 
-- ``"batched"`` on CPU: :func:`uges_cli.nets.member_cnn.member_cnn`, all members
+- ``"batched"`` on CPU: :func:`uges_cli.nets.kernels.member_cnn.member_cnn`, all members
   in one autograd node with a hand-written backward (the first layer as one
   matmul on uint8 patches, grouped channels-last convolutions with fused bias and
   ReLU; see that module for why). Where this torch build lacks the oneDNN ops it
@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from uges_cli.nets.member_cnn import member_cnn, member_cnn_available
+from uges_cli.nets.kernels.member_cnn import member_cnn, member_cnn_available
 
 __all__ = ["MLPEncoder", "ConvEncoder", "make_encoder", "conv_output_shape", "IMPLS"]
 

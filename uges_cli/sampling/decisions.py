@@ -64,7 +64,7 @@ class DecisionLog:
 
     def save(self) -> None:
         """Write all rows so far, atomically."""
-        from uges_cli.fsutil import atomic_save
+        from uges_cli.storage.atomic import atomic_save
 
         arrays = {
             "step": np.asarray(self._rows["step"], dtype=np.int32),

@@ -1,0 +1,394 @@
+"""The numbers of ``uges report``: runs grouped by sampler and data, each group's curve and scores, the comparisons.
+
+Pure computation on eval records (no files, no typer): :mod:`uges_cli.report.runs`
+reads the runs, :mod:`uges_cli.report.report_stats` holds the statistics,
+:mod:`uges_cli.report.text` and :mod:`uges_cli.report.figures` present the result.
+
+**Curves.** Each training run contributes its ``eval`` records (``metrics.jsonl``):
+a value of the chosen metric at a gradient step. Runs are grouped by sampler and
+dataset (same expert and SOA trajectory counts); within a group each seed's curve is
+interpolated onto the union of the group's eval steps, and the group curve is the
+mean over the seeds present at each step, with a bootstrap band over seeds.
+
+**Threshold.** ``target`` x the metric's reference optimum (for ``return`` the
+dataset's ``ref_max_score``, the scripted expert's mean return on Monolith), or an
+absolute ``threshold``. Speed of learning compares UGES with the baseline on each
+dataset both were trained on; human-data efficiency needs the baseline at two or
+more expert trajectory counts (see :mod:`uges_cli.report.report_stats`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from uges_cli.config.report import (  # declared with the other commands' options
+    FIGURE_FORMATS,
+    MATCH_SCORES,
+    METRIC_LABELS,
+    METRICS,
+    ReportOptions,
+    parse_formats,
+)
+from uges_cli.errors import UsageError
+from uges_cli.report.report_stats import (
+    Estimate,
+    align_curves,
+    area_under_curve,
+    bootstrap_auc_ci,
+    bootstrap_band,
+    bootstrap_mean_ci,
+    data_multiplier,
+    speedup,
+    steps_to_threshold,
+)
+
+
+
+def metric_optimum(metric: str, ref_max_score: float | None) -> float | None:
+    """The reference optimum in the metric's units (None: unknown, so give an absolute threshold)."""
+    if metric == "normalized":
+        return 100.0
+    if metric == "success":
+        return 1.0
+    return ref_max_score
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass
+class RunRecord:
+    """One training run, as the report sees it.
+
+    Attributes:
+        name: the training run's name (``mix-uges-s0``).
+        path: where it lives (for messages).
+        sampler, seed: from its config.
+        dataset: the dataset's name (``mix``, ``mix-e10``).
+        env_id: the env it was trained and evaluated on.
+        expert_trajectories, soa_trajectories: successful trajectories of each
+            side of the mix (``uges.composition``), None for other datasets.
+        evals: its ``eval`` records, in step order.
+        planned_steps: the gradient steps it was configured for.
+        final_eval: the record of a separate ``uges eval`` of its last checkpoint, if any.
+    """
+
+    name: str
+    path: str
+    sampler: str
+    seed: int
+    dataset: str
+    env_id: str
+    expert_trajectories: int | None
+    soa_trajectories: int | None
+    evals: list[dict[str, Any]]
+    planned_steps: int
+    final_eval: dict[str, Any] | None = None
+
+    @property
+    def data_key(self) -> tuple:
+        """Runs on the same amount of data (or the same non-mix dataset) share a key."""
+        if self.expert_trajectories is not None:
+            return ("mix", self.expert_trajectories, self.soa_trajectories)
+        return ("dataset", self.dataset)
+
+    def curve(self, metric: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(steps [T], values [T])`` of ``metric`` at this run's evaluations (NaN where missing)."""
+        key = METRICS[metric]
+        steps = np.array([float(r["step"]) for r in self.evals])
+        vals = np.array([_num(r.get(key)) for r in self.evals])
+        order = np.argsort(steps, kind="stable")
+        return steps[order], vals[order]
+
+
+def _num(v: Any) -> float:
+    try:
+        return float(v) if v is not None else math.nan
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def data_label(key: tuple, datasets: Sequence[str]) -> str:
+    """A short name of a data key: ``e10+s50`` for mixes (expert + SOA trajectories), else the dataset name."""
+    if key[0] == "mix":
+        return f"e{key[1]}" + (f"+s{key[2]}" if key[2] is not None else "")
+    return str(key[1]) if datasets else "?"
+
+
+# --------------------------------------------------------------------------- the report
+
+
+@dataclass
+class GroupSummary:
+    """One sampler on one dataset (amount of data), over seeds."""
+
+    sampler: str
+    data_key: tuple
+    data: str
+    datasets: list[str]
+    expert_trajectories: int | None
+    soa_trajectories: int | None
+    runs: list[str]
+    seeds: list[int]
+    grid: np.ndarray
+    values: np.ndarray  # [S, T]
+    mean: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    final: tuple[float, float, float]  # each seed's last evaluation: mean, lo, hi over seeds
+    best: float  # the maximum of the mean curve
+    best_step: float | None
+    steps_to_target: float | None
+    auc: float
+    auc_ci: tuple[float, float]  # bootstrap over seeds; drawn in the sweep figure, not in report.json
+    last_step: float
+    final_eval: dict[str, Any] | None = None  # mean over seeds of separate ``uges eval`` results
+
+    @property
+    def label(self) -> str:
+        return f"{self.sampler} ({self.data})"
+
+    def score(self, match: str) -> float:
+        """The group's score for the human-data sweep: ``auc`` or ``final``."""
+        return self.auc if match == "auc" else self.final[0]
+
+    def score_ci(self, match: str) -> tuple[float, float]:
+        """The bootstrap interval of :meth:`score`."""
+        return self.auc_ci if match == "auc" else (self.final[1], self.final[2])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for report.json, with the mean curve, its band and every seed's curve."""
+        return {
+            "sampler": self.sampler,
+            "data": self.data,
+            "datasets": self.datasets,
+            "expert_trajectories": self.expert_trajectories,
+            "soa_trajectories": self.soa_trajectories,
+            "runs": self.runs,
+            "seeds": self.seeds,
+            "final": {"mean": self.final[0], "ci": [self.final[1], self.final[2]]},
+            "best": {"value": self.best, "step": self.best_step},
+            "steps_to_target": self.steps_to_target,
+            "auc": self.auc,
+            "last_step": self.last_step,
+            "final_eval": self.final_eval,
+            "curve": {"step": self.grid.tolist(), "mean": _nan_list(self.mean),
+                      "lo": _nan_list(self.lo), "hi": _nan_list(self.hi),
+                      "per_seed": [_nan_list(v) for v in self.values]},
+        }
+
+
+def _nan_list(a: np.ndarray) -> list[float | None]:
+    return [None if not math.isfinite(float(x)) else float(x) for x in a]
+
+
+@dataclass
+class SpeedComparison:
+    """Speed of learning at one amount of data."""
+
+    data: str
+    baseline_steps: float | None
+    uges_steps: float | None
+    speedup: Estimate
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"data": self.data, "baseline_steps": self.baseline_steps, "uges_steps": self.uges_steps,
+                "speedup": self.speedup.to_dict()}
+
+
+@dataclass
+class MultiplierResult:
+    """Human-data efficiency for UGES at one expert trajectory count."""
+
+    uges_expert: int
+    uges_score: float
+    baseline_needed: float | None
+    bracket: tuple[int, int] | None
+    multiplier: Estimate
+    sweep: list[tuple[int, float]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"uges_expert": self.uges_expert, "uges_score": self.uges_score,
+                "baseline_needed": self.baseline_needed, "bracket": list(self.bracket) if self.bracket else None,
+                "multiplier": self.multiplier.to_dict(),
+                "baseline_sweep": [{"expert_trajectories": k, "score": s} for k, s in self.sweep]}
+
+
+@dataclass
+class Report:
+    """Everything ``uges report`` shows."""
+
+    env_id: str
+    options: ReportOptions
+    optimum: float | None
+    threshold: float
+    groups: list[GroupSummary]
+    speed: list[SpeedComparison]
+    multipliers: list[MultiplierResult]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def primary_data(self) -> tuple | None:
+        """The amount of data the headline compares on (see :func:`build_report`)."""
+        if not self.groups:
+            return None
+        return self.groups[0].data_key if not self.speed else next(
+            g.data_key for g in self.groups if g.data == self.speed[0].data)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for report.json (NaN and infinities become null)."""
+        return finite_json({
+            "env_id": self.env_id,
+            "options": {k: v for k, v in asdict(self.options).items() if k != "formats"},
+            "metric_field": METRICS[self.options.metric],
+            "optimum": self.optimum,
+            "threshold": self.threshold,
+            "groups": [g.to_dict() for g in self.groups],
+            "speed_of_learning": [s.to_dict() for s in self.speed],
+            "human_data_efficiency": [m.to_dict() for m in self.multipliers],
+            "notes": self.notes,
+        })
+
+
+def finite_json(x: Any) -> Any:
+    """``x`` with NaN and infinite floats replaced by None, tuples by lists (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_json(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _group_sort_key(g: GroupSummary, opts: ReportOptions) -> tuple:
+    order = {opts.uges: 0, opts.baseline: 1}
+    k = g.data_key
+    kk = (0, k[1] or 0, k[2] or 0, "") if k[0] == "mix" else (1, 0, 0, str(k[1]))
+    return (kk, order.get(g.sampler, 2), g.sampler)
+
+
+def summarise_group(runs: list[RunRecord], opts: ReportOptions, threshold: float) -> GroupSummary:
+    """Curves, band, final/best, steps to ``threshold`` and AUC of one group of seeds."""
+    runs = sorted(runs, key=lambda r: (r.seed, r.name))
+    grid, vals = align_curves([r.curve(opts.metric) for r in runs])
+    mean, lo, hi = bootstrap_band(vals, opts.n_boot, opts.ci, opts.seed)
+    finals = []
+    for v in vals:
+        ok = np.flatnonzero(np.isfinite(v))
+        finals.append(v[ok[-1]] if len(ok) else math.nan)
+    finals = [f for f in finals if math.isfinite(f)]
+    final = bootstrap_mean_ci(finals, opts.n_boot, opts.ci, opts.seed) if finals else (math.nan,) * 3
+    finite = np.isfinite(mean)
+    if finite.any():
+        i = int(np.nanargmax(np.where(finite, mean, -np.inf)))
+        best, best_step = float(mean[i]), float(grid[i])
+    else:
+        best, best_step = math.nan, None
+    final_evals = [r.final_eval for r in runs if r.final_eval]
+    fe = None
+    if final_evals:
+        key = METRICS[opts.metric]
+        xs = [_num(e.get(key)) for e in final_evals]
+        fe = {"runs": len(final_evals), "episodes": sorted({int(e.get("episodes", 0)) for e in final_evals}),
+              "mean": float(np.nanmean(xs)) if any(math.isfinite(x) for x in xs) else None}
+    first = runs[0]
+    return GroupSummary(
+        sampler=first.sampler, data_key=first.data_key, data=data_label(first.data_key, [first.dataset]),
+        datasets=sorted({r.dataset for r in runs}), expert_trajectories=first.expert_trajectories,
+        soa_trajectories=first.soa_trajectories, runs=[r.name for r in runs], seeds=[r.seed for r in runs],
+        grid=grid, values=vals, mean=mean, lo=lo, hi=hi, final=final, best=best, best_step=best_step,
+        steps_to_target=steps_to_threshold(grid, mean, threshold), auc=area_under_curve(grid, mean),
+        auc_ci=bootstrap_auc_ci(grid, vals, opts.n_boot, opts.ci, opts.seed),
+        last_step=float(grid[-1]) if len(grid) else math.nan, final_eval=fe,
+    )
+
+
+def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: float | None) -> Report:
+    """Group the runs, summarise each group and compute both sample-complexity measures.
+
+    Args:
+        runs: training runs, all on one env.
+        opts: the options.
+        ref_max_score: the reference optimum's mean return (for the ``return`` metric).
+
+    Raises:
+        UsageError: no runs, runs on different envs, no run records the metric, or no
+            threshold can be set.
+    """
+    opts.validate()
+    if not runs:
+        raise UsageError("no training runs to report on")
+    envs = sorted({r.env_id for r in runs})
+    if len(envs) > 1:
+        by_env = "; ".join(f"{e}: {next(r.path for r in runs if r.env_id == e)}" for e in envs)
+        raise UsageError(f"runs on different envs cannot be compared ({by_env})")
+    if not any(np.isfinite(r.curve(opts.metric)[1]).any() for r in runs):
+        # e.g. --metric success on a dense task: every curve would be NaN, every verdict empty
+        why = " (success is not defined on this task)" if opts.metric == "success" else ""
+        raise UsageError(f"no evaluation of these runs records --metric {opts.metric}{why}; "
+                         "use --metric return")
+    notes = []
+    optimum = metric_optimum(opts.metric, ref_max_score)
+    if opts.threshold is not None:
+        threshold = float(opts.threshold)
+    elif optimum is None:
+        raise UsageError(f"{envs[0]} has no reference scores: give --threshold in {opts.metric} units")
+    else:
+        threshold = opts.target * optimum
+    no_evals = [r.name for r in runs if not r.evals]
+    if no_evals:
+        notes.append(f"skipped {len(no_evals)} run(s) without evaluations yet: {', '.join(no_evals)}")
+    runs = [r for r in runs if r.evals]
+    if not runs:
+        raise UsageError("none of the training runs has an evaluation yet")
+
+    by_group: dict[tuple, list[RunRecord]] = {}
+    for r in runs:
+        by_group.setdefault((r.sampler, r.data_key), []).append(r)
+    groups = [summarise_group(g, opts, threshold) for g in by_group.values()]
+    groups.sort(key=lambda g: _group_sort_key(g, opts))
+    index = {(g.sampler, g.data_key): g for g in groups}
+
+    speed = []
+    for g in groups:
+        if g.sampler != opts.uges or (opts.baseline, g.data_key) not in index:
+            continue
+        b = index[(opts.baseline, g.data_key)]
+        est, tb, tu = speedup(b.grid, b.values, g.grid, g.values, threshold, opts.n_boot, opts.ci, opts.seed)
+        speed.append(SpeedComparison(g.data, tb, tu, est))
+
+    # Human-data efficiency: a sweep over expert data, one multiplier per UGES amount.
+    tol = opts.tolerance * (optimum if optimum is not None else 1.0)
+    base_sweep: dict[int, list[GroupSummary]] = {}
+    for g in groups:
+        if g.sampler == opts.baseline and g.expert_trajectories is not None:
+            base_sweep.setdefault(g.expert_trajectories, []).append(g)
+    multipliers = []
+    if len(base_sweep) >= 2:
+        if any(len(v) > 1 for v in base_sweep.values()):
+            notes.append("several baseline groups share an expert trajectory count (different SOA amounts); "
+                         "the sweep uses their mean score")
+        ks = sorted(base_sweep)
+        scores = [float(np.mean([g.score(opts.match) for g in base_sweep[k]])) for k in ks]
+        uges_groups = [g for g in groups if g.sampler == opts.uges and g.expert_trajectories is not None]
+        if opts.uges_expert is not None:
+            uges_groups = [g for g in uges_groups if g.expert_trajectories == opts.uges_expert]
+            if not uges_groups:
+                raise UsageError(f"no {opts.uges} runs with {opts.uges_expert} expert trajectories")
+        for g in uges_groups:
+            est, k_star, bracket = data_multiplier(ks, scores, g.expert_trajectories, g.score(opts.match), tol)
+            multipliers.append(MultiplierResult(g.expert_trajectories, g.score(opts.match), k_star, bracket, est,
+                                                list(zip(ks, scores))))
+    elif any(g.expert_trajectories is not None for g in groups):
+        notes.append("human-data efficiency needs baseline runs at two or more expert trajectory counts (a sweep)")
+
+    # Headline data: the smallest expert amount compared in the speed table.
+    speed.sort(key=lambda s: next((g.expert_trajectories or 0) for g in groups if g.data == s.data))
+    return Report(envs[0], opts, optimum, threshold, groups, speed, multipliers, notes)

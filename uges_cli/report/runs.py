@@ -1,0 +1,151 @@
+"""Reading training runs from disk for ``uges report``: config, eval records, dataset composition.
+
+A training run is a folder with ``config.json`` and ``metrics.jsonl`` (``RUN/train/<name>``);
+its dataset's ``metadata.json`` tells how many successful expert and SOA trajectories
+the mix held, and ``RUN/eval/<name>.json`` holds a separate ``uges eval`` if one was made.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+from uges_cli.data.minari_ids import base_name
+from uges_cli.data.minari_read import read_raw_metadata
+from uges_cli.errors import UgesError, UsageError
+from uges_cli.report.groups import RunRecord
+from uges_cli.run.run_dir import DATASETS, EVAL, TRAIN
+
+REPORT_DIR = "report"
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """The records of a JSON-lines log; a last line cut by an interruption is left out.
+
+    Raises:
+        UgesError: a line other than the last is not JSON (the log is damaged).
+    """
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    out = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                continue  # the line being written when the run was stopped
+            raise UgesError(f"{path} line {i + 1} is not JSON: the log is damaged") from None
+    return out
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UgesError(f"{path} is not readable JSON ({exc})") from None
+
+
+def train_dirs(path: Path) -> list[Path]:
+    """The training runs at ``path``: a run directory's ``train/*``, or ``path`` itself."""
+    if (path / "config.json").is_file():
+        return [path]
+    if (path / TRAIN).is_dir():
+        found = sorted(p for p in (path / TRAIN).iterdir() if (p / "config.json").is_file())
+        if not found:
+            raise UgesError(f"no training runs in {path} ({path / TRAIN} has none with a config.json)")
+        return found
+    if not path.exists():
+        raise UgesError(f"no run directory {path}")
+    raise UgesError(f"{path} is neither a run directory (no {TRAIN}/ folder) nor a training run (no config.json)")
+
+
+def run_root(train_dir: Path) -> Path | None:
+    """The run directory holding ``RUN/train/<name>``, or None when laid out otherwise."""
+    return train_dir.parent.parent if train_dir.parent.name == TRAIN else None
+
+
+def _dataset_meta(cfg: dict[str, Any], train_dir: Path) -> dict[str, Any]:
+    """metadata.json of the dataset a run trained on (also when the run directory moved)."""
+    candidates = []
+    if cfg.get("dataset_path"):
+        candidates.append(Path(cfg["dataset_path"]))
+    root = run_root(train_dir)
+    if root is not None and cfg.get("dataset_path"):
+        candidates.append(root / DATASETS / Path(cfg["dataset_path"]).name)
+    for c in candidates:
+        meta = read_raw_metadata(c)
+        if meta:
+            return meta
+    return {}
+
+
+def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
+    """One training run as a :class:`RunRecord`, and its dataset's ``ref_max_score`` (or None)."""
+    cfg = _read_json(train_dir / "config.json")
+    if not cfg.get("env_id"):
+        raise UgesError(f"{train_dir / 'config.json'} records no env_id")
+    meta = _dataset_meta(cfg, train_dir)
+    comp = (meta.get("uges") or {}).get("composition") or {}
+    sources = comp.get("sources") or {}
+
+    def count(role: str) -> int | None:
+        src = sources.get(role)
+        return int(src["successful"]) if isinstance(src, dict) and "successful" in src else None
+
+    ds_name = base_name(Path(cfg.get("dataset_path") or cfg.get("dataset", "?")).name)
+    evals = [r for r in read_jsonl(train_dir / "metrics.jsonl") if r.get("kind") == "eval"]
+    final_eval = None
+    root = run_root(train_dir)
+    if root is not None and (root / EVAL / f"{train_dir.name}.json").is_file():
+        final_eval = _read_json(root / EVAL / f"{train_dir.name}.json")
+    ref = meta.get("ref_max_score")
+    record = RunRecord(
+        name=train_dir.name, path=str(train_dir), sampler=str(cfg.get("sampler", "?")),
+        seed=int(cfg.get("seed", 0)), dataset=ds_name, env_id=str(cfg["env_id"]),
+        expert_trajectories=count("expert") if sources else None,
+        soa_trajectories=count("soa") if sources else None,
+        evals=sorted(evals, key=lambda r: r.get("step", 0)), planned_steps=int(cfg.get("steps", 0)),
+        final_eval=final_eval,
+    )
+    return record, float(ref) if ref is not None else None
+
+
+def load_runs(paths: Sequence[Path]) -> tuple[list[RunRecord], float | None]:
+    """Every training run under ``paths``, and the reference optimum's return recorded with their data."""
+    if not paths:
+        raise UsageError("give at least one run directory or training run")
+    runs, refs = [], []
+    seen = set()
+    for p in paths:
+        for d in train_dirs(Path(p)):
+            key = d.resolve()
+            if key in seen:
+                continue
+            seen.add(key)
+            r, ref = load_run(d)
+            runs.append(r)
+            if ref is not None:
+                refs.append(ref)
+    envs = sorted({r.env_id for r in runs})
+    ref_max = None
+    if refs:
+        ref_max = refs[0]
+    elif len(envs) == 1:
+        from uges_cli.envs.reference import reference_scores
+
+        rs = reference_scores(envs[0])
+        ref_max = rs.max_score if rs else None
+    return runs, ref_max
+
+
+def default_out(paths: Sequence[Path]) -> Path:
+    """``<first run>/report``: the first path's run directory (or the training run's)."""
+    first = Path(paths[0])
+    if (first / "config.json").is_file():
+        root = run_root(first)
+        return (root or first) / REPORT_DIR
+    return first / REPORT_DIR

@@ -1,0 +1,302 @@
+"""One cell of a recipe's grid: a training run and its final evaluation.
+
+A cell is everything ``uges run`` does for one dataset x sampler x seed. It is
+self-contained, so any executor can run it anywhere the run directory is
+visible: it sets its own torch threads, decides from what is on disk whether to
+train, resume or skip (see :func:`train_status`), seeds everything it draws
+from (the training run seeds torch and its sampler; evaluations use fixed
+episode seeds), and reports what it does through ``emit`` as
+:class:`CellMessage` objects, which cross process and machine boundaries.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
+from uges_cli.commands.train import RESUMABLE_CHANGES, TrainConfig, train
+from uges_cli.config.train import options_without_effect
+from uges_cli.errors import UgesError
+from uges_cli.rollout.evaluation import success_text
+from uges_cli.run.executors.storage import check_token
+from uges_cli.storage.atomic import to_json
+from uges_cli.run.run_dir import RunDir
+from uges_cli.sampling.setup import matched_target, matched_values
+
+
+@dataclass
+class CellTask:
+    """What a worker needs to run one cell (picklable; every path absolute).
+
+    Attributes:
+        index: the task's number in the run (the datasets first, then the cells in grid order).
+        run_path: the run directory.
+        config: the training run's config, as the recipe makes it.
+        eval_episodes: episodes of the final evaluation.
+        eval_video: also write a GIF of one evaluation episode.
+        threads: torch CPU threads (results depend on it, so it is always explicit).
+        token: ``(path, value)`` of the driver's storage token, checked before
+            anything else; None where the worker shares the driver's file system.
+    """
+
+    index: int
+    run_path: str
+    config: TrainConfig
+    eval_episodes: int
+    eval_video: bool
+    threads: int
+    token: tuple[str, str] | None = None
+
+    @property
+    def name(self) -> str:
+        return self.config.run_name(self.config.dataset)
+
+    @property
+    def gpus(self) -> int:
+        """GPUs the cell needs: one when it trains on cuda."""
+        return 1 if str(self.config.device).startswith("cuda") else 0
+
+
+@dataclass
+class CellMessage:
+    """What a running cell tells the driver.
+
+    Attributes:
+        cell: the cell's index.
+        kind: ``step`` (a step started or ended) or ``progress`` (a metrics record).
+        step: ``train`` or ``eval``.
+        status: ``start`` / ``resumed`` at a step's start; ``done``, ``skipped``
+            or ``failed`` at its end.
+        detail: a few words (the result, why it was skipped, the error).
+        seconds: the step's wall time (at its end).
+        record: with ``progress``, the training run's metrics record.
+        worker: where the cell runs (``host pid N``), with a step's start.
+    """
+
+    cell: int
+    kind: str
+    step: str = "train"
+    status: str = ""
+    detail: str = ""
+    seconds: float = 0.0
+    record: dict[str, Any] | None = None
+    worker: str = ""
+
+
+@dataclass
+class CellOutcome:
+    """How a task ended: ``error`` is None on success, else its one-line message.
+
+    ``usage`` marks an error in what the user asked for (exit code 2, as ``UsageError``).
+    """
+
+    cell: int
+    error: str | None = None
+    failed_step: str = ""
+    steps: list[CellMessage] = field(default_factory=list)
+    usage: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+Emit = Callable[[CellMessage], None]
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as the one line a user sees (uges's own errors as they are)."""
+    if isinstance(exc, UgesError):
+        return str(exc)
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"unexpected {type(exc).__name__}: {first}" if first else f"unexpected {type(exc).__name__}"
+
+
+def worker_label() -> str:
+    """Where this code runs, for messages: ``host pid N``."""
+    return f"{socket.gethostname()} pid {os.getpid()}"
+
+
+# --------------------------------------------------------------------------- what is on disk
+
+
+def json_round_trip(d: Any) -> Any:
+    """JSON round trip: what a saved config (or a manifest entry) holds for the same data."""
+    return json.loads(to_json(d))
+
+
+def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
+    """What a training run needs: ``("new", 0)``, ``("restart", 0)``, ``("resume", step)`` or ``("done", step)``.
+
+    Raises:
+        UgesError: it exists with another config, has more steps than asked, or
+            its ``last.pt`` cannot be read.
+    """
+    out = run.train_dir(cfg.run_name(cfg.dataset))
+    if not out.exists():
+        return "new", 0
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        try:
+            saved = json.loads(cfg_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise UgesError(f"{cfg_path} is not readable JSON ({type(exc).__name__}); "
+                            f"remove {out} to train that cell again") from None
+        # Options left to the learner's default (None, algo "auto") are resolved in config.json.
+        want = {k: v for k, v in json_round_trip(asdict(cfg)).items()
+                if v is not None and not (k == "algo" and v == "auto")}
+        # Options this cell's sampler does not read (another UGES rule for a naive cell) change nothing.
+        ignored = set(RESUMABLE_CHANGES) | options_without_effect(cfg.sampler)
+        diff = sorted(k for k in want if k not in ignored and saved.get(k) != want[k])
+        if diff:
+            detail = ", ".join(f"{k}: {saved.get(k)!r} -> {want.get(k)!r}" for k in diff)
+            raise UgesError(f"training run {out} exists with another config ({detail}); "
+                            f"use another --run-dir or remove it")
+        _check_matched_target(run, cfg, saved, out)
+    last = out / "last.pt"
+    if not last.exists():
+        return "restart", 0  # killed before its first checkpoint: nothing to resume
+    # Truncated, foreign or tensors-only: never unpickled unsafely; the error says which.
+    from uges_cli.storage.checkpoints import load_checkpoint
+
+    step = int(load_checkpoint(last, required=("step", "config"), hint=f"remove {out} to train that cell again")["step"])
+    if step > cfg.steps:
+        raise UgesError(f"training run {out} is at step {step}, beyond the recipe's {cfg.steps} steps")
+    if step == cfg.steps and _has_eval_at(out / "metrics.jsonl", step):
+        return "done", step
+    return "resume", step
+
+
+def _check_matched_target(run: RunDir, cfg: TrainConfig, saved: dict[str, Any], out: Path) -> None:
+    """A matched control whose target run has changed since it was trained is stale: refuse it.
+
+    Runs made before controls recorded what they matched (no ``matched_*`` key) are not checked.
+    """
+    recorded = {k: saved[k] for k in ("matched_share", "matched_expert_batches") if k in saved}
+    target = matched_target(cfg)
+    if not recorded or target is None:
+        return
+
+    try:
+        now = matched_values(cfg, lambda sampler: run.train_dir(cfg.sibling_run_name(sampler, cfg.dataset)))
+    except UgesError:
+        now = {}  # the target is gone or not trained yet: what this control matched no longer exists
+    if now != recorded:
+        raise UgesError(f"training run {out} was matched to the {target} run of the same dataset and seed, "
+                        f"which has been trained again since ({recorded} then, {now or 'no decisions yet'} now); "
+                        f"remove {out} to train it again")
+
+
+def _has_eval_at(path: Path, step: int) -> bool:
+    if not path.exists():
+        return False
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(r, dict) and r.get("kind") == "eval" and r.get("step") == step:
+            return True
+    return False
+
+
+# --------------------------------------------------------------------------- running a cell
+
+
+def set_threads(threads: int) -> None:
+    """Torch CPU threads for this process (the float results depend on the count)."""
+    import torch
+
+    if threads > 0 and torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
+def run_cell(task: CellTask, emit: Emit) -> CellOutcome:
+    """Train (or resume, or skip) one cell and evaluate it; never raises for the cell's own errors.
+
+    Returns:
+        The outcome; a failure carries the one-line error of the step that failed.
+        Interruptions (KeyboardInterrupt, SystemExit) propagate.
+    """
+    outcome = CellOutcome(task.index)
+    where = worker_label()
+    current = "train"
+
+    def end(step: str, status: str, detail: str, t0: float) -> None:
+        msg = CellMessage(task.index, "step", step, status, detail, time.perf_counter() - t0)
+        outcome.steps.append(msg)
+        emit(msg)
+
+    t0 = time.perf_counter()
+    try:
+        if task.token is not None:
+            problem = check_token(*task.token)
+            if problem:
+                raise UgesError(problem)
+        set_threads(task.threads)
+        run = RunDir(task.run_path)
+        cfg = task.config
+        state, at = train_status(run, cfg)
+        if state == "resume":
+            emit(CellMessage(task.index, "step", "train", "resumed", f"from step {at}", worker=where))
+        else:
+            emit(CellMessage(task.index, "step", "train", "start", worker=where))
+        if state == "done":
+            end("train", "skipped", f"complete at step {at}", t0)
+        else:
+            tcfg = replace(cfg, resume=state == "resume", force=state == "restart")
+            res = train(tcfg, run, on_progress=lambda rec: emit(CellMessage(task.index, "progress", record=rec)))
+            f = res.final_eval or {}
+            how = f"resumed from step {at}; " if state == "resume" else ""
+            nan = float("nan")
+            end("train", "done", f"{how}final return {f.get('return_mean', nan):.3f}, "
+                                 f"success {success_text(f.get('success_rate'))}, {res.steps_per_s:.0f} steps/s", t0)
+
+        current = "eval"
+        t0 = time.perf_counter()
+        emit(CellMessage(task.index, "step", "eval", "start", worker=where))
+        end("eval", *_evaluate(run, task), t0)
+    except Exception as exc:
+        outcome.error, outcome.failed_step = one_line(exc), current
+        end(current, "failed", outcome.error, t0)
+    return outcome
+
+
+def _eval_paths(run: RunDir, task: CellTask) -> tuple[Checkpoint, Path, Path | None]:
+    tdir = run.train_dir(task.name)
+    ck = Checkpoint(tdir / "last.pt", tdir, run.path, periodic=False)
+    dest = result_path(ck)
+    return ck, dest, dest.with_suffix(".gif") if task.eval_video else None
+
+
+def _eval_current(task: CellTask, dest: Path, video: Path | None) -> bool:
+    return is_current(dest, task.config.steps, task.eval_episodes) and (video is None or video.exists())
+
+
+def complete_outcome(run: RunDir, task: CellTask) -> CellOutcome | None:
+    """The outcome of a cell that has nothing left to do (trained and evaluated), else None.
+
+    Lets the driver skip finished cells without handing them to a worker.
+    """
+    state, at = train_status(run, task.config)
+    _, dest, video = _eval_paths(run, task)
+    if state != "done" or not _eval_current(task, dest, video):
+        return None
+    steps = [CellMessage(task.index, "step", "train", "skipped", f"complete at step {at}"),
+             CellMessage(task.index, "step", "eval", "skipped", f"{dest.name} is current")]
+    return CellOutcome(task.index, steps=steps)
+
+
+def _evaluate(run: RunDir, task: CellTask) -> tuple[str, str]:
+    ck, dest, video = _eval_paths(run, task)
+    if _eval_current(task, dest, video):
+        return "skipped", f"{dest.name} is current"
+    ecfg = EvalConfig(target=str(ck.path), episodes=task.eval_episodes, force=True, device=task.config.device)
+    r = evaluate_checkpoint(ck, ecfg, video=video).result
+    return "done", f"return {r.return_mean:.3f} +- {r.return_std:.3f}, success {success_text(r.success_rate)}"
