@@ -12,9 +12,8 @@
    datasets (collect and mix skipped): the cells alone, against the serial
    run's whole time less its datasets.
 3. Ray's start-up cost: start + stop of the same local
-   instance, alone (the ray run starts its first dataset while Ray starts),
-   and what the ray run itself recorded in its manifest: how long its
-   instance took to start and its warm actors to import uges and torch.
+   instance, alone, and what the ray run itself recorded in its manifest
+   (how long its instance took to start).
 
 ``--modes`` picks the modes (the first one is the reference the others are
 compared with: serial by default); ``--repeat N`` runs them N times in turn
@@ -74,17 +73,17 @@ def datasets_only(src: Path, dest: Path) -> None:
 
 
 def ray_startup(cpus: int) -> float:
-    """Seconds to start and stop the local instance ``uges run --executor ray`` starts (imports excluded)."""
-    code = ("import time, ray; from uges_cli.run.executors.ray_local import LocalInstance; "
-            f"t = time.perf_counter(); instance = LocalInstance(ray, {cpus}); instance.start(); instance.stop(); "
-            "print(time.perf_counter() - t)")
+    """Seconds to start and stop a local instance as ``uges run --executor ray`` does (imports excluded)."""
+    code = ("import time, ray; from uges_cli.run.executors.ray_tasks import OBJECT_STORE_BYTES, QUIET; "
+            f"t = time.perf_counter(); ray.init(num_cpus={cpus}, object_store_memory=OBJECT_STORE_BYTES, **QUIET); "
+            "ray.shutdown(); print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
     return float(out.stdout.strip().splitlines()[-1])
 
 
 def executor_record(run: Path) -> str:
-    """How the run's manifest describes its executor (the ray run: its start-up and its actors' warm-up)."""
+    """How the run's manifest describes its executor (the ray run: its start-up)."""
     entries = json.loads((run / "manifest.json").read_text()).get("entries", [])
     return next((e.get("executor", "?") for e in reversed(entries) if e.get("command") == "run"), "?")
 

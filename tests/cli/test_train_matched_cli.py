@@ -88,7 +88,7 @@ def test_matched_controls_copy_the_uges_run(mixed_run):
 def test_uges_options_leave_other_runs_valid_and_stale_controls_are_refused(mixed_run):
     from dataclasses import replace
 
-    from uges_cli.run.executors.cell import train_status
+    from uges_cli.run.tasks import train_status
 
     rd = RunDir(mixed_run)
     cells = {name: tiny(sampler=name, seed=7, threshold="quantile", expert_ratio="match:uges")

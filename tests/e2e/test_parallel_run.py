@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from run_compare import clean, h5_items, tensors
+from run_compare import differences
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
 from uges_cli.run.executors import ProcessExecutor, make_executor
-from uges_cli.run.executors.cell import worker_label
+from uges_cli.run.tasks import worker_label
 from uges_cli.run.recipes import load_recipe
 from uges_cli.run.run_dir import RunDir
 
@@ -33,60 +33,6 @@ SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 #: A checkpoint at every log line, so that a cell killed mid-training has one to resume from.
 SETS = ["--set", "train.checkpoint_every=20"]
 runner = CliRunner()
-
-# --------------------------------------------------------------------------- comparing two runs
-
-#: Keys whose values differ between identical runs (timings, times, where the run was).
-VOLATILE = {"time", "steps_per_s", "checkpoint", "created", "date", "elapsed_s", "wall_s", "path",
-            "run_dir", "seconds", "started", "finished", "duration_s"}
-
-
-def differences(a: Path, b: Path) -> list[str]:
-    """What differs between run directories ``a`` and ``b`` (empty: identical up to timings and paths).
-
-    Compares every dataset array and attribute, every checkpoint tensor (exactly),
-    every metrics line, every JSON file but the manifest, and the report's CSV files.
-    """
-    problems = []
-    for fa in sorted(a.rglob("*")):
-        rel = fa.relative_to(a)
-        fb = b / rel
-        if fa.is_dir() or fa.name in (".lock", "manifest.json") or (
-                rel.parts[0] == "report" and fa.suffix in (".png", ".svg", ".pdf", ".md")):
-            continue
-        if not fb.exists():
-            problems.append(f"missing in B: {rel}")
-        elif fa.suffix == ".hdf5":
-            ia, ib = h5_items(fa), h5_items(fb)
-            for k in set(ia) | set(ib):
-                if k not in ia or k not in ib:
-                    problems.append(f"{rel}:{k} in one only")
-                    continue
-                (xa, aa), (xb, ab) = ia[k], ib[k]
-                if clean(aa, a, VOLATILE) != clean(ab, b, VOLATILE):
-                    problems.append(f"{rel}:{k} attributes differ")
-                if xa is not None and not (xa.dtype == xb.dtype and xa.shape == xb.shape and np.array_equal(
-                        xa, xb, equal_nan=xa.dtype.kind == "f")):
-                    problems.append(f"{rel}:{k} data differ")
-        elif fa.suffix == ".pt":
-            da = dict(tensors(torch.load(fa, weights_only=True)))
-            db = dict(tensors(torch.load(fb, weights_only=True)))
-            if set(da) != set(db) or any(da[k].dtype != db[k].dtype or not torch.equal(da[k], db[k]) for k in da):
-                problems.append(f"{rel}: tensors differ")
-        elif fa.suffix == ".jsonl":
-            la, lb = ([clean(json.loads(line), r, VOLATILE) for line in f.read_text().splitlines() if line.strip()]
-                      for f, r in ((fa, a), (fb, b)))
-            if la != lb:
-                problems.append(f"{rel}: lines differ")
-        elif fa.suffix == ".json":
-            if clean(json.loads(fa.read_text()), a, VOLATILE) != clean(json.loads(fb.read_text()), b, VOLATILE):
-                problems.append(f"{rel}: differs")
-        elif fa.suffix == ".csv" and fa.read_text() != fb.read_text():
-            problems.append(f"{rel}: differs")
-    extra = sorted(str(p.relative_to(b)) for p in b.rglob("*")
-                   if p.is_file() and not (a / p.relative_to(b)).exists() and p.name != ".lock")
-    return problems + [f"only in B: {p}" for p in extra]
-
 
 def _invoke(*args: str):
     r = runner.invoke(app, ["run", str(SMOKE), *SETS, *args])

@@ -1,4 +1,4 @@
-"""The package's import graph: no cycles, nothing below the CLI imports it, and the CLI's views import no command.
+"""The import graph: no cycles; only the CLI imports it (and ``run/`` its commands); its views import no command.
 
 Every ``import`` counts, also those inside functions (a lazy import hides a cycle
 from Python, not from a reader). The graph is read with ``ast``, nothing is imported.
@@ -12,6 +12,8 @@ import uges_cli
 ROOT = Path(uges_cli.__file__).parent
 #: Modules allowed to import ``uges_cli.commands`` and ``uges_cli.cli``: the CLI layer itself.
 CLI_LAYER = ("uges_cli.cli", "uges_cli.commands", "uges_cli.__main__")
+#: Modules that run the commands' steps as tasks of a recipe (``uges run``): they may import a command, never the CLI.
+STEP_RUNNERS = ("uges_cli.run",)
 #: The CLI's views and its shared plumbing: they show what a command returns, so they import
 #: neither a command definition nor ``uges_cli.commands``.
 CLI_VIEWS = ("uges_cli.cli.views", "uges_cli.cli.grid_progress", "uges_cli.cli.support")
@@ -20,6 +22,12 @@ CLI_VIEWS = ("uges_cli.cli.views", "uges_cli.cli.grid_progress", "uges_cli.cli.s
 def in_cli_layer(name: str) -> bool:
     """The ``uges_cli.cli`` package and ``commands/``."""
     return any(name == m or name.startswith(m + ".") for m in CLI_LAYER)
+
+
+def may_import(name: str, dep: str) -> bool:
+    """Whether library module ``name`` may import ``dep`` of the CLI layer: a step runner may import a command."""
+    runs_steps = any(name == m or name.startswith(m + ".") for m in STEP_RUNNERS)
+    return runs_steps and dep.startswith("uges_cli.commands.")
 
 
 def module_name(path: Path) -> str:
@@ -93,7 +101,7 @@ def cycles(g: dict[str, set[str]]) -> list[list[str]]:
 def test_the_graph_reader_sees_a_cycle_and_a_lazy_import(tmp_path):
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     src = tmp_path / "mod.py"
-    src.write_text("def f():\n    from uges_cli.envs import make\n    from .runs import RunDir\n")
+    src.write_text("def f():\n    from uges_cli.envs import make\n    from .run.run_dir import RunDir\n")
     known = set(modules())
     assert imports_of("uges_cli.x", src, known) == {"uges_cli.envs.make", "uges_cli.run.run_dir"}
 
@@ -105,7 +113,7 @@ def test_no_import_cycle_among_uges_modules():
 
 def test_library_modules_do_not_import_the_cli():
     bad = [f"{name} imports {dep}" for name, deps in graph().items() for dep in sorted(deps)
-           if in_cli_layer(dep) and not in_cli_layer(name)]
+           if in_cli_layer(dep) and not in_cli_layer(name) and not may_import(name, dep)]
     assert not bad, "; ".join(bad)
 
 

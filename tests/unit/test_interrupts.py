@@ -34,9 +34,9 @@ def _run(script: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
 def test_ctrl_c_dropped_in_a_del_still_stops_the_command(redeliver):
     script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGINT") + f"""
-from uges_cli.run.executors.interrupts import redeliver_when_dropped, send_signal
+from uges_cli.run.executors.interrupts import resend_when_dropped
 if {redeliver}:
-    redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))
+    resend_when_dropped(KeyboardInterrupt, signal.SIGINT)
 try:
     DropsIt()  # dropped at once: its __del__ runs here
     time.sleep(3)
@@ -54,25 +54,15 @@ except KeyboardInterrupt:
 
 @pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
 def test_a_workers_sigterm_dropped_in_a_del_still_ends_its_task(redeliver):
-    # The worker's own loop, in this process's main thread, on a pipe whose other end is here.
+    # A pool worker's own signal set-up (ProcessExecutor's initializer), in this process's main thread.
     script = DROP_IN_DEL.replace("SIGNUM", "signal.SIGTERM") + f"""
-import multiprocessing
-from uges_cli.run.executors import worker_process
+from uges_cli.run.executors import local
 if not {redeliver}:
-    worker_process.redeliver_when_dropped = lambda *a: None
-
-def task_that_drops_it(task, emit):
-    DropsIt()
-    for _ in range(300):  # 3 s of work, in steps
-        time.sleep(0.01)
-    emit("went on")
-    return "done"
-
-worker_process.run_task = task_that_drops_it
-ours, theirs = multiprocessing.Pipe()
-ours.send("a task")
-ours.send(None)
-worker_process._worker_main(theirs, os.getppid())
+    local.resend_when_dropped = lambda *a: None
+local._init_worker(None, os.getppid())
+DropsIt()
+for _ in range(300):  # 3 s of work, in steps
+    time.sleep(0.01)
 print("finished its task")
 """
     r = _run(script)
@@ -85,21 +75,15 @@ print("finished its task")
 
 
 def test_a_worker_whose_owner_has_gone_ends_quietly():
-    # Its owner closed the pipe (the command exited): the worker's next report ends it without a traceback.
+    # Its owner (the command) exited: the worker notices and ends, without a traceback, instead of writing on.
     script = """
-import multiprocessing, os
-from uges_cli.run.executors import worker_process
-
-def task(task, emit):
-    ours.close()
-    emit("progress")
-    print("went on")
-    return "done"
-
-worker_process.run_task = task
-ours, theirs = multiprocessing.Pipe()
-ours.send("a task")
-worker_process._worker_main(theirs, os.getppid())
+import subprocess, sys, time
+from uges_cli.run.executors import local
+gone = subprocess.Popen([sys.executable, "-c", "pass"])
+gone.wait()
+local._init_worker(None, gone.pid)
+time.sleep(30)
+print("went on")
 """
     r = _run(script)
     assert r.returncode == 143, (r.returncode, r.stdout + r.stderr)
@@ -109,8 +93,8 @@ worker_process._worker_main(theirs, os.getppid())
 def test_other_unraisable_exceptions_are_still_reported():
     r = _run("""
 import signal
-from uges_cli.run.executors.interrupts import redeliver_when_dropped, send_signal
-redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))
+from uges_cli.run.executors.interrupts import resend_when_dropped
+resend_when_dropped(KeyboardInterrupt, signal.SIGINT)
 class Broken:
     def __del__(self):
         raise ValueError("a real bug")
@@ -119,43 +103,3 @@ print("went on")
 """)
     assert r.returncode == 0 and "went on" in r.stdout
     assert "Exception ignored" in r.stderr and "a real bug" in r.stderr, r.stderr
-
-
-@pytest.mark.parametrize("redeliver", [True, False], ids=["redelivered", "python-alone"])
-def test_ctrl_c_raised_in_a_thread_inside_its_del_still_stops_it(redeliver):
-    # How the command stops the thread that makes a dataset for it (interrupt_thread).
-    r = _run(f"""
-import threading, time
-from uges_cli.run.executors import base
-if not {redeliver}:
-    base.redeliver_when_dropped = lambda *a: (lambda: None)
-inside, ended, how = threading.Event(), threading.Event(), []
-
-class DropsIt:
-    def __del__(self):
-        inside.set()
-        t = time.monotonic()
-        while time.monotonic() - t < 0.5:  # the exception is raised at one of these instructions
-            pass
-
-def task():
-    try:
-        DropsIt()
-        time.sleep(3)
-        how.append("went on")
-    except KeyboardInterrupt:
-        how.append("stopped")
-    ended.set()
-
-thread = threading.Thread(target=task)
-thread.start()
-inside.wait()
-base.interrupt_thread(thread, ended, 10)
-thread.join()
-print(how[0])
-""")
-    if redeliver:
-        assert r.stdout.strip() == "stopped", r.stdout + r.stderr
-        assert "Exception ignored" not in r.stderr, r.stderr
-    else:
-        assert r.stdout.strip() == "went on" and "Exception ignored" in r.stderr, r.stdout + r.stderr

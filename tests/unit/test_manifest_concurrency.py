@@ -4,7 +4,7 @@ import json
 import multiprocessing
 import threading
 
-from uges_cli.run.executors.storage import check_token, storage_token
+from uges_cli.storage.shared import check_token, storage_token
 from uges_cli.run.run_dir import RunDir
 
 PER_WRITER = 8

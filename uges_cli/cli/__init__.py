@@ -21,12 +21,12 @@ import signal
 from uges_cli.cli import step_commands  # noqa: F401
 from uges_cli.cli import recipe_commands  # noqa: F401
 from uges_cli.cli.typer_app import app
-from uges_cli.run.executors.interrupts import redeliver_when_dropped, send_signal
+from uges_cli.run.executors.interrupts import resend_when_dropped
 
 
 def main() -> None:
     """Console-script entry point."""
-    redeliver_when_dropped(KeyboardInterrupt, send_signal(signal.SIGINT))  # a Ctrl-C that lands in a weakref callback still stops it
+    resend_when_dropped(KeyboardInterrupt, signal.SIGINT)  # a Ctrl-C that lands in a weakref callback still stops it
     app()
 
 

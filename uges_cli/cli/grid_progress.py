@@ -19,7 +19,7 @@ from uges_cli.cli.support import err, say
 from uges_cli.cli.views import train_record_detail
 
 #: Redraws of the live view per second: the steps it shows last seconds to hours, and every redraw
-#: takes CPU (and the GIL) from the driver, which may be running the first dataset itself.
+#: takes CPU (and the GIL) from the driver, which runs the tasks itself with --jobs 1.
 REFRESH_PER_S = 2
 
 

@@ -47,14 +47,14 @@ from typing import Any, Callable
 from uges_cli.commands.report import ReportResult, report
 from uges_cli.commands.train import TrainConfig
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.run.executors import CellMessage, CellOutcome, CellTask, Executor, InProcessExecutor, train_status
-from uges_cli.run.executors.cell import complete_outcome
-from uges_cli.run.executors.storage import storage_token
-from uges_cli.run.executors.tasks import DatasetTask, dataset_status, run_task
-from uges_cli.storage.atomic import atomic_write_json
+from uges_cli.run.executors import Executor, InProcessExecutor
 from uges_cli.run.graph import TaskGraph, matched_run, waves
 from uges_cli.run.recipes import Recipe
 from uges_cli.run.run_dir import RunDir
+from uges_cli.run.tasks import (CellMessage, CellOutcome, CellTask, DatasetTask, complete_outcome, dataset_status,
+                                run_task, train_status)
+from uges_cli.storage.atomic import atomic_write_json
+from uges_cli.storage.shared import storage_token
 
 RECIPE_FILE = "recipe.json"
 
@@ -151,9 +151,8 @@ def run_recipe(
 
     Raises:
         UgesError, UsageError: the run is refused (nothing written), a dataset
-            step failed, or the executor's local Ray instance did not start
-            (it starts while the first dataset is made); completed steps stay
-            complete.
+            step failed, or the executor's local Ray instance did not start;
+            completed steps stay complete.
     """
     import torch
 

@@ -47,8 +47,7 @@ from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
-from uges_cli.config.train import (ALGOS, RESUMABLE_CHANGES, TrainConfig, algo_defaults,
-                                    options_without_effect)
+from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults
 from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.rollout.evaluation import evaluate
@@ -59,6 +58,7 @@ from uges_cli.report.loggers import check_available as check_loggers, open_logge
 from uges_cli.report.metrics_log import MetricsLog, median_steps_per_s, read_metrics
 from uges_cli.report.metrics_log import first_eval as first_eval_in
 from uges_cli.report.scoring import dataset_reference_scores
+from uges_cli.run.current import changed, training_run_ignores
 from uges_cli.run.run_dir import TRAIN, RunDir, resolve_dataset
 from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED
 from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
@@ -81,17 +81,6 @@ class TrainResult:
 
 
 ProgressFn = Callable[[dict[str, Any]], None]
-
-
-def _comparable(d: dict[str, Any]) -> dict[str, Any]:
-    # The name is the folder the checkpoint was found in, so it matches by construction; a run
-    # started without --name saved name=None, and its resume names the folder explicitly.
-    # Options the run's sampler does not read cannot change its result. Where the dataset lies
-    # is not what it holds (dataset_hash is compared), so a run directory that was moved or
-    # copied elsewhere still resumes.
-    ignored = (set(RESUMABLE_CHANGES) | {"name", "dataset_path"}
-               | options_without_effect(d.get("sampler")))
-    return {k: v for k, v in d.items() if k not in ignored}
 
 
 def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) -> TrainResult:
@@ -156,7 +145,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         return run.train_dir(cfg.sibling_run_name(sampler, base_name(reader.dataset_id)))
 
     # A matched control records what it took from its target, so a resume (here) or
-    # `uges run` (cell.train_status) notices when that target was trained again.
+    # `uges run` (uges_cli.run.tasks.train_status) notices when that target was trained again.
     resolved.update(matched_values(cfg, run_dir_of))
 
     run.prepare_to_write()  # a damaged manifest is refused; dead writers' temporary files go
@@ -178,8 +167,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
             saved = json.loads(checkpoint["config"])
         except (TypeError, ValueError):
             raise CheckpointError(f"checkpoint {ckpt_path} has an unreadable config; it was not loaded ({hint})") from None
-        diff = sorted(k for k in set(_comparable(saved)) | set(_comparable(resolved))
-                      if _comparable(saved).get(k) != _comparable(resolved).get(k))
+        diff = changed(saved, resolved, training_run_ignores(saved.get("sampler")))
         if diff:
             raise UgesError(f"cannot resume {out}: the config differs in {', '.join(diff)}")
     # --force, or an unfinished folder: removed only once every check below has passed.

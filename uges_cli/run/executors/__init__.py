@@ -1,13 +1,14 @@
 """Where the tasks of a recipe run (``uges run --jobs N --executor local|ray``).
 
-A recipe's tasks are its datasets (:mod:`.tasks`: each collect entry, each mix
-output) and its grid's dataset x sampler x seed training runs, each with its
-final evaluation: a *cell* (:mod:`.cell`). ``uges run`` puts them in one graph
+A recipe's tasks are its datasets (each collect entry, each mix output) and its
+grid's cells (a training run with its final evaluation): what each is and how
+it runs is :mod:`uges_cli.run.tasks`. ``uges run`` puts them in one graph
 (:class:`uges_cli.run.graph.TaskGraph`) and hands it to an executor:
 
 - :class:`InProcessExecutor`: one after another in the driver (``--jobs 1``);
-- :class:`ProcessExecutor`: ``--jobs N`` at a time in a pool of worker processes on this machine;
-- :class:`RayExecutor`: Ray tasks on a local instance or a cluster (``--executor ray``).
+- :class:`ProcessExecutor`: ``--jobs N`` at a time in a pool of worker processes on this machine
+  (:mod:`.local`);
+- :class:`RayExecutor`: Ray tasks on a local instance or a cluster (``--executor ray``: :mod:`.ray_tasks`).
 
 Every task seeds what it draws from and sets its own torch threads, so the
 results are the same bit for bit whichever executor runs it, in which process,
@@ -19,9 +20,8 @@ from __future__ import annotations
 import os
 
 from uges_cli.errors import UsageError
-from uges_cli.run.executors.base import Executor, OnMessage
-from uges_cli.run.executors.cell import CellMessage, CellOutcome, CellTask, run_cell, train_status
-from uges_cli.run.executors.local import InProcessExecutor, ProcessExecutor
+from uges_cli.run.executors.base import Executor, InProcessExecutor, OnMessage
+from uges_cli.run.executors.local import ProcessExecutor
 
 EXECUTORS = ("local", "ray")
 
@@ -67,12 +67,11 @@ def make_executor(kind: str = "local", jobs: int = 0, threads: int = 1, address:
                          "cells at a time as its nodes' CPUs and GPUs hold")
     jobs = jobs or auto_jobs(threads)
     if kind == "ray":
-        from uges_cli.run.executors.ray_backend import RayExecutor, require_ray
+        from uges_cli.run.executors.ray_tasks import RayExecutor, require_ray
 
         require_ray()  # a missing extra is refused before anything starts
         return RayExecutor(jobs, threads, address)
     return InProcessExecutor(threads) if jobs == 1 else ProcessExecutor(jobs, threads)
 
 
-__all__ = ["Executor", "OnMessage", "CellMessage", "CellOutcome", "CellTask", "run_cell", "train_status",
-           "InProcessExecutor", "ProcessExecutor", "make_executor", "auto_jobs", "available_cores", "EXECUTORS"]
+__all__ = ["Executor", "OnMessage", "InProcessExecutor", "ProcessExecutor", "make_executor", "auto_jobs", "available_cores", "EXECUTORS"]

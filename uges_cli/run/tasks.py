@@ -1,12 +1,20 @@
-"""One cell of a recipe's grid: a training run and its final evaluation.
+"""What a task of ``uges run`` is, wherever it runs: a dataset (collect, mix) or a cell, and :func:`run_task`.
 
-A cell is everything ``uges run`` does for one dataset x sampler x seed. It is
-self-contained, so any executor can run it anywhere the run directory is
-visible: it sets its own torch threads, decides from what is on disk whether to
-train, resume or skip (see :func:`train_status`), seeds everything it draws
-from (the training run seeds torch and its sampler; evaluations use fixed
-episode seeds), and reports what it does through ``emit`` as
-:class:`CellMessage` objects, which cross process and machine boundaries.
+A *cell* is everything ``uges run`` does for one dataset x sampler x seed: a
+training run and its final evaluation. A *dataset task* is a recipe's
+``[collect.*]`` entry or one output of its mix (one per swept amount and, with
+``per_seed``, per seed). Both are self-contained, so any executor
+(:mod:`uges_cli.run.executors`) can run them in any process that sees the run
+directory: a task sets its own torch threads, decides from what is on disk
+whether to make, resume or skip its output (:func:`train_status`,
+:func:`dataset_status`, both through :mod:`uges_cli.run.current`), seeds
+everything it draws from (a training run seeds torch and its sampler;
+evaluations use fixed episode seeds), and reports through ``emit`` as
+:class:`CellMessage` objects, which cross process and machine boundaries. Its
+outputs are written atomically and recorded in the manifest under the
+manifest's lock by the commands themselves, so tasks that run at the same time
+in several processes lose nothing, and the bits of an output do not depend on
+which process made it or when.
 """
 
 from __future__ import annotations
@@ -20,14 +28,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
-from uges_cli.commands.train import RESUMABLE_CHANGES, TrainConfig, train
-from uges_cli.config.train import options_without_effect
-from uges_cli.errors import UgesError
+from uges_cli.commands.train import TrainConfig, train
+from uges_cli.data.minari_ids import dataset_id_for
+from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import success_text
-from uges_cli.run.executors.storage import check_token
-from uges_cli.storage.atomic import to_json
+from uges_cli.run.current import DATASET_IGNORES, changed, describe, json_round_trip, training_run_ignores
 from uges_cli.run.run_dir import RunDir
 from uges_cli.sampling.setup import matched_target, matched_values
+from uges_cli.storage.shared import check_token
 
 
 @dataclass
@@ -126,11 +134,6 @@ def worker_label() -> str:
 # --------------------------------------------------------------------------- what is on disk
 
 
-def json_round_trip(d: Any) -> Any:
-    """JSON round trip: what a saved config (or a manifest entry) holds for the same data."""
-    return json.loads(to_json(d))
-
-
 def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
     """What a training run needs: ``("new", 0)``, ``("restart", 0)``, ``("resume", step)`` or ``("done", step)``.
 
@@ -148,15 +151,13 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise UgesError(f"{cfg_path} is not readable JSON ({type(exc).__name__}); "
                             f"remove {out} to train that cell again") from None
-        # Options left to the learner's default (None, algo "auto") are resolved in config.json.
+        # Options left to the learner's default (None, algo "auto") are resolved in config.json,
+        # which also records what the run derived (the dataset's hash, the env): only what is wanted counts.
         want = {k: v for k, v in json_round_trip(asdict(cfg)).items()
                 if v is not None and not (k == "algo" and v == "auto")}
-        # Options this cell's sampler does not read (another UGES rule for a naive cell) change nothing.
-        ignored = set(RESUMABLE_CHANGES) | options_without_effect(cfg.sampler)
-        diff = sorted(k for k in want if k not in ignored and saved.get(k) != want[k])
+        diff = changed(saved, want, training_run_ignores(cfg.sampler), wanted_only=True)
         if diff:
-            detail = ", ".join(f"{k}: {saved.get(k)!r} -> {want.get(k)!r}" for k in diff)
-            raise UgesError(f"training run {out} exists with another config ({detail}); "
+            raise UgesError(f"training run {out} exists with another config ({describe(saved, want, diff)}); "
                             f"use another --run-dir or remove it")
         _check_matched_target(run, cfg, saved, out)
     last = out / "last.pt"
@@ -209,6 +210,13 @@ def _has_eval_at(path: Path, step: int) -> bool:
 # --------------------------------------------------------------------------- running a cell
 
 
+def _check_shared(token: tuple[str, str] | None) -> None:
+    """Refuse to run where the driver's storage token is not seen (see :mod:`uges_cli.storage.shared`)."""
+    problem = check_token(*token) if token is not None else None
+    if problem:
+        raise UgesError(problem)
+
+
 def set_threads(threads: int) -> None:
     """Torch CPU threads for this process (the float results depend on the count)."""
     import torch
@@ -235,10 +243,7 @@ def run_cell(task: CellTask, emit: Emit) -> CellOutcome:
 
     t0 = time.perf_counter()
     try:
-        if task.token is not None:
-            problem = check_token(*task.token)
-            if problem:
-                raise UgesError(problem)
+        _check_shared(task.token)
         set_threads(task.threads)
         run = RunDir(task.run_path)
         cfg = task.config
@@ -300,3 +305,128 @@ def _evaluate(run: RunDir, task: CellTask) -> tuple[str, str]:
     ecfg = EvalConfig(target=str(ck.path), episodes=task.eval_episodes, force=True, device=task.config.device)
     r = evaluate_checkpoint(ck, ecfg, video=video).result
     return "done", f"return {r.return_mean:.3f} +- {r.return_std:.3f}, success {success_text(r.success_rate)}"
+
+
+# --------------------------------------------------------------------------- datasets
+
+
+@dataclass
+class DatasetTask:
+    """What a worker needs to make one dataset of a recipe (picklable; every path absolute).
+
+    Attributes:
+        index: the task's number in the run (the datasets come first).
+        run_path: the run directory.
+        kind: ``collect`` or ``mix``.
+        label: the recipe's collect entry, or the mix output's name.
+        config: a ``CollectConfig`` or a ``MixConfig`` (of exactly one output).
+        threads: torch CPU threads (an agent's training depends on the count).
+        token: as :attr:`CellTask.token`.
+    """
+
+    index: int
+    run_path: str
+    kind: str
+    label: str
+    config: Any
+    threads: int
+    token: tuple[str, str] | None = None
+
+    @property
+    def name(self) -> str:
+        return self.config.name or self.label
+
+    @property
+    def gpus(self) -> int:
+        """GPUs the task needs: one when it trains an agent on cuda."""
+        return 1 if str(getattr(self.config, "device", "") or "").startswith("cuda") else 0
+
+
+def _manifest_config(run: RunDir, command: str, dataset_dir: str) -> dict[str, Any] | None:
+    """The config of the latest manifest entry of ``command`` that wrote ``dataset_dir``."""
+    found = None
+    for e in run.manifest().get("entries", []):
+        if e.get("command") == command and (e.get("outputs") or {}).get("dataset") == dataset_dir:
+            found = e.get("config")
+    return found
+
+
+def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None:
+    """``"done"`` if the dataset exists with this config, None if it is to be made.
+
+    None also for a mix on disk that the manifest does not record (a run interrupted
+    between writing it and recording it): ``mix`` keeps it if it is exactly this mix.
+
+    Raises:
+        UgesError: it exists but was made with another config (or outside this run).
+    """
+    rel = f"datasets/{dataset_id_for(name)}"
+    if not (run.path / rel).exists():
+        return None
+    recorded = _manifest_config(run, command, rel)
+    want = json_round_trip(asdict(cfg))
+    if recorded is None:
+        if command == "mix":
+            # Written, then interrupted before the manifest recorded it: mix() keeps it and records it
+            # when its own metadata shows exactly this mix, and refuses anything else under that name.
+            return None
+        raise UgesError(f"dataset {run.path / rel} exists but this run's manifest has no {command} entry for it; "
+                        f"use another --run-dir")
+    diff = changed(recorded, want, DATASET_IGNORES)
+    if diff:
+        raise UgesError(f"dataset {run.path / rel} was made with another config ({describe(recorded, want, diff)}); "
+                        f"use another --run-dir or remove it")
+    return "done"
+
+
+def make_dataset(run: RunDir, kind: str, cfg: Any) -> tuple[str, str]:
+    """Collect or mix one dataset unless it is there: ``(status, detail)`` for the step line."""
+    from uges_cli.commands.collect import collect
+    from uges_cli.commands.mix import mix
+
+    if dataset_status(run, kind, cfg.name, cfg) == "done":
+        return "skipped", "exists with the same config"
+    if kind == "collect":
+        s = collect(cfg, run).stats
+        return "done", f"{s.episodes} episodes, {s.successful} successful, {s.steps} steps"
+    (res,) = mix(cfg, run)
+    return "done", f"ratio {res.composition['ratio_achieved_counts']}, {res.stats.episodes} episodes"
+
+
+def run_dataset(task: DatasetTask, emit: Emit) -> CellOutcome:
+    """Make (or skip) one dataset; never raises for its own errors (they are in the outcome)."""
+    outcome = CellOutcome(task.index)
+    t0 = time.perf_counter()
+    emit(CellMessage(task.index, "step", task.kind, "start", worker=worker_label()))
+    try:
+        _check_shared(task.token)
+        set_threads(task.threads)
+        status, detail = make_dataset(RunDir(task.run_path), task.kind, task.config)
+    except Exception as exc:
+        outcome.error, outcome.failed_step = one_line(exc), task.kind
+        outcome.usage = isinstance(exc, UsageError)
+        status, detail = "failed", outcome.error
+    msg = CellMessage(task.index, "step", task.kind, status, detail, time.perf_counter() - t0)
+    outcome.steps.append(msg)
+    emit(msg)
+    return outcome
+
+
+def run_task(task: CellTask | DatasetTask, emit: Emit) -> CellOutcome:
+    """Run a cell or a dataset task (what every worker calls)."""
+    if isinstance(task, DatasetTask):
+        return run_dataset(task, emit)
+    return run_cell(task, emit)
+
+
+#: What a task imports on first use: the local pool's fork server imports these once, so that
+#: the workers it forks start warm (otherwise each would import torch's compiler stack, which
+#: the optimizers load lazily, and the data commands again). Importing starts no thread, so
+#: forking afterwards is safe.
+WARM_MODULES = ("uges_cli.run.tasks", "uges_cli.commands.collect", "uges_cli.commands.mix",
+                "uges_cli.commands.train", "uges_cli.commands.eval", "torch.optim", "torch._dynamo", "minari")
+
+
+__all__ = ["CellTask", "CellMessage", "CellOutcome", "DatasetTask", "Emit", "one_line", "worker_label", "set_threads",
+           "train_status", "complete_outcome", "run_cell", "dataset_status", "make_dataset", "run_dataset", "run_task",
+           "WARM_MODULES"]
