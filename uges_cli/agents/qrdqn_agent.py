@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.storage.torch_files import torch_load
+from uges_cli.storage.checkpoints import torch_load
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.errors import UgesError
 

@@ -96,7 +96,7 @@ from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
-from uges_cli.storage.torch_files import atomic_torch_save, torch_load
+from uges_cli.storage.checkpoints import atomic_torch_save, torch_load
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from uges_cli.agents.online import first_confirmed
-from uges_cli.storage.torch_files import torch_load
+from uges_cli.storage.checkpoints import torch_load
 from uges_cli.algos.cql_sac import policy_from_state
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate

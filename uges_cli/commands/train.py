@@ -53,8 +53,8 @@ from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.envs.make import make_env
-from uges_cli.storage.atomic import (atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree,
-                             write_failure)
+from uges_cli.storage.atomic import atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree
+from uges_cli.storage.space import write_failure
 from uges_cli.report.loggers import check_available as check_loggers, open_loggers
 from uges_cli.report.metrics_log import MetricsLog, median_steps_per_s, read_metrics
 from uges_cli.report.metrics_log import first_eval as first_eval_in

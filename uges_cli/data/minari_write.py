@@ -36,7 +36,8 @@ from uges_cli.data.dataset_stats import DatasetStats
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_ids import minari_modules
 from uges_cli.errors import UgesError
-from uges_cli.storage.atomic import atomic_dir, hdf5_room, release_reserve, reserve_space
+from uges_cli.storage.atomic import atomic_dir
+from uges_cli.storage.space import hdf5_room, release_reserve, reserve_space
 
 #: Version of the ``uges`` block in metadata.json; bump when its meaning changes.
 METADATA_FORMAT = 1

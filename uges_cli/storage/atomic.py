@@ -2,22 +2,16 @@
 
 Every output uges makes goes through these helpers, so an interrupted command
 leaves either the complete result or nothing, and a refused overwrite leaves
-the existing result untouched.
+the existing result untouched. A write that fails on a full disk, a quota, a
+read-only or forbidden folder raises :class:`~uges_cli.errors.DiskError` in one
+line after the partial output has been removed (the errno rules are in
+:mod:`uges_cli.storage.space`); temporary names carry their writer and its lock
+(:mod:`uges_cli.storage.temps`), so the leftovers of a dead writer can be told
+from a live one's.
 
-Three more promises are kept with the help of fs_space.py and fs_temps.py:
-
-* **A failed write says why in one line.** A full disk, a quota, a read-only or
-  forbidden folder raise :class:`~uges_cli.errors.DiskError` ("no space left on
-  device while writing dataset mix-v0; nothing was kept") after the partial
-  output has been removed; what was there before is untouched.
-* **HDF5 never meets a full disk.** libhdf5 cannot recover from a failed write:
-  the next flush or close crashes the process (h5py issue #914, still true with
-  HDF5 2.0). :func:`reserve_space` allocates the disk blocks a write will need
-  before HDF5 touches the file, so a full disk is an ordinary, catchable error.
-* **Leftovers of dead processes are found and removed.** Temporary names carry
-  the writer's host, PID and process start time, and the writer holds an
-  ``flock`` on them; :func:`clean_stale_temps` removes those whose writer is
-  gone and never one that a live process holds.
+Also here: the lock that keeps two processes from writing one folder
+(:func:`exclusive_folder`), the ``--force`` removal that never leaves the run
+directory (:func:`safe_rmtree`), and a file's sha256.
 """
 
 from __future__ import annotations
@@ -34,12 +28,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from uges_cli.errors import DiskError, UgesError
-from uges_cli.storage.space import (  # noqa: F401  (re-exported: one import place for writers)
-    WRITE_FAILURES, disk_error, free_bytes, guard_writes, hdf5_room, release_reserve, reserve_space, write_failure,
-)
-from uges_cli.storage.temps import (  # noqa: F401
-    TEMP_KINDS, WRITER_LOCK, hold_lock, is_locked, clean_stale_temps, temp_prefix, writer_token,
-)
+from uges_cli.storage.space import WRITE_FAILURES, disk_error, free_bytes
+from uges_cli.storage.temps import WRITER_LOCK, hold_lock, is_locked, temp_prefix
 
 
 # --------------------------------------------------------------------------- atomic writes

@@ -1,22 +1,30 @@
-"""Read checkpoints safely, and say plainly what a bad one is.
+"""Torch files: read them safely, say plainly what a bad one is, write them atomically.
 
-Every checkpoint uges reads (``train/NAME/last.pt``, ``checkpoints/NNNNNNN.pt``,
-agent snapshots) goes through :func:`load_checkpoint`: ``torch.load`` with
-``weights_only=True``, so a file posing as a checkpoint can never run code.
-When the file is not one uges can use, the error says what the file is
-(empty, truncated, not a torch file, a pickle of Python objects, tensors without
-uges' keys), that it was not loaded, and how to go on, in one line; torch's own
-advice on loading it unsafely is never shown.
+Every torch file uges reads is loaded with ``weights_only=True``, so a file posing
+as a checkpoint can never run code, and an unusable one is a one-line error
+that says what the file is and how to go on (torch's own advice on loading it
+unsafely is never shown):
+
+* :func:`load_checkpoint` reads the training checkpoints (``train/NAME/last.pt``,
+  ``checkpoints/NNNNNNN.pt``) and checks they hold uges' keys; its error says what
+  the file is (empty, truncated, not a torch file, a pickle of Python objects,
+  tensors without uges' keys) and that it was not loaded.
+* :func:`torch_load` reads the data-collection agents' files (snapshots, the SOA
+  training state); its error names the file and what torch said.
+* :func:`atomic_torch_save` writes a torch file through a temporary file and a
+  rename, with the same bytes for the same state.
 """
 
 from __future__ import annotations
 
 import pickle
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any, Sequence
 
 from uges_cli.errors import UgesError
+from uges_cli.storage.atomic import atomic_save
 
 #: What a training checkpoint written by ``uges train`` holds.
 TRAIN_KEYS = ("format", "step", "config", "learner", "sampler", "torch_rng")
@@ -102,3 +110,36 @@ def load_checkpoint(
         keys = ", ".join(repr(k) for k in missing)
         raise CheckpointError(f"{what} {path} has no {keys} (not written by this uges){tail}")
     return state
+
+
+# --------------------------------------------------------------------------- agents' torch files
+
+#: What ``torch.load`` raises on a truncated, corrupt or foreign file (not on a bug of ours).
+UNREADABLE = (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile)
+
+
+def torch_load(path: Path, what: str, device: str = "cpu", hint: str = "") -> Any:
+    """``torch.load(path, weights_only=True)``; an unreadable file is a UgesError naming ``what``."""
+    import torch
+
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except UNREADABLE as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UgesError(f"{path} is not a readable {what} ({first[:200]}){hint}") from None
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    """``torch.save`` through a temporary file in the same folder and a rename.
+
+    Saved through a file object, so the zip archive's inner folder is torch's fixed
+    ``archive`` rather than the random temporary name: the same state gives the
+    same bytes, and the sha256 recorded with a collected dataset is reproducible.
+    """
+    import torch
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+
+    atomic_save(path, write)

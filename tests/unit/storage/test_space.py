@@ -15,14 +15,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from uges_cli.storage import space as fs_space
-
-from uges_cli.storage import atomic as fsutil
 from uges_cli.errors import DiskError, UgesError
-from uges_cli.storage.atomic import (
-    atomic_dir, atomic_save, atomic_write_json, atomic_write_text, disk_error, guard_writes, hdf5_room,
-    release_reserve, reserve_space, write_failure,
-)
+from uges_cli.storage import atomic, space
+from uges_cli.storage.atomic import atomic_dir, atomic_save, atomic_write_json, atomic_write_text
+from uges_cli.storage.space import disk_error, guard_writes, hdf5_room, release_reserve, reserve_space, write_failure
 
 FAULTS = [
     (errno.ENOSPC, "no space left on device"),
@@ -122,8 +118,8 @@ def test_read_only_run_dir_at_mkdir(tmp_path, monkeypatch):
     def no_mkdtemp(*a, **k):
         raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(tmp_path))
 
-    monkeypatch.setattr(fsutil.tempfile, "mkdtemp", no_mkdtemp)
-    monkeypatch.setattr(fsutil.tempfile, "mkstemp", no_mkdtemp)
+    monkeypatch.setattr(atomic.tempfile, "mkdtemp", no_mkdtemp)
+    monkeypatch.setattr(atomic.tempfile, "mkstemp", no_mkdtemp)
     with pytest.raises(DiskError, match=rf"^read-only file system \({tmp_path}\) while writing dataset x-v0"):
         with atomic_dir(tmp_path / "x-v0", what="dataset"):
             pass
@@ -142,7 +138,7 @@ def test_reserve_space_refuses_more_than_the_disk_has(tmp_path, monkeypatch):
     def full(fd, mode, offset, length):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(fs_space, "_fallocate", full)
+    monkeypatch.setattr(space, "_fallocate", full)
     with pytest.raises(DiskError, match="^no space left on device while writing dataset d-v0 .*nothing was kept$"):
         reserve_space(tmp_path / "f.h5", 10 * 2**20, "dataset d-v0")
 
@@ -151,7 +147,7 @@ def test_reserve_space_without_fallocate_checks_free_space(tmp_path, monkeypatch
     def unsupported(fd, mode, offset, length):
         raise OSError(errno.EOPNOTSUPP, "Operation not supported")
 
-    monkeypatch.setattr(fs_space, "_fallocate", unsupported)
+    monkeypatch.setattr(space, "_fallocate", unsupported)
     reserve_space(tmp_path / "f.h5", 1, "x")  # fits
     with pytest.raises(DiskError, match="no space left on device"):
         reserve_space(tmp_path / "f.h5", 2**62, "x")
@@ -205,7 +201,8 @@ def test_real_full_disk_hdf5_is_refused_before_hdf5_writes(tiny_tmpfs):
     script = textwrap.dedent(f"""
         import h5py, numpy as np, sys
         from pathlib import Path
-        from uges_cli.storage.atomic import atomic_dir, reserve_space, hdf5_room
+        from uges_cli.storage.atomic import atomic_dir
+        from uges_cli.storage.space import hdf5_room, reserve_space
         from uges_cli.errors import DiskError
         data = np.zeros((4 * 2**20) // 8)
         try:

@@ -10,7 +10,7 @@ import torch
 from uges_cli.errors import UsageError
 from uges_cli.run.recipes import apply_overrides, demo_recipe, load_recipe, loads_recipe, parse_value
 
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+RECIPES = Path(__file__).resolve().parents[3] / "recipes"
 
 BASE = """
 [recipe]

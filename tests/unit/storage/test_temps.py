@@ -9,13 +9,9 @@ import time
 
 import pytest
 
-from uges_cli.storage import temps as fs_temps
-from uges_cli.errors import UgesError
-from uges_cli.storage.temps import _host_tag
-from uges_cli.storage.atomic import (
-    WRITER_LOCK, atomic_dir, atomic_write_text, clean_stale_temps, exclusive_folder, folder_in_use,
-    temp_prefix, writer_token,
-)
+from uges_cli.storage import temps
+from uges_cli.storage.atomic import atomic_dir, atomic_write_text
+from uges_cli.storage.temps import WRITER_LOCK, _host_tag, clean_stale_temps, temp_prefix, writer_token
 
 
 def _run_and_die(code: str, cwd) -> None:
@@ -104,7 +100,7 @@ def test_live_writer_is_never_touched(tmp_path):
 def test_lock_protects_even_when_the_pid_looks_dead(tmp_path, monkeypatch):
     # A writer whose PID check is wrong (e.g. another PID namespace) still holds its flock.
     with atomic_dir(tmp_path / "x-v0", what="dataset") as tmp:
-        monkeypatch.setattr(fs_temps, "writer_is_alive", lambda *a: False)
+        monkeypatch.setattr(temps, "writer_is_alive", lambda *a: False)
         assert (tmp / WRITER_LOCK).exists()
         assert clean_stale_temps(tmp_path) == []
         assert tmp.exists()
@@ -149,7 +145,7 @@ def test_interrupted_swap_puts_the_old_output_back(tmp_path):
 def test_stale_text_temp_files_are_removed(tmp_path):
     _run_and_die(f"""
         import tempfile
-        from uges_cli.storage.atomic import temp_prefix
+        from uges_cli.storage.temps import temp_prefix
         from pathlib import Path
         tempfile.mkstemp(prefix=temp_prefix(Path("manifest.json")), suffix=".tmp", dir={str(tmp_path)!r})
         die()
@@ -168,31 +164,3 @@ def _dead_pid() -> int:
     p = subprocess.Popen([sys.executable, "-c", "pass"])
     p.wait()
     return p.pid
-
-
-def test_a_folder_has_one_writer_and_a_dead_one_does_not_block(tmp_path):
-    ready = tmp_path / "ready"
-    script = textwrap.dedent(f"""
-        import time
-        from pathlib import Path
-        from uges_cli.storage.atomic import exclusive_folder
-        with exclusive_folder(Path({str(tmp_path)!r}), "training run"):
-            Path({str(ready)!r}).write_text("1")
-            time.sleep(60)
-    """)
-    proc = subprocess.Popen([sys.executable, "-c", script])
-    try:
-        for _ in range(300):
-            if ready.exists():
-                break
-            time.sleep(0.05)
-        assert folder_in_use(tmp_path)
-        with pytest.raises(UgesError, match="is being written by another uges process"):
-            with exclusive_folder(tmp_path, "training run"):
-                pass
-    finally:
-        proc.kill()
-        proc.wait()
-    assert not folder_in_use(tmp_path)
-    with exclusive_folder(tmp_path, "training run"):
-        assert folder_in_use(tmp_path)  # flock is per open file: even our own second look sees it held

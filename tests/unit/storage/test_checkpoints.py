@@ -1,4 +1,4 @@
-"""Damaged or foreign checkpoints, logs, recipes and configs: one line saying what the file is."""
+"""Damaged or foreign torch files: one line saying what the file is, never loaded unsafely; saved atomically."""
 
 import collections
 import pickle
@@ -6,8 +6,8 @@ import pickle
 import pytest
 import torch
 
-from uges_cli.storage.checkpoints import CheckpointError, describe_file, load_checkpoint
-from uges_cli.storage.textfiles import UnreadableFile, read_json, read_jsonl, read_text
+from uges_cli.errors import UgesError
+from uges_cli.storage.checkpoints import CheckpointError, atomic_torch_save, describe_file, load_checkpoint, torch_load
 
 GOOD = {"format": 1, "step": 60, "config": "{}", "learner": {"w": torch.zeros(3)}, "sampler": "{}",
         "torch_rng": torch.get_rng_state()}
@@ -99,44 +99,17 @@ def test_custom_hint(good):
         "it was not loaded (use --force for cell naive/s0)")
 
 
-# --------------------------------------------------------------------------- text files
 
-
-def test_read_text_refuses_binary_and_non_utf8(tmp_path):
-    p = tmp_path / "recipe.toml"
-    p.write_bytes(b"[recipe]\nname = \"x\"\n")
-    assert read_text(p, "recipe").startswith("[recipe]")
-    p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
-    with pytest.raises(UnreadableFile, match=r"^recipe .*recipe.toml is a binary file, not text$"):
-        read_text(p, "recipe")
-    p.write_bytes(b"name = 1\nx = \"\xff\xfe\"\n")
-    with pytest.raises(UnreadableFile, match=r"is not UTF-8 text \(byte 0xff on line 2\)"):
-        read_text(p, "recipe")
-    with pytest.raises(UnreadableFile, match="does not exist"):
-        read_text(tmp_path / "nope.toml", "recipe")
-    with pytest.raises(UnreadableFile, match="is a folder"):
-        read_text(tmp_path, "recipe")
-
-
-def test_read_json(tmp_path):
-    p = tmp_path / "config.json"
-    p.write_text('{"a": 1}')
-    assert read_json(p) == {"a": 1}
-    p.write_text('{"a": ')
-    with pytest.raises(UnreadableFile, match=r"config.json is not valid JSON \(line 1"):
-        read_json(p, "config")
-
-
-def test_read_jsonl_drops_only_a_cut_last_line(tmp_path):
-    p = tmp_path / "metrics.jsonl"
-    p.write_text('{"step": 1}\n{"step": 2}\n{"st')
-    assert read_jsonl(p) == [{"step": 1}, {"step": 2}]
-    p.write_text('{"step": 1}\n\n{"step": 2}\n')
-    assert read_jsonl(p) == [{"step": 1}, {"step": 2}]
-    for garbage in (b'{"step": 1}\ngarbage\n{"step": 2}\n', b'\xff\xd8\xff\xe0\n{"step": 2}\n', b"[1, 2]\n"):
-        p.write_bytes(garbage)
-        with pytest.raises(UnreadableFile, match=r"metrics.jsonl: line \d+ is not a JSON record \(the file is damaged\)"):
-            read_jsonl(p, "metrics")
-    p.write_text('{"step": 1}\n{"st')
-    with pytest.raises(UnreadableFile):
-        read_jsonl(p, drop_cut_last_line=False)
+def test_agent_files_load_weights_only_and_save_the_same_bytes(tmp_path):
+    state = {"w": torch.arange(4.0), "step": 3}
+    a, b = tmp_path / "a" / "agent.pt", tmp_path / "b" / "agent.pt"
+    atomic_torch_save(state, a)
+    atomic_torch_save(state, b)
+    assert a.read_bytes() == b.read_bytes()  # the sha256 recorded with a dataset is reproducible
+    assert sorted(p.name for p in a.parent.iterdir()) == ["agent.pt"]
+    assert torch.equal(torch_load(a, "agent file")["w"], state["w"])
+    with open(a, "wb") as f:
+        pickle.dump(_Foreign(), f, protocol=2)
+    with pytest.raises(UgesError, match=r"agent.pt is not a readable agent file \(.*\); retrain$") as info:
+        torch_load(a, "agent file", hint="; retrain")
+    assert "\n" not in str(info.value)
