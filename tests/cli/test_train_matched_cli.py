@@ -1,4 +1,4 @@
-"""Issue 13 wired into `uges train`: the UGES rules' decisions log, matched controls, return weighting."""
+"""`uges train` with the UGES rules: their decisions log, matched controls, return weighting."""
 
 import numpy as np
 import pytest
@@ -100,7 +100,7 @@ def test_uges_options_leave_other_runs_valid_and_stale_controls_are_refused(mixe
     with pytest.raises(UgesError, match="another config .*threshold"):
         train_status(rd, replace(cells["uges"], threshold="detrended"))
     assert train_status(rd, cells["ratio"])[0] == "done"
-    # UGES trained again with another share: the ratio control matched the old one
+    # UGES trained again with another share: the ratio control matched the earlier run
     train(replace(cells["uges"], threshold="1e-9", force=True), rd)
     with pytest.raises(UgesError, match="trained again since"):
         train_status(rd, cells["ratio"])

@@ -6,8 +6,8 @@ of its training (env, observation mode, measured success, target, band, optimal)
 ``torch.load(weights_only=True)``. It holds nothing that depends on the clock, so
 the same seed gives the same bytes (the sha256 a dataset records of its agent is
 reproducible); the training's wall time is in the sidecar ``config.json``
-(:data:`TIMING_FACTS`), and :func:`load_agent` reads it from there (or, for files
-written before, from ``agent.pt`` itself).
+(:data:`TIMING_FACTS`), and :func:`load_agent` reads it from there (an ``agent.pt``
+that holds timings itself still loads, the sidecar's values taking precedence).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ AGENT_VERSION = 1
 AGENT_FILE = "agent.pt"
 #: The agent's JSON sidecar, next to ``agent.pt`` (written by ``train_soa``).
 CONFIG_FILE = "config.json"
-#: Facts measured by the clock: kept in ``config.json``, never in ``agent.pt`` (older files have them there).
+#: Facts measured by the clock: written to ``config.json``, never to ``agent.pt`` (its bytes stay reproducible).
 TIMING_FACTS = ("train_seconds",)
 
 

@@ -48,7 +48,7 @@ Defaults follow the OffWorld authors' Monolith QR-DQN (Tianshou 0.4.3 example):
 200 quantiles, lr 3e-4, gamma 0.95, n_step 3, target update every 200 updates,
 buffer 25,000, batch 256 with one update every 10 env steps (Tianshou's
 step_per_collect 10, update_per_step 0.1), eps 1.0 -> 0.1, the four-conv CNN for
-images (``uges_cli.nets``) with an FC-64 head. Changed, and why:
+images (``uges_cli.nets``) with an FC-64 head. Where uges differs, and why:
 
 * epsilon decays over ``exploration_fraction`` (0.2) of the step budget, not a
   fixed 40k steps: the budget scales the schedule;

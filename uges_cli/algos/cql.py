@@ -263,7 +263,7 @@ class DiscreteCQLLearner:
         return tuple(p._version for p in self.critic.parameters())
 
     def _take_probed(self, obs: Tensor) -> Tensor | None:
-        """The probe's forward pass if it was made on bit-identical ``obs`` with today's
+        """The probe's forward pass if it was made on bit-identical ``obs`` with the current
         parameters, else None; either way it is dropped."""
         probed, self._probed = self._probed, None
         if probed is None:

@@ -179,7 +179,7 @@ def _sorted_loss_and_grads(pred: Tensor, target: Tensor, tau: Tensor, kappa: flo
     ts = _sort_rows(t) if _fast_sort_applies(p, shift) else t.sort(dim=-1).values  # [R, N']
     cuts = torch.tensor([-k, 0.0, k], dtype=torch.float64, device=p.device).view(1, 3, 1)
     x = (p.unsqueeze(1) + cuts).view(rows, 3 * n)  # [R, 3N]: a, b, c
-    # [R, 3N] number of targets < cut. (A branch-free search was tried and kept out: it wins
+    # [R, 3N] number of targets < cut. (searchsorted, not a branch-free search: that wins
     # on random inputs only; a learner's cuts at p -+ kappa mostly fall outside a row's
     # targets, which the branch predictor learns, and there searchsorted is faster.)
     idx = torch.searchsorted(ts, x)

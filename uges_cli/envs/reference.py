@@ -8,8 +8,8 @@ seeded episodes (reset seeds ``episode_seed(SEED, i)``) in ``state`` mode. The
 expert reads the true pose and the random policy ignores observations, so the
 observation mode (and image size) does not change either return: one entry holds
 for every Monolith option. The sparse reward makes the mean return equal to the
-success rate. ``tests/unit/test_reference_scores.py`` measures them again and
-fails when the env or the policies no longer give these numbers.
+success rate. ``tests/unit/envs/test_reference.py`` measures them again and
+fails when the env or the policies give other numbers.
 """
 
 from __future__ import annotations

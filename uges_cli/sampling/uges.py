@@ -19,7 +19,7 @@ answers D_SOA (below) or D_H (at or above). Four rules for the signal and eps
     falling signal alike the share is about ``1 - quantile``, decisions are
     about independent, and any common factor of ``u`` (or of sigma and Q, the
     reward scale) cancels.
-``quantile`` (the rule uges used before ``detrended``)
+``quantile``
     *Signal*: before the update, the learner measures the ensemble on the
     candidate D_SOA batch, the batch it would train on if this step goes to
     D_SOA (a :data:`~uges_cli.sampling.base.Probe`). The signal is the relative
@@ -36,17 +36,17 @@ answers D_SOA (below) or D_H (at or above). Four rules for the signal and eps
     ``1 - quantile``, the decisions are independent of each other (no
     alternation, no lock-in) and the budget rarely binds; on a rising signal the
     budget caps the share; on a falling one (a converging ensemble) it seldom
-    asks for D_H, which is why ``detrended`` replaced it as the default.
+    asks for D_H, which is what ``detrended`` corrects.
 ``<number>`` (Algorithm 1 literally)
     sigma of the batch just trained on (from the update's own forward pass), in
     units of Q, against the fixed eps (the paper used 16 in all environments).
     Depends on the reward scale by construction.
-``running-mean`` (uges' first rule, formerly ``auto``)
+``running-mean`` (also spelled ``auto``)
     sigma of the batch just trained on against ``scale`` x its own running mean
     (an exponential moving average with half-life ``halflife`` steps). It
     reacts to sigma's trend rather than its level and to the pool trained on
     last: on a steady signal it alternates pools, on a rising one it locks into
-    D_H. Kept to compare with; ``auto`` is its old name.
+    D_H. It is the baseline the trend-free rules are compared with.
 
 Choices for every rule: sigma is the population std over the M members of Q(s, a)
 (QR critics: the mean over quantiles), Algorithm 1's sqrt(sigma^2); with one
@@ -68,7 +68,7 @@ from uges_cli.errors import UsageError
 from uges_cli.sampling.base import Probe, Sampler
 
 RULES = ("detrended", "quantile", "fixed", "running-mean")
-#: ``--threshold`` words and the rule each selects (``auto`` is running-mean's old name).
+#: ``--threshold`` words and the rule each selects (``auto`` is a synonym of ``running-mean``).
 THRESHOLD_WORDS = {"detrended": "detrended", "quantile": "quantile", "running-mean": "running-mean",
                    "auto": "running-mean"}
 #: Rules that probe the candidate D_SOA batch before the update.
@@ -115,7 +115,7 @@ class Threshold:
     @classmethod
     def parse(cls, text: str | float, scale: float = 1.0, halflife: float = 1000.0, *,
               quantile: float = 0.8, window: int = 500, budget: float | None = None) -> "Threshold":
-        """``detrended``, ``quantile``, ``running-mean`` (or its old name ``auto``), or a positive number.
+        """``detrended``, ``quantile``, ``running-mean`` (or its synonym ``auto``), or a positive number.
 
         Raises:
             UsageError: anything else, or a parameter out of range.

@@ -112,7 +112,7 @@ def test_resume_needs_nothing_but_the_folder(captured, tmp_path):
     assert {k: v for k, v in asdict(cfg).items() if k not in ("resume", "steps", "name")} == \
         {k: v for k, v in asdict(saved).items() if k not in ("resume", "steps", "name")}
     assert captured["run"].path == folder.parent.parent
-    # By name in --run-dir, and the old spelling with --name, work too.
+    # By name in --run-dir, and spelled with --name, work too.
     assert invoke("train", "--resume", folder.name, "--run-dir", tmp_path / "run").exit_code == 1
     assert captured["cfg"].steps == 100 and captured["cfg"].n_critics == 2
     assert invoke("train", "--resume", "--name", folder.name, "--run-dir", tmp_path / "run").exit_code == 1

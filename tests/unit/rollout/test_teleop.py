@@ -199,7 +199,7 @@ def test_status_text_fits_the_window(obs, scale, operator):
             screen = window.screen.get_rect()
             assert window.drawn_text and all(screen.contains(rect) for _, rect in window.drawn_text)
             text = "\n".join(t for t, _ in window.drawn_text)
-            # the field the old layout cut ("monolith 127 deg righ") stays whole on one line
+            # the longest field ("monolith 127 deg right") stays whole on one line, not cut at the edge
             assert any(t.split("   ")[-1].startswith("monolith ") and t.endswith((" left", " right"))
                        for t, _ in window.drawn_text), text
             assert "target 12345 successful" in text and "step 100/100" in text

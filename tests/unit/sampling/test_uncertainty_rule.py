@@ -1,4 +1,4 @@
-"""UGES's detrended and quantile rules on synthetic uncertainty streams, against the old running-mean rule.
+"""UGES's detrended and quantile rules on synthetic uncertainty streams, against the running-mean rule.
 
 "Alternates" and "locks in" are measured on the 0/1 expert sequence
 (:func:`~uges_cli.sampling.decisions.timing_stats`): ``switch_ratio`` is the rate of
@@ -46,7 +46,7 @@ def test_stationary_signal_neither_alternates_nor_locks_in(rule):
 
 
 def test_running_mean_rule_alternates_where_the_quantile_rule_does_not():
-    """The old rule reads sigma of the batch just trained on; when that depends on the
+    """The running-mean rule reads sigma of the batch just trained on; when that depends on the
     pool (here expert batches are better known), it flips pools every step."""
     rng = np.random.default_rng(1)
     old = UgesSampler(SOA, EXPERT, 8, seed=0, threshold=Threshold.parse("running-mean"))
@@ -66,7 +66,7 @@ def test_running_mean_rule_alternates_where_the_quantile_rule_does_not():
 
 
 def test_value_growth_does_not_read_as_uncertainty():
-    """sigma and |Q| growing together tenfold (values propagating): the old rule on raw
+    """sigma and |Q| growing together tenfold (values propagating): the running-mean rule on raw
     sigma locks into D_H, the quantile rule on relative sigma keeps its share."""
     rng = np.random.default_rng(2)
     growth = np.linspace(1.0, 10.0, STEPS)

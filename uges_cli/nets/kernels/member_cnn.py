@@ -1,14 +1,14 @@
 """The per-member CNN on CPU: one autograd node with a hand-written backward.
 
 ``ConvEncoder(n_members=M)`` holds M CNNs as one grouped CNN (``nets.encoders``).
-Run through autograd on CPU, most of a step's time went to work around the
+Run through autograd on CPU, most of a step's time goes to work around the
 convolutions rather than into them (``torch.profiler``): the first layer's output
-is the largest tensor of the step (``[B, M*16, h, w]``); it was copied between
+is the largest tensor of the step (``[B, M*16, h, w]``); it is copied between
 memory layouts (with one input channel, channels-last and contiguous strides are
-the same, so oneDNN wrote it channels-first and the next layer copied it back),
+the same, so oneDNN writes it channels-first and the next layer copies it back),
 passed over by ReLU, by ReLU's backward and by the bias gradient; the first
-convolution (1 input channel) ran far below the matmul rate, and the stride-2
-grouped convolution's backward was the slowest call of the step.
+convolution (1 input channel) runs far below the matmul rate, and the stride-2
+grouped convolution's backward is the slowest call of the step.
 :func:`member_cnn` computes the same network with:
 
 - **The first layer as one matmul.** Every member reads the same image, so the

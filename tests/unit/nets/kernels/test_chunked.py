@@ -1,4 +1,4 @@
-"""nets.chunked: the chunked pass gives VectorizedMLP's outputs and gradients, and CQL-SAC's
+"""nets.kernels.chunked: the chunked pass gives VectorizedMLP's outputs and gradients, and CQL-SAC's
 chunked and autograd paths agree step for step."""
 
 import pytest

@@ -1,4 +1,4 @@
-"""The per-member CNN's CPU form (nets.member_cnn) against the autograd form it replaces."""
+"""The per-member CNN's CPU form (nets.kernels.member_cnn) against the autograd form it replaces."""
 
 import pytest
 import torch
