@@ -11,6 +11,7 @@
 * ``checkpoints``: reading torch files safely (``weights_only``) with one-line
   errors, and writing them atomically.
 * ``names``: the rule for names that become paths, so none can lead outside its folder.
+* ``shared``: the token file that proves a worker on another machine sees the run directory.
 
 The names below are the package's public API; each lives in one module and is
 imported from there or from here.
@@ -49,6 +50,7 @@ from uges_cli.storage.space import (
     reserve_space,
     write_failure,
 )
+from uges_cli.storage.shared import check_token, storage_token
 from uges_cli.storage.temps import clean_stale_temps
 from uges_cli.storage.textfiles import UnreadableFile, read_json, read_jsonl, read_text
 
@@ -88,6 +90,9 @@ __all__ = [
     "release_reserve",
     "reserve_space",
     "write_failure",
+    # shared
+    "check_token",
+    "storage_token",
     # temps
     "clean_stale_temps",
     # textfiles
