@@ -95,13 +95,16 @@ def test_sweep_figure_has_a_band_per_sampler():
     lines = {line.get_label(): line for line in ax.get_lines()}
     assert list(lines["naive (n=3)"].get_xdata()) == [5, 10, 25]
     naive = [g for g in rep.groups if g.sampler == "naive"]
-    assert np.allclose(lines["naive (n=3)"].get_ydata(), [g.auc for g in naive])
+    # the IQM over seeds of each run's AUC (three seeds: the IQM keeps all, so the mean curve's AUC)
+    assert np.allclose(lines["naive (n=3)"].get_ydata(), [g.match_score.point for g in naive])
+    assert np.allclose([g.match_score.point for g in naive], [g.auc for g in naive])
     assert len(ax.collections) == 2
     for band, sampler in zip(ax.collections, ("uges", "naive")):
         gs = [g for g in rep.groups if g.sampler == sampler]
         lo, hi = band_extent(band)
-        assert lo == pytest.approx(min(g.auc_ci[0] for g in gs)) and hi == pytest.approx(max(g.auc_ci[1] for g in gs))
-        assert all(g.auc_ci[0] < g.auc < g.auc_ci[1] for g in gs)
+        assert lo == pytest.approx(min(g.match_score.lo for g in gs))
+        assert hi == pytest.approx(max(g.match_score.hi for g in gs))
+        assert all(g.match_score.lo < g.match_score.point < g.match_score.hi for g in gs)
     assert ax.get_xlabel() == "successful expert trajectories in the mix"
     assert ax.get_ylabel().startswith("AUC")
 

@@ -12,15 +12,11 @@ import pytest
 from uges_cli.commands.report import report
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.report import ReportOptions, RunRecord, build_report, parse_formats
+from uges_cli.report import stats
 from uges_cli.report.runs import load_runs, read_jsonl
-from uges_cli.report.report_stats import (
-    align_curves,
-    area_under_curve,
-    bootstrap_auc_ci,
-    bootstrap_band,
-    data_multiplier,
-    steps_to_threshold,
-)
+from uges_cli.report.stats import align_curves, area_under_curve, bootstrap_band, common_grid
+from uges_cli.report.text import headline
+from uges_cli.report.verdicts import _timing_adds_line
 
 STEPS = np.arange(0, 10_001, 1000)
 
@@ -41,15 +37,6 @@ def record(sampler, seed, values, steps=STEPS, expert=10, soa=50, env="uges/Mono
 # --------------------------------------------------------------------------- building blocks
 
 
-def test_steps_to_threshold_interpolates_the_first_crossing():
-    steps = np.array([0, 1000, 2000, 3000])
-    assert steps_to_threshold(steps, np.array([0.0, 0.4, 1.0, 0.2]), 0.7) == pytest.approx(1500)
-    assert steps_to_threshold(steps, np.array([0.9, 0.4, 1.0, 0.2]), 0.7) == 0  # above from the start
-    assert steps_to_threshold(steps, np.array([0.0, 0.8, 0.1, 0.9]), 0.8) == pytest.approx(1000)  # exact hit
-    assert steps_to_threshold(steps, np.array([0.0, 0.1, 0.2, 0.3]), 0.8) is None
-    assert steps_to_threshold(steps, np.array([0.0, np.nan, 1.0, 1.0]), 0.5) == pytest.approx(1000)  # NaN skipped
-
-
 def test_area_under_curve_is_the_mean_over_steps():
     assert area_under_curve(np.array([0, 10]), np.array([0.0, 1.0])) == pytest.approx(0.5)
     assert area_under_curve(np.array([0, 1, 3]), np.array([1.0, 1.0, 0.0])) == pytest.approx((1 + 1) / 3)
@@ -62,6 +49,15 @@ def test_align_curves_interpolates_without_extrapolating():
     assert grid.tolist() == [0, 5, 10]
     assert vals[0].tolist() == [0.0, 0.5, 1.0]
     assert vals[1, :2].tolist() == [1.0, 1.0] and math.isnan(vals[1, 2])
+
+
+def test_common_grid_keeps_the_steps_every_run_of_every_group_has():
+    a_grid, a = np.array([0.0, 5, 10]), np.array([[0.0, 0.5, 1.0], [1.0, 1.0, np.nan]])  # seed 2 stopped at 5
+    b_grid, b = np.array([0.0, 10, 20]), np.array([[0.1, 0.2, 0.3]])
+    grid, (a2, b2) = common_grid((a_grid, a), (b_grid, b))
+    assert grid.tolist() == [0.0] and a2.tolist() == [[0.0], [1.0]] and b2.tolist() == [[0.1]]
+    grid, (a3,) = common_grid((a_grid, a))
+    assert grid.tolist() == [0.0, 5.0] and a3.shape == (2, 2)
 
 
 def test_bootstrap_band_contains_the_mean_and_shrinks_with_agreement():
@@ -82,19 +78,6 @@ def test_bootstrap_band_contains_the_mean_and_shrinks_with_agreement():
     assert np.array_equal(again[1], lo)  # seeded
 
 
-def test_data_multiplier_interpolates_and_says_not_reached():
-    est, k, bracket = data_multiplier([5, 10, 25, 50], [0.2, 0.4, 0.6, 0.8], uges_k=5, uges_score=0.7, tolerance=0)
-    assert k == pytest.approx(37.5) and est.value == pytest.approx(7.5) and est.kind == "exact"
-    assert bracket == (25, 50)
-    est, k, _ = data_multiplier([5, 10, 25, 50], [0.2, 0.4, 0.6, 0.8], 5, 0.7, tolerance=0.1)
-    assert k == pytest.approx(25) and est.value == pytest.approx(5)
-    est, k, _ = data_multiplier([5, 10, 25], [0.2, 0.4, 0.6], 5, 0.9, 0)
-    assert k is None and est.kind == "at_least" and est.value == pytest.approx(5)
-    assert est.text().startswith("not reached")
-    est, k, _ = data_multiplier([5, 10], [0.95, 1.0], 5, 0.9, 0)
-    assert est.kind == "at_most" and est.value == pytest.approx(1)
-
-
 # --------------------------------------------------------------------------- the whole report
 
 
@@ -108,9 +91,9 @@ def test_speed_of_learning_is_twice_as_fast_by_construction():
     assert by["naive"].steps_to_target == pytest.approx(8000)
     assert by["uges"].steps_to_target == pytest.approx(4000)
     (speed,) = rep.speed
-    assert speed.speedup.value == pytest.approx(2.0) and speed.speedup.kind == "exact"
-    lo, hi = speed.speedup.ci
-    assert lo <= 2.0 <= hi
+    assert (speed.uges_steps, speed.baseline_steps) == (4000, 8000) and speed.seeds == (3, 3)
+    assert speed.speedup.point == 2.0 and speed.speedup.lo <= 2.0 <= speed.speedup.hi
+    assert speed.speedup.lo > 1.0  # every resample has UGES ahead
     assert by["uges"].final[0] == pytest.approx(1.0) and by["uges"].best == pytest.approx(1.0)
     assert by["naive"].auc == pytest.approx(area_under_curve(STEPS, ramp(10_000)))
     assert not rep.multipliers  # one amount of data: no sweep
@@ -120,24 +103,45 @@ def test_target_is_a_share_of_the_reference_optimum():
     runs = [record("naive", 0, ramp(10_000)), record("uges", 0, ramp(5_000))]
     rep = build_report(runs, ReportOptions(target=0.5), ref_max_score=0.8)
     assert rep.threshold == pytest.approx(0.4)
-    assert rep.speed[0].speedup.value == pytest.approx(2.0)
+    assert rep.speed[0].speedup.point == 2.0  # 0.4 at 2000 against 4000, on the grid
     rep = build_report(runs, ReportOptions(metric="normalized", target=0.5), ref_max_score=None)
     assert rep.threshold == pytest.approx(50)
     with pytest.raises(UsageError, match="--threshold"):
         build_report(runs, ReportOptions(), ref_max_score=None)
 
 
-def test_naive_never_reaching_gives_a_lower_bound():
+def test_speed_of_learning_reads_the_iqm_on_the_grid():
+    """One seed in four collapses: the IQM curve ignores it, the mean would never reach 0.8.
+
+    Sorted per step, each group is [ramp - 1, ramp, ramp, ramp]; the IQM keeps the middle two
+    (both the ramp): UGES reaches 0.8 at 4000 (grid point, ramp 0.8), naive at 8000: 2x.
+    The mean is ramp - 0.25, so it reaches 0.8 at neither.
+    """
+    runs = [record(s, seed, ramp(slope) - (1.0 if seed == 3 else 0.0))
+            for s, slope in (("uges", 5_000), ("naive", 10_000)) for seed in range(4)]
+    rep = build_report(runs, ReportOptions(n_boot=200), ref_max_score=1.0)
+    (speed,) = rep.speed
+    assert (speed.uges_steps, speed.baseline_steps, speed.speedup.point) == (4000, 8000, 2.0)
+    assert {g.sampler: g.steps_to_target for g in rep.groups} == {"uges": 4000, "naive": 8000}
+    assert all(g.mean.max() < 0.8 for g in rep.groups)  # the mean curves (figures, AUC) never reach it
+
+
+def test_naive_never_reaching_is_an_unbounded_speed_up_without_an_interval_from_one_seed():
     runs = [record("naive", 0, np.full(len(STEPS), 0.3)), record("uges", 0, ramp(5_000))]
     rep = build_report(runs, ReportOptions(), ref_max_score=1.0)
-    s = rep.speed[0].speedup
-    assert s.kind == "at_least" and s.value == pytest.approx(10_000 / 4000)
-    assert rep.speed[0].baseline_steps is None
+    (s,) = rep.speed
+    assert math.isinf(s.speedup.point) and math.isnan(s.speedup.lo) and math.isnan(s.speedup.hi)
+    assert s.baseline_steps is None and s.uges_steps == 4000
+    assert s.note == "naive does not reach the threshold within 10,000 steps"
+    (line,) = [x for x in headline(rep) if x.startswith("speed of learning")]
+    assert "uges in 4,000 steps, naive never" in line and "no interval, no verdict" in line
+    assert "supported" not in line  # one seed a group: nothing to resample, no claim
 
 
 def test_human_data_multiplier_from_a_sweep():
     # Flat curves: the AUC is the level. Naive at 5, 10, 25, 50 expert trajectories: 0.2..0.8;
-    # UGES at 5: 0.7 -> naive needs 37.5 trajectories = 7.5x (tolerance 0).
+    # UGES at 5: 0.7 -> the smallest swept amount where naive's IQM reaches 0.7 is 50: 50 / 5 = 10x
+    # (tolerance 0); read on the sweep, not interpolated between 25 and 50.
     levels = {5: 0.2, 10: 0.4, 25: 0.6, 50: 0.8}
     runs = []
     for k, lv in levels.items():
@@ -148,13 +152,21 @@ def test_human_data_multiplier_from_a_sweep():
         runs.append(record("uges", seed, np.full(len(STEPS), 0.9), expert=25, soa=125, dataset="mix-e25"))
     rep = build_report(runs, ReportOptions(tolerance=0.0, n_boot=50), ref_max_score=1.0)
     m = {r.uges_expert: r for r in rep.multipliers}
-    assert m[5].baseline_needed == pytest.approx(37.5)
-    assert m[5].multiplier.value == pytest.approx(7.5)
-    assert m[5].bracket == (25, 50)
-    assert m[25].multiplier.kind == "at_least" and m[25].multiplier.value == pytest.approx(2.0)
+    assert m[5].baseline_needed == 50 and m[5].multiplier.point == pytest.approx(10.0)
+    assert m[5].multiplier.lo == m[5].multiplier.hi == m[5].multiplier.point  # identical seeds: no spread
+    assert m[5].uges_score == pytest.approx(0.7) and m[5].min_seeds == 2
+    assert [k for k, _ in m[5].sweep] == [5, 10, 25, 50]
+    assert [v for _, v in m[5].sweep] == pytest.approx([0.2, 0.4, 0.6, 0.8])
+    assert m[5].note == "naive matches at 50 trajectories, not at 25"
+    assert m[25].baseline_needed is None and math.isinf(m[25].multiplier.point)  # 0.9: never matched
+    # a tolerance of 0.1 of the optimum: 0.6 at 25 counts as matching 0.7 -> 25 / 5 = 5x
+    loose = build_report(runs, ReportOptions(tolerance=0.1, n_boot=50), ref_max_score=1.0)
+    assert {r.uges_expert: r.multiplier.point for r in loose.multipliers}[5] == pytest.approx(5.0)
+    lines = [x for x in headline(rep) if x.startswith("human-data efficiency")]
+    assert len(lines) == 2 and "multiplier = 10.0x [10.0x, 10.0x]: supported" in lines[0]
     rep = build_report(runs, ReportOptions(tolerance=0.0, match="final", uges_expert=5, n_boot=50), 1.0)
     assert [r.uges_expert for r in rep.multipliers] == [5]
-    assert rep.multipliers[0].multiplier.value == pytest.approx(7.5)
+    assert rep.multipliers[0].multiplier.point == pytest.approx(10.0)
     with pytest.raises(UsageError, match="no uges runs with 7"):
         build_report(runs, ReportOptions(uges_expert=7), 1.0)
 
@@ -208,11 +220,17 @@ def test_report_files(tmp_path):
     verdicts = json.loads((res.out / "stats.json").read_text())["verdicts"]
     assert any("P(uges > naive)" in line for line in verdicts)
     data = json.loads((res.out / "report.json").read_text())
-    assert data["speed_of_learning"][0]["speedup"]["value"] == pytest.approx(2.0)
+    assert data["speed_of_learning"][0]["speedup"]["point"] == pytest.approx(2.0)
     csv_lines = (res.out / "scores.csv").read_text().splitlines()
     assert csv_lines[0].startswith("data,expert_trajectories") and len(csv_lines) == 3
     summary = (res.out / "summary.md").read_text()
-    assert "2.00x" in summary and "uges report" in summary
+    assert "uges report" in summary
+    # the speed-up against the baseline is stated once, in the headline, from the one definition
+    assert summary.count("2.00x") == 1 and "speed-up (naive / uges steps) = 2.00x [" in summary
+    assert "naive / uges =" not in summary
+    stats_data = json.loads((res.out / "stats.json").read_text())
+    (comp,) = stats_data["by_data"][0]["comparisons"]
+    assert comp["speedup"] == data["speed_of_learning"][0]["speedup"]
     assert "![curves.png](curves.png)" in summary
     assert res.plot == res.out / "curves.png"
     from PIL import Image
@@ -236,14 +254,15 @@ def test_report_refuses_mixed_envs_and_empty_dirs(tmp_path):
         load_runs([tmp_path])
 
 
-def test_bootstrap_auc_interval_covers_the_auc_and_is_zero_width_for_one_seed():
-    grid = np.arange(5.0)
-    rng = np.random.default_rng(0)
-    vals = 0.5 + rng.normal(0, 0.1, size=(6, 5))
-    lo, hi = bootstrap_auc_ci(grid, vals, n_boot=300, seed=0)
-    auc = area_under_curve(grid, vals.mean(0))
-    assert lo < auc < hi and hi - lo < 0.3
-    assert bootstrap_auc_ci(grid, vals[:1]) == (area_under_curve(grid, vals[0]),) * 2
+def test_sweep_score_is_the_iqm_of_each_runs_auc_with_its_interval():
+    """The score the multiplier and the sweep figure read: IQM over seeds of per-run AUCs."""
+    levels = (0.1, 0.5, 0.6, 0.7, 5.0)  # 5 seeds: the IQM cuts one at each end -> mean(0.5, 0.6, 0.7)
+    runs = [record("uges", s, np.full(len(STEPS), lv)) for s, lv in enumerate(levels)]
+    (g,) = build_report(runs, ReportOptions(n_boot=300), ref_max_score=1.0).groups
+    assert g.run_scores == pytest.approx(levels)
+    assert g.match_score.point == pytest.approx(0.6)
+    assert g.match_score.lo <= 0.6 <= g.match_score.hi and g.match_score.lo < g.match_score.hi
+    assert g.auc == pytest.approx(np.mean(levels))  # the AUC column stays the mean curve's
 
 
 def test_formats_are_parsed_from_repeats_and_comma_lists():
@@ -309,3 +328,32 @@ def test_a_metric_no_run_records_is_refused_in_one_line():
     with pytest.raises(UsageError, match="records --metric success .*not defined"):
         build_report(runs, ReportOptions(metric="success", n_boot=50), ref_max_score=1.0)
     assert build_report(runs, ReportOptions(metric="return", n_boot=50), ref_max_score=1.0).groups
+
+
+# --------------------------------------------------------------------------- the timing verdict
+
+
+def _control(other, poi, speedup=None):
+    c = {"other": other, "final_poi": stats.Estimate(*poi).to_dict()}
+    if speedup is not None:
+        c["speedup"] = stats.Estimate(*speedup).to_dict()
+    return c
+
+
+def test_timing_line_says_when_uges_is_worse_than_its_matched_controls():
+    """An interval entirely below no effect is a measured effect (UGES is worse), not "nothing measurable"."""
+    worse = _timing_adds_line("e10", "uges", [_control("ratio", (0.1, 0.02, 0.2), (0.5, 0.4, 0.6)),
+                                              _control("shuffled", (0.5, 0.3, 0.7))])
+    assert "nothing measurable" not in worse and "no interval excludes" not in worse
+    assert "scores lower than ratio" in worse and "is slower than ratio" in worse and "shuffled" not in worse
+    slower = _timing_adds_line("e10", "uges", [_control("ratio", (0.5, 0.3, 0.7), (0.5, 0.4, 0.9))])
+    assert "is slower than ratio" in slower and "scores lower" not in slower and "nothing measurable" not in slower
+    mixed = _timing_adds_line("e10", "uges", [_control("ratio", (0.8, 0.6, 0.9)),
+                                              _control("shuffled", (0.5, 0.4, 0.6), (0.5, 0.4, 0.9))])
+    assert "beats ratio" in mixed and "is slower than shuffled" in mixed
+    none = _timing_adds_line("e10", "uges", [_control("ratio", (0.5, 0.3, 0.7), (1.0, 0.8, 1.3))])
+    assert "adds nothing measurable" in none and "no interval excludes no effect" in none
+    better = _timing_adds_line("e10", "uges", [_control("ratio", (0.5, 0.3, 0.7), (2.0, 1.5, 2.5))])
+    assert better == ("[e10] uges's timing adds to its expert share: it beats ratio with an interval excluding "
+                      "no effect")
+    assert _timing_adds_line("e10", "uges", [_control("naive", (0.1, 0.0, 0.2))]) is None  # not a matched control

@@ -64,6 +64,24 @@ def test_speedup_is_the_ratio_of_grid_steps():
     assert est.point == pytest.approx(600 / 300) and est.lo == est.hi == est.point
 
 
+def test_speedup_reads_the_iqm_curve_and_says_which_side_never_gets_there():
+    grid = np.array([0.0, 100, 200, 300, 400])
+    # Four runs each, one collapsed: the IQM (middle two of four) is the healthy curve.
+    fast = np.array([[0.0, 0.5, 0.9, 1.0, 1.0]] * 3 + [[0.0, 0.0, 0.0, 0.0, 0.0]])  # IQM reaches 0.8 at 200
+    slow = np.array([[0.0, 0.2, 0.4, 0.6, 0.8]] * 3 + [[0.0, 0.0, 0.0, 0.0, 0.0]])  # at 400
+    assert stats.first_reach(grid, fast, 0.8) == 200 and stats.first_reach(grid, slow, 0.8) == 400
+    assert math.isinf(stats.first_reach(grid, fast, 0.8, how="mean"))  # the mean tops out at 0.75: never
+    est = stats.speedup(grid, fast, slow, 0.8, reps=200)
+    assert est.point == pytest.approx(400 / 200)
+    assert math.isinf(stats.speedup(grid, fast, slow * 0.5, 0.8, reps=50).point)  # the slow group never
+    assert stats.speedup(grid, fast * 0.5, slow, 0.8, reps=50).point == 0.0  # the fast group never
+    at_start = np.array([[0.9, 0.9, 0.9, 1.0, 1.0]] * 4)  # at the threshold from the first evaluation
+    assert math.isnan(stats.speedup(grid, at_start, slow, 0.8, reps=50).point)  # 400 / 0: not resolved
+    assert math.isinf(stats.speedup(grid, at_start, slow * 0.5, 0.8, reps=50).point)  # the slow group never
+    empty = stats.speedup(np.zeros(0), np.zeros((2, 0)), np.zeros((2, 0)), 0.8, reps=20)
+    assert math.isnan(empty.point) and math.isinf(stats.first_reach(np.zeros(0), np.zeros((2, 0)), 0.8))
+
+
 def test_a_speedup_where_neither_group_reaches_the_target_claims_nothing():
     """One UGES run of ten reaches 0.8, no baseline run does: the IQM curves never
     get there, most resamples have no speed-up at all, and the few where UGES's IQM
@@ -90,6 +108,18 @@ def test_data_multiplier_on_the_sweep_with_tolerance():
     noisy = {k: v + rng.normal(0, 0.05, 5) for k, v in sweep.items()}
     est = stats.data_multiplier(ref + rng.normal(0, 0.05, 5), noisy, 2, 0.05, reps=500)
     assert est.lo <= est.point <= est.hi and est.lo < est.hi  # seed noise widens it
+    # matched already at the smallest amount: 2 / 5, an upper bound read on the sweep
+    assert stats.data_multiplier(np.full(5, 0.4), sweep, 5, 0.0, reps=50).point == pytest.approx(0.4)
+    # the IQM, not the mean: one outlier run of five at 10 trajectories does not move it
+    outlier = {**sweep, 10: np.array([0.78, 0.78, 0.78, 0.78, -5.0])}
+    assert stats.data_multiplier(ref, outlier, 2, 0.05, reps=50).point == pytest.approx(10 / 2)
+
+
+def test_an_estimate_without_interval_states_the_point_only():
+    one = stats.Estimate(2.0, 2.0, 2.0).without_interval()
+    assert one.point == 2.0 and math.isnan(one.lo) and math.isnan(one.hi)
+    assert one.text(".2f", "x", interval=False) == "2.00x"
+    assert stats.Estimate(math.inf, 1.5, math.inf).text(".1f", "x") == "not reached [1.5x, not reached]"
 
 
 def test_verdicts_claim_only_what_the_interval_supports():

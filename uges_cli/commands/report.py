@@ -9,17 +9,19 @@ given directly), computes what :mod:`uges_cli.report` describes, and writes into
                            sampler, against gradient steps; with several amounts of data,
                            one panel per amount, side by side on shared axes
     curves-<data>.<fmt>    one amount of data per figure, when there are several
-    sweep.<fmt>            score (AUC or final) against expert trajectories, per sampler,
-                           with its bootstrap band
+    sweep.<fmt>            IQM score (AUC or final) against expert trajectories, per
+                           sampler, with its bootstrap band: what the multiplier reads
     scores.csv             one row per sampler and amount of data: final and best scores,
                            steps to the threshold, AUC
-    report.json            all of it, with the curves, the options and both measures
+    report.json            all of it, with the curves, the options and both sample-complexity
+                           measures
     summary.md             a short summary, with the command that regenerates it, and the
                            statistics section's verdict lines
     stats.json             the statistics section (:mod:`uges_cli.report.verdicts`):
                            IQM with stratified-bootstrap intervals, probability of
-                           improvement at several horizons, steps to the threshold on the
-                           evaluation grid, the expert-data multiplier, each with a verdict
+                           improvement at several horizons, speed-ups on the evaluation
+                           grid, the expert-data multipliers (the same estimates as
+                           report.json's), and the verdict lines
     profiles.<fmt>         performance profiles of the final scores, per amount of data
     timing.<fmt>           when the expert batches came (runs with a decisions log)
 
@@ -101,7 +103,8 @@ def _verdicts_md(lines: Sequence[str]) -> str:
     if not lines:
         return ""
     return ("\n## Statistics (rliable: IQM, stratified bootstrap, probability of improvement)\n\n"
-            "An effect is claimed only where its interval excludes no effect (stats.json has every number).\n\n"
+            "An effect is claimed only where its interval excludes no effect (stats.json has every number). "
+            "The speed-up and the multiplier against the baseline are under Sample complexity.\n\n"
             + "".join(f"- {line}\n" for line in lines))
 
 

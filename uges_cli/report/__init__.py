@@ -3,7 +3,7 @@
 - :mod:`~uges_cli.report.runs` reads the training runs (``RunRecord``);
 - :mod:`~uges_cli.report.groups` groups them by sampler and data and computes each
   group's curve, scores and the comparisons (``build_report`` -> ``Report``), with
-  the statistics of :mod:`~uges_cli.report.report_stats`;
+  the statistics of :mod:`~uges_cli.report.stats` (one definition of each estimate);
 - :mod:`~uges_cli.report.verdicts` adds the statistics section (rliable aggregates,
   matched controls, verdict lines);
 - :mod:`~uges_cli.report.text` (scores.csv, summary.md, the headline) and

@@ -9,8 +9,9 @@ and date stamps, so the same report gives the same bytes in every format.
 - ``curves``: with one amount of data, its learning curves; with several, a grid of
   panels, one per amount of data, on shared axes (the overview of the sweep).
 - ``curves-<data>``: one amount of data per figure, when there are several.
-- ``sweep``: each sampler's score (AUC or final) against the expert trajectories in
-  the mix, with its bootstrap band, when a sampler was trained at two or more amounts.
+- ``sweep``: each sampler's IQM score (AUC or final) against the expert trajectories in
+  the mix, with its stratified-bootstrap band, when a sampler was trained at two or more
+  amounts: the scores the human-data multiplier reads.
 """
 
 from __future__ import annotations
@@ -202,7 +203,8 @@ def has_sweep(rep: Report) -> bool:
 def sweep_figure(rep: Report) -> Figure:
     """Each sampler's score against the expert trajectories in the mix, with its bootstrap band over seeds.
 
-    The score is the one the human-data multiplier matches on (``auc`` or ``final``).
+    The score is the one the human-data multiplier reads: the IQM over seeds of each
+    run's ``auc`` or ``final`` score, with its stratified-bootstrap interval.
     A dashed line marks UGES's score at the first multiplier's amount of data and a
     dotted one the amount the baseline needs to reach it, where the sweep brackets it.
     """
@@ -220,12 +222,12 @@ def sweep_figure(rep: Report) -> Figure:
         for sampler, gs in by_sampler.items():
             gs = sorted(gs, key=lambda g: g.expert_trajectories)
             x = [g.expert_trajectories for g in gs]
-            lo, hi = zip(*(g.score_ci(o.match) for g in gs))
+            lo, hi = zip(*((g.match_score.lo, g.match_score.hi) for g in gs))
             st = styles[sampler]
             ax.fill_between(x, lo, hi, color=st.color, alpha=BAND_ALPHA, linewidth=0)
             seeds = sorted({len(g.seeds) for g in gs})
             n = f"{seeds[0]}" if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
-            ax.plot(x, [g.score(o.match) for g in gs], color=st.color, linewidth=st.linewidth, marker=st.marker,
+            ax.plot(x, [g.match_score.point for g in gs], color=st.color, linewidth=st.linewidth, marker=st.marker,
                     markersize=3 + 1.5 * st.linewidth,
                     label=f"{sampler} (n={n})")
         for m in rep.multipliers[:1]:
@@ -233,7 +235,7 @@ def sweep_figure(rep: Report) -> Figure:
                        label=f"{o.uges} at {m.uges_expert} trajectories")
             if m.baseline_needed is not None:
                 ax.axvline(m.baseline_needed, color="0.35", linestyle=":", linewidth=1,
-                           label=f"{o.baseline} needs {m.baseline_needed:.3g} ({m.multiplier.text()})")
+                           label=f"{o.baseline} needs {m.baseline_needed} ({m.multiplier.text('.1f', 'x')})")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         from_zero([ax])
         fig.suptitle(f"{rep.env_id}: {what} {label} against expert data")

@@ -1,7 +1,7 @@
 """The numbers of ``uges report``: runs grouped by sampler and data, each group's curve and scores, the comparisons.
 
 Pure computation on eval records (no files, no typer): :mod:`uges_cli.report.runs`
-reads the runs, :mod:`uges_cli.report.report_stats` holds the statistics,
+reads the runs, :mod:`uges_cli.report.stats` holds the statistics,
 :mod:`uges_cli.report.text` and :mod:`uges_cli.report.figures` present the result.
 
 **Curves.** Each training run contributes its ``eval`` records (``metrics.jsonl``):
@@ -12,9 +12,17 @@ mean over the seeds present at each step, with a bootstrap band over seeds.
 
 **Threshold.** ``target`` x the metric's reference optimum (for ``return`` the
 dataset's ``ref_max_score``, the scripted expert's mean return on Monolith), or an
-absolute ``threshold``. Speed of learning compares UGES with the baseline on each
-dataset both were trained on; human-data efficiency needs the baseline at two or
-more expert trajectory counts (see :mod:`uges_cli.report.report_stats`).
+absolute ``threshold``.
+
+**Sample complexity** (the definitions are :mod:`uges_cli.report.stats`'). Speed of
+learning compares UGES with the baseline on each dataset both were trained on: the
+first step of their common evaluation grid at which each IQM curve over seeds
+reaches the threshold, and the ratio of the two. Human-data efficiency needs the
+baseline at two or more expert trajectory counts: each run scores its AUC or its
+final score (``match``), and the multiplier reads the baseline's IQM score on the
+sweep. Both come with stratified-bootstrap intervals over seeds (none with fewer
+than two seeds a group) and are computed once, here; the statistics section
+(:mod:`uges_cli.report.verdicts`) reuses them.
 """
 
 from __future__ import annotations
@@ -34,18 +42,11 @@ from uges_cli.config.report import (  # declared with the other commands' option
     parse_formats,
 )
 from uges_cli.errors import UsageError
-from uges_cli.report.report_stats import (
-    Estimate,
-    align_curves,
-    area_under_curve,
-    bootstrap_auc_ci,
-    bootstrap_band,
-    bootstrap_mean_ci,
-    data_multiplier,
-    speedup,
-    steps_to_threshold,
-)
+from uges_cli.report import stats
+from uges_cli.report.stats import Estimate, align_curves, area_under_curve, bootstrap_band, bootstrap_mean_ci
 
+#: The fields of a separate ``uges eval`` record that hold each metric.
+FINAL_KEYS = {"return": "return_mean", "success": "success_rate", "normalized": "normalized_score"}
 
 
 def metric_optimum(metric: str, ref_max_score: float | None) -> float | None:
@@ -112,6 +113,15 @@ def _num(v: Any) -> float:
         return math.nan
 
 
+def final_score(run: RunRecord, metric: str) -> float:
+    """A run's final score: its separate ``uges eval`` (unseen starts) if any, else its last evaluation."""
+    v = (run.final_eval or {}).get(FINAL_KEYS[metric])
+    if v is not None:
+        return float(v)
+    _, vals = stats.finite_points(*run.curve(metric))
+    return float(vals[-1]) if len(vals) else math.nan
+
+
 def data_label(key: tuple, datasets: Sequence[str]) -> str:
     """A short name of a data key: ``e10+s50`` for mixes (expert + SOA trajectories), else the dataset name."""
     if key[0] == "mix":
@@ -142,23 +152,18 @@ class GroupSummary:
     final: tuple[float, float, float]  # each seed's last evaluation: mean, lo, hi over seeds
     best: float  # the maximum of the mean curve
     best_step: float | None
-    steps_to_target: float | None
+    steps_to_target: float | None  # first step of the grid where the IQM curve over seeds reaches the threshold
     auc: float
-    auc_ci: tuple[float, float]  # bootstrap over seeds; drawn in the sweep figure, not in report.json
     last_step: float
+    #: each seed's score for the human-data sweep (``match``: its AUC or :func:`final_score`)
+    run_scores: np.ndarray
+    #: their IQM with its stratified-bootstrap interval: what the multiplier and the sweep figure read
+    match_score: Estimate
     final_eval: dict[str, Any] | None = None  # mean over seeds of separate ``uges eval`` results
 
     @property
     def label(self) -> str:
         return f"{self.sampler} ({self.data})"
-
-    def score(self, match: str) -> float:
-        """The group's score for the human-data sweep: ``auc`` or ``final``."""
-        return self.auc if match == "auc" else self.final[0]
-
-    def score_ci(self, match: str) -> tuple[float, float]:
-        """The bootstrap interval of :meth:`score`."""
-        return self.auc_ci if match == "auc" else (self.final[1], self.final[2])
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for report.json, with the mean curve, its band and every seed's curve."""
@@ -188,33 +193,40 @@ def _nan_list(a: np.ndarray) -> list[float | None]:
 
 @dataclass
 class SpeedComparison:
-    """Speed of learning at one amount of data."""
+    """Speed of learning of UGES against another sampler at one amount of data (:func:`compare_speed`)."""
 
     data: str
-    baseline_steps: float | None
+    other: str
+    baseline_steps: float | None  # the other sampler's steps to the threshold (None: not reached)
     uges_steps: float | None
-    speedup: Estimate
+    speedup: Estimate  # other's steps / UGES's; no interval with fewer than 2 seeds a group
+    seeds: tuple[int, int]  # (UGES, other)
+    note: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"data": self.data, "baseline_steps": self.baseline_steps, "uges_steps": self.uges_steps,
-                "speedup": self.speedup.to_dict()}
+        return {"data": self.data, "other": self.other, "baseline_steps": self.baseline_steps,
+                "uges_steps": self.uges_steps, "speedup": self.speedup.to_dict(), "seeds": list(self.seeds),
+                "note": self.note}
 
 
 @dataclass
 class MultiplierResult:
-    """Human-data efficiency for UGES at one expert trajectory count."""
+    """Human-data efficiency for UGES at one expert trajectory count (:func:`stats.data_multiplier`)."""
 
     uges_expert: int
-    uges_score: float
-    baseline_needed: float | None
-    bracket: tuple[int, int] | None
-    multiplier: Estimate
-    sweep: list[tuple[int, float]]
+    uges_score: float  # IQM of the UGES runs' scores
+    baseline_needed: int | None  # the smallest swept amount where the baseline matches (None: none)
+    multiplier: Estimate  # baseline_needed / uges_expert; no interval with fewer than 2 seeds a group
+    sweep: list[tuple[int, float]]  # the baseline's IQM score at each swept amount
+    tolerance: float
+    match: str
+    min_seeds: int
+    note: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return {"uges_expert": self.uges_expert, "uges_score": self.uges_score,
-                "baseline_needed": self.baseline_needed, "bracket": list(self.bracket) if self.bracket else None,
-                "multiplier": self.multiplier.to_dict(),
+                "baseline_needed": self.baseline_needed, "tolerance": self.tolerance, "match": self.match,
+                "multiplier": self.multiplier.to_dict(), "min_seeds": self.min_seeds, "note": self.note,
                 "baseline_sweep": [{"expert_trajectories": k, "score": s} for k, s in self.sweep]}
 
 
@@ -285,6 +297,13 @@ def summarise_group(runs: list[RunRecord], opts: ReportOptions, threshold: float
         finals.append(v[ok[-1]] if len(ok) else math.nan)
     finals = [f for f in finals if math.isfinite(f)]
     final = bootstrap_mean_ci(finals, opts.n_boot, opts.ci, opts.seed) if finals else (math.nan,) * 3
+    auc_runs = np.array([area_under_curve(grid, v) for v in vals])
+    run_scores = auc_runs if opts.match == "auc" else np.array([final_score(r, opts.metric) for r in runs])
+    scored = run_scores[np.isfinite(run_scores)]
+    match_score = (stats.aggregate(scored, reps=opts.n_boot, level=opts.ci, seed=opts.seed) if len(scored)
+                   else Estimate(math.nan, math.nan, math.nan, opts.ci))
+    steps_grid, (steps_vals,) = stats.common_grid((grid, vals))
+    to_target = stats.first_reach(steps_grid, steps_vals, threshold)
     finite = np.isfinite(mean)
     if finite.any():
         i = int(np.nanargmax(np.where(finite, mean, -np.inf)))
@@ -304,14 +323,62 @@ def summarise_group(runs: list[RunRecord], opts: ReportOptions, threshold: float
         datasets=sorted({r.dataset for r in runs}), expert_trajectories=first.expert_trajectories,
         soa_trajectories=first.soa_trajectories, runs=[r.name for r in runs], seeds=[r.seed for r in runs],
         grid=grid, values=vals, mean=mean, lo=lo, hi=hi, final=final, best=best, best_step=best_step,
-        steps_to_target=steps_to_threshold(grid, mean, threshold), auc=area_under_curve(grid, mean),
-        auc_ci=bootstrap_auc_ci(grid, vals, opts.n_boot, opts.ci, opts.seed),
-        last_step=float(grid[-1]) if len(grid) else math.nan, final_eval=fe,
+        steps_to_target=to_target if math.isfinite(to_target) else None, auc=area_under_curve(grid, mean),
+        last_step=float(grid[-1]) if len(grid) else math.nan, run_scores=run_scores, match_score=match_score,
+        final_eval=fe,
     )
 
 
+def compare_speed(u: GroupSummary, o: GroupSummary, threshold: float, opts: ReportOptions) -> SpeedComparison:
+    """Speed of learning of UGES (``u``) against ``o`` on the steps both groups' seeds were evaluated at."""
+    grid, (fast, slow) = stats.common_grid((u.grid, u.values), (o.grid, o.values))
+    est = stats.speedup(grid, fast, slow, threshold, reps=opts.n_boot, level=opts.ci, seed=opts.seed)
+    seeds = (len(u.seeds), len(o.seeds))
+    if min(seeds) < 2:
+        est = est.without_interval()
+    tu, to = stats.first_reach(grid, fast, threshold), stats.first_reach(grid, slow, threshold)
+    last = f"{grid[-1]:,.0f} steps" if len(grid) else "no step evaluated in both"
+    if math.isinf(tu) and math.isinf(to):
+        note = f"neither reaches the threshold within {last}"
+    elif math.isinf(tu) or math.isinf(to):
+        note = f"{opts.uges if math.isinf(tu) else o.sampler} does not reach the threshold within {last}"
+    elif tu == 0:
+        note = f"{opts.uges} is at the threshold from its first evaluation"
+    else:
+        note = ""
+    return SpeedComparison(u.data, o.sampler, None if math.isinf(to) else to, None if math.isinf(tu) else tu,
+                           est, seeds, note)
+
+
+def compare_data(u: GroupSummary, sweep: dict[int, np.ndarray], tol: float, opts: ReportOptions) -> MultiplierResult:
+    """Human-data efficiency of UGES group ``u`` against the baseline's sweep (amount -> its runs' scores)."""
+    ref = u.run_scores[np.isfinite(u.run_scores)]
+    runs = {k: v[np.isfinite(v)] for k, v in sweep.items()}
+    runs = {k: v for k, v in runs.items() if len(v)}
+    k0 = int(u.expert_trajectories)
+    if not len(ref) or len(runs) < 2:
+        nan = Estimate(math.nan, math.nan, math.nan, opts.ci)
+        return MultiplierResult(k0, math.nan, None, nan, [], tol, opts.match, 0,
+                                "no scores to compare on the sweep")
+    est = stats.data_multiplier(ref, runs, k0, tol, reps=opts.n_boot, level=opts.ci, seed=opts.seed)
+    min_seeds = min(len(ref), *(len(v) for v in runs.values()))
+    if min_seeds < 2:
+        est = est.without_interval()
+    ks = sorted(runs)
+    needed = int(round(est.point * k0)) if math.isfinite(est.point) else None
+    b = opts.baseline
+    if needed is None:
+        note = f"{b} does not match {opts.uges} within the sweep's largest amount ({ks[-1]} trajectories)"
+    elif needed == ks[0]:
+        note = f"{b} already matches at the sweep's smallest amount ({ks[0]} trajectories): at most this"
+    else:
+        note = f"{b} matches at {needed} trajectories, not at {ks[ks.index(needed) - 1]}"
+    sweep_iqm = [(k, float(stats.iqm(runs[k]))) for k in ks]
+    return MultiplierResult(k0, float(stats.iqm(ref)), needed, est, sweep_iqm, tol, opts.match, min_seeds, note)
+
+
 def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: float | None) -> Report:
-    """Group the runs, summarise each group and compute both sample-complexity measures.
+    """Group the runs, summarise each group and compute both sample-complexity measures (once: see the module).
 
     Args:
         runs: training runs, all on one env.
@@ -356,13 +423,8 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
     groups.sort(key=lambda g: _group_sort_key(g, opts))
     index = {(g.sampler, g.data_key): g for g in groups}
 
-    speed = []
-    for g in groups:
-        if g.sampler != opts.uges or (opts.baseline, g.data_key) not in index:
-            continue
-        b = index[(opts.baseline, g.data_key)]
-        est, tb, tu = speedup(b.grid, b.values, g.grid, g.values, threshold, opts.n_boot, opts.ci, opts.seed)
-        speed.append(SpeedComparison(g.data, tb, tu, est))
+    speed = [compare_speed(g, index[(opts.baseline, g.data_key)], threshold, opts) for g in groups
+             if g.sampler == opts.uges and (opts.baseline, g.data_key) in index]
 
     # Human-data efficiency: a sweep over expert data, one multiplier per UGES amount.
     tol = opts.tolerance * (optimum if optimum is not None else 1.0)
@@ -374,18 +436,14 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
     if len(base_sweep) >= 2:
         if any(len(v) > 1 for v in base_sweep.values()):
             notes.append("several baseline groups share an expert trajectory count (different SOA amounts); "
-                         "the sweep uses their mean score")
-        ks = sorted(base_sweep)
-        scores = [float(np.mean([g.score(opts.match) for g in base_sweep[k]])) for k in ks]
+                         "the sweep pools their runs")
+        sweep = {k: np.concatenate([g.run_scores for g in gs]) for k, gs in base_sweep.items()}
         uges_groups = [g for g in groups if g.sampler == opts.uges and g.expert_trajectories is not None]
         if opts.uges_expert is not None:
             uges_groups = [g for g in uges_groups if g.expert_trajectories == opts.uges_expert]
             if not uges_groups:
                 raise UsageError(f"no {opts.uges} runs with {opts.uges_expert} expert trajectories")
-        for g in uges_groups:
-            est, k_star, bracket = data_multiplier(ks, scores, g.expert_trajectories, g.score(opts.match), tol)
-            multipliers.append(MultiplierResult(g.expert_trajectories, g.score(opts.match), k_star, bracket, est,
-                                                list(zip(ks, scores))))
+        multipliers = [compare_data(g, sweep, tol, opts) for g in uges_groups]
     elif any(g.expert_trajectories is not None for g in groups):
         notes.append("human-data efficiency needs baseline runs at two or more expert trajectory counts (a sweep)")
 

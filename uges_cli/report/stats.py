@@ -1,4 +1,4 @@
-"""Statistics for comparing samplers over seeds, following rliable (Agarwal et al., NeurIPS 2021).
+"""The statistics of ``uges report``, one definition each, following rliable (Agarwal et al., NeurIPS 2021).
 
 "Deep RL at the Edge of the Statistical Precipice" defines the aggregates the
 field reports; this module implements those definitions on numpy, vectorised
@@ -9,16 +9,26 @@ estimates; the tests check both agree where it is installed):
   scores (``scipy.stats.trim_mean(x, 0.25)``: ``int(0.25 n)`` scores cut at each end).
 - **Stratified bootstrap** intervals: each replicate resamples runs with
   replacement *within each task*; the interval is the percentile interval of
-  the statistic over replicates. Two groups compared are resampled independently.
+  the statistic over replicates. Two groups compared are resampled independently
+  (an unpaired comparison: no run of one group is matched with a run of the other).
 - **Probability of improvement** P(X > Y): per task, the Mann-Whitney U statistic
   over all run pairs divided by ``n m`` (ties count 1/2), averaged over tasks.
 - **Performance profiles**: the share of runs with a score above tau (strictly
   greater, as rliable's score distribution), for each tau, with intervals.
 
-Built on these, for uges' questions: steps-to-threshold read only on the
-evaluation grid, the ratio of two such step counts (speed of learning), the
-expert-data multiplier on a sweep, and verdict lines that claim an effect only
-where its interval excludes no effect.
+Built on these, the two sample-complexity measures, read on evaluations that
+exist (no interpolation, so a claim never rests on a value nobody measured):
+
+- **steps to threshold**: the first step of the common evaluation grid at which
+  the IQM curve over runs reaches the threshold; the **speed-up** is the ratio of
+  two groups' step counts (slow / fast);
+- **expert-data multiplier**: the smallest amount of expert data on a sweep at
+  which the baseline's IQM score matches a reference's, over the reference amount;
+
+and verdict lines that claim an effect only where its interval excludes no effect.
+
+The curve helpers put seeds' curves on one grid, draw the mean curve's bootstrap
+band (the figures) and give a curve's area (the AUC of ``scores.csv``).
 
 Score arrays are ``[runs]`` or ``[runs, tasks]``; curves are ``[runs, grid points]``.
 Every bootstrap takes a ``seed``, so reports are reproducible.
@@ -27,6 +37,7 @@ Every bootstrap takes a ``seed``, so reports are reproducible.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -49,14 +60,18 @@ class Estimate:
         """Whether the interval lies entirely above or below ``value``."""
         return bool(self.lo > value or self.hi < value)
 
-    def text(self, fmt: str = ".2f", unit: str = "") -> str:
-        """``0.63 [0.55, 0.71]`` (``inf`` written as ``not reached``)."""
+    def text(self, fmt: str = ".2f", unit: str = "", interval: bool = True) -> str:
+        """``0.63 [0.55, 0.71]``, or ``0.63`` without the interval (``inf`` written as ``not reached``)."""
         def one(v: float) -> str:
             if math.isnan(v):
                 return "n/a"
             return "not reached" if math.isinf(v) else f"{v:{fmt}}{unit}"
 
-        return f"{one(self.point)} [{one(self.lo)}, {one(self.hi)}]"
+        return f"{one(self.point)} [{one(self.lo)}, {one(self.hi)}]" if interval else one(self.point)
+
+    def without_interval(self) -> "Estimate":
+        """The point alone (NaN bounds): for fewer than two runs, where a bootstrap has nothing to resample."""
+        return Estimate(self.point, math.nan, math.nan, self.level)
 
     def to_dict(self) -> dict[str, float]:
         return {"point": self.point, "lo": self.lo, "hi": self.hi, "level": self.level}
@@ -183,9 +198,124 @@ def performance_profile(scores, taus: Sequence[float], reps: int = DEFAULT_REPS,
     return point, np.percentile(prof, 100 * a, axis=0), np.percentile(prof, 100 * (1 - a), axis=0)
 
 
+# ------------------------------------------------------- curves on one grid
+def finite_points(steps: Sequence[float], values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a curve whose value is finite (NaN: not evaluated), as float arrays."""
+    steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+    ok = np.isfinite(values)
+    return steps[ok], values[ok]
+
+
+def align_curves(curves: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Put several seeds' curves on one step grid.
+
+    Args:
+        curves: ``(steps [T_i], values [T_i])`` per seed.
+
+    Returns:
+        ``grid [T]`` (the union of the steps) and ``values [S, T]``: each seed
+        linearly interpolated onto the grid within its own step range, NaN outside
+        (never extrapolated, so a run still in progress shortens nothing else).
+    """
+    if not curves:
+        return np.zeros(0), np.zeros((0, 0))
+    grid = np.unique(np.concatenate([np.asarray(s, dtype=float) for s, _ in curves]))
+    out = np.full((len(curves), len(grid)), np.nan)
+    for i, (s, v) in enumerate(curves):
+        s, v = finite_points(s, v)
+        if len(s) == 0:
+            continue
+        inside = (grid >= s[0]) & (grid <= s[-1])
+        out[i, inside] = np.interp(grid[inside], s, v)
+    return grid, out
+
+
+def common_grid(*groups: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The steps at which every run of every group has a value, and each group's curves there.
+
+    Args:
+        groups: ``(grid [T_i], curves [S_i, T_i])`` per group, grids sorted.
+
+    Returns:
+        ``(grid [T], [curves [S_i, T] per group])``: the steps in every grid where no
+        curve is NaN, so an aggregate over runs at a step never drops a run.
+    """
+    steps = np.asarray(groups[0][0], dtype=float)
+    for g, _ in groups[1:]:
+        steps = np.intersect1d(steps, np.asarray(g, dtype=float))
+    ok = np.ones(len(steps), dtype=bool)
+    out = []
+    for g, c in groups:
+        c = np.asarray(c, dtype=float)[:, np.searchsorted(np.asarray(g, dtype=float), steps)]
+        ok &= np.isfinite(c).all(axis=0)
+        out.append(c)
+    return steps[ok], [c[:, ok] for c in out]
+
+
+def nanmean(x: np.ndarray, axis: int) -> np.ndarray:
+    """``np.nanmean`` without the warning for all-NaN slices (they stay NaN: no seed has a value there)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(x, axis=axis)
+
+
+def bootstrap_band(
+    values: np.ndarray, n_boot: int = DEFAULT_REPS, ci: float = DEFAULT_LEVEL, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean curve and its percentile-bootstrap band over seeds (the curves figures).
+
+    Whole seed curves are resampled with replacement, so the band reflects
+    seed-to-seed variation of the curve, not per-step noise; one seed gives a band
+    of zero width.
+
+    Args:
+        values: ``[S, T]`` seed curves on one grid (NaN where a seed has no value).
+        n_boot: resamples; each draws S whole seed curves with replacement.
+        ci: confidence level.
+        seed: seed of the resampling.
+
+    Returns:
+        ``(mean [T], lo [T], hi [T])``.
+    """
+    values = np.asarray(values, dtype=float)
+    mean = nanmean(values, axis=0)
+    s = values.shape[0]
+    if s <= 1:
+        return mean, mean.copy(), mean.copy()
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, s, size=(n_boot, s))  # [B, S]
+    boot = nanmean(values[idx], axis=1)  # [B, T]
+    a = (1 - ci) / 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo = np.nanquantile(boot, a, axis=0)
+        hi = np.nanquantile(boot, 1 - a, axis=0)
+    return mean, lo, hi
+
+
+def bootstrap_mean_ci(x: Sequence[float], n_boot: int = DEFAULT_REPS, ci: float = DEFAULT_LEVEL,
+                      seed: int = 0) -> tuple[float, float, float]:
+    """Mean of ``x`` and its percentile-bootstrap interval, as the band of a one-point curve (``scores.csv``)."""
+    m, lo, hi = bootstrap_band(np.asarray(x, dtype=float)[:, None], n_boot, ci, seed)
+    return float(m[0]), float(lo[0]), float(hi[0])
+
+
+def area_under_curve(steps: np.ndarray, values: np.ndarray) -> float:
+    """Mean value of a curve over its step range (trapezoid rule); the value itself for one point."""
+    steps, values = finite_points(steps, values)
+    if len(steps) == 0:
+        return math.nan
+    if len(steps) == 1 or steps[-1] == steps[0]:
+        return float(values.mean())
+    trap = np.sum((values[1:] + values[:-1]) / 2 * np.diff(steps))
+    return float(trap / (steps[-1] - steps[0]))
+
+
 # ------------------------------------------------------- steps to threshold
 def _first_reach(grid: np.ndarray, agg_curves: np.ndarray, target: float) -> np.ndarray:
     """First grid step where each aggregate curve ``[..., grid]`` is >= target (inf if never)."""
+    if grid.size == 0:
+        return np.full(agg_curves.shape[:-1], np.inf)
     hit = agg_curves >= target
     first = np.argmax(hit, axis=-1)
     return np.where(hit.any(axis=-1), grid[first], np.inf)
@@ -202,6 +332,12 @@ def _resample_runs(curves: np.ndarray, reps: int, rng: np.random.Generator) -> n
     return curves[rng.integers(0, curves.shape[0], size=(reps, curves.shape[0]))]
 
 
+def first_reach(grid, curves, target: float, how: str = "iqm") -> float:
+    """The first grid step at which the aggregate over runs of ``curves [runs, G]`` reaches ``target`` (inf: never)."""
+    g = np.asarray(grid, dtype=np.float64)
+    return float(_first_reach(g, _curve_agg(np.atleast_2d(np.asarray(curves, dtype=np.float64)), how), target))
+
+
 def steps_to_threshold(grid, curves, target: float, how: str = "iqm", reps: int = DEFAULT_REPS,
                        level: float = DEFAULT_LEVEL, seed: int = 0) -> Estimate:
     """The first evaluation step at which the aggregate curve reaches ``target``.
@@ -210,11 +346,11 @@ def steps_to_threshold(grid, curves, target: float, how: str = "iqm", reps: int 
     interval comes from resampling runs. ``inf`` = not reached within the grid.
 
     Args:
-        grid: ``[G]`` evaluation steps. curves: ``[runs, G]`` scores at them.
+        grid: ``[G]`` evaluation steps (see :func:`common_grid`). curves: ``[runs, G]`` scores at them.
     """
     g = np.asarray(grid, dtype=np.float64)
-    c = np.asarray(curves, dtype=np.float64)
-    point = float(_first_reach(g, _curve_agg(c, how), target))
+    c = np.atleast_2d(np.asarray(curves, dtype=np.float64))
+    point = first_reach(g, c, target, how)
     boot = _first_reach(g, _curve_agg(_resample_runs(c, reps, np.random.Generator(np.random.PCG64(seed))), how),
                         target)
     return Estimate(point, *_interval(boot, level), level)
@@ -222,18 +358,23 @@ def steps_to_threshold(grid, curves, target: float, how: str = "iqm", reps: int 
 
 def speedup(grid, fast_curves, slow_curves, target: float, how: str = "iqm", reps: int = DEFAULT_REPS,
             level: float = DEFAULT_LEVEL, seed: int = 0) -> Estimate:
-    """``steps(slow) / steps(fast)`` to ``target`` on the grid (e.g. naive's over UGES's), with an interval.
+    """``steps(slow) / steps(fast)`` to ``target`` on one grid (e.g. naive's over UGES's), with an interval.
 
-    inf when only the slow group never reaches the target, NaN when neither does.
+    Both step counts are :func:`steps_to_threshold`'s; each group's runs are
+    resampled independently. inf when only the slow group never reaches the
+    target, 0 when only the fast one never does, NaN when neither does and when
+    the fast one is there at step 0 while the slow one gets there later (the
+    grid cannot resolve that ratio, and inf would read as "not reached").
     """
     g = np.asarray(grid, dtype=np.float64)
-    f, s = np.asarray(fast_curves, float), np.asarray(slow_curves, float)
+    f = np.atleast_2d(np.asarray(fast_curves, float))
+    s = np.atleast_2d(np.asarray(slow_curves, float))
     rng = np.random.Generator(np.random.PCG64(seed))
 
     def ratio(sf, ss):
+        tf, ts = _first_reach(g, _curve_agg(sf, how), target), _first_reach(g, _curve_agg(ss, how), target)
         with np.errstate(invalid="ignore", divide="ignore"):
-            r = _first_reach(g, _curve_agg(ss, how), target) / _first_reach(g, _curve_agg(sf, how), target)
-        return r
+            return np.where((tf == 0) & np.isfinite(ts), np.nan, ts / tf)
 
     point = float(ratio(f, s))
     boot = ratio(_resample_runs(f, reps, rng), _resample_runs(s, reps, rng))
@@ -249,9 +390,10 @@ def data_multiplier(reference_scores, sweep: dict[float, np.ndarray], reference_
     The reference (e.g. UGES at ``reference_amount`` expert trajectories) scores
     ``R = agg(reference_scores)``; the multiplier is ``k / reference_amount`` for
     the smallest swept amount ``k`` whose baseline score ``agg(sweep[k])`` is at
-    least ``R - tolerance``: read on the sweep, no interpolation; inf when no
-    swept amount gets there. The interval resamples the runs (seeds, each with
-    its own mix draw) of every group independently.
+    least ``R - tolerance``: read on the sweep, no interpolation (so it is an upper
+    bound when the smallest amount already matches); inf when no swept amount
+    gets there. The interval resamples the runs (seeds, each with its own mix
+    draw) of every group independently.
 
     Args:
         reference_scores: ``[runs]`` the reference group's scores.

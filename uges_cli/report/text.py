@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 from uges_cli.config.report import ReportOptions, parse_formats
 from uges_cli.config.schema import default_of, flag_of, meta_of
+from uges_cli.report import stats
 from uges_cli.report.groups import METRIC_LABELS, Report
 
 #: Figure formats a markdown viewer shows inline, in order of preference.
@@ -62,8 +63,15 @@ def csv_text(rows: list[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
+def _measured(claim: str, est: stats.Estimate, no_effect: float, fmt: str, seeds: int) -> str:
+    """``claim = value [interval]: verdict``, or the value alone where a group has fewer than 2 seeds."""
+    if seeds < 2:
+        return f"{claim} = {est.text(fmt, 'x', interval=False)} (fewer than 2 seeds a group: no interval, no verdict)"
+    return stats.verdict(claim, est, no_effect, fmt, "x")
+
+
 def headline(rep: Report) -> list[str]:
-    """The two sample-complexity measures in sentences (terminal and summary)."""
+    """The two sample-complexity measures in sentences, each stated once (terminal and summary)."""
     o = rep.options
     lines = []
 
@@ -71,19 +79,24 @@ def headline(rep: Report) -> list[str]:
         return f"{sampler} in {fmt(steps)} steps" if steps is not None else f"{sampler} never"
 
     for s in rep.speed:
+        claim = f"speed-up ({o.baseline} / {o.uges} steps)"
         lines.append(
-            f"speed of learning ({s.data}, threshold {rep.threshold:.3g}): {reach(o.uges, s.uges_steps)}, "
-            f"{reach(o.baseline, s.baseline_steps)}: speed-up {s.speedup.text()} (paper: about 2x)"
-            + (f"; {s.speedup.note}" if s.speedup.kind != "exact" and s.speedup.note else "")
+            f"speed of learning ({s.data}, threshold {rep.threshold:.3g}, IQM over seeds on the evaluation grid): "
+            f"{reach(o.uges, s.uges_steps)}, {reach(o.baseline, s.baseline_steps)}; "
+            f"{_measured(claim, s.speedup, 1.0, '.2f', min(s.seeds))} (paper: about 2x)"
+            + (f"; {s.note}" if s.note else "")
         )
     if not rep.speed:
         lines.append(f"speed of learning: needs {o.uges} and {o.baseline} runs on the same data")
     for m in rep.multipliers:
-        need = (f"{m.baseline_needed:.3g}" if m.baseline_needed is not None else "more than the sweep's largest")
+        need = f"{m.baseline_needed}" if m.baseline_needed is not None else "more than the sweep's largest"
+        sweep = ", ".join(str(k) for k, _ in m.sweep)
         lines.append(
             f"human-data efficiency: {o.uges} with {m.uges_expert} expert trajectories scores "
-            f"{m.uges_score:.3g} ({o.match}); {o.baseline} needs {need}: {m.multiplier.text()} (paper: about 5x)"
-            + (f"; {m.multiplier.note}" if m.multiplier.note else "")
+            f"{m.uges_score:.3g} ({o.match}, IQM over seeds); {o.baseline} needs {need} "
+            f"(sweep {sweep}; tolerance {m.tolerance:g}); "
+            f"{_measured('multiplier', m.multiplier, 1.0, '.1f', m.min_seeds)} (paper: about 5x)"
+            + (f"; {m.note}" if m.note else "")
         )
     if not rep.multipliers:
         lines.append("human-data efficiency: needs a sweep over the amount of expert data")

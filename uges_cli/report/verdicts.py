@@ -9,10 +9,15 @@ trained on the same amount, over seeds (each seed with its own mix draw):
   when there is one, else its last training-time evaluation;
 - several horizons (a quarter, half and all of training): the same comparison
   on the evaluations at those steps;
-- speed of learning: the ratio of grid steps to the threshold (other / UGES);
-- the human-data multiplier against the baseline's sweep, with its tolerance.
+- speed of learning against the samplers other than the baseline: the ratio of
+  grid steps to the threshold (other / UGES, :func:`uges_cli.report.groups.compare_speed`);
+- whether UGES's timing adds anything over its expert share: UGES against the
+  matched controls, in both directions.
 
-Each comparison ends in a verdict line that claims an effect only where the
+The speed-up and the human-data multiplier against the baseline are the report's
+headline (:mod:`uges_cli.report.groups` computes them, :func:`uges_cli.report.text.headline`
+states them); this section's data carries the same estimates and no line of its own
+for them. Each comparison ends in a verdict line that claims an effect only where the
 interval excludes no effect (:func:`uges_cli.report.stats.verdict`). It also reads the
 decisions logs to say when UGES's expert batches came (:func:`timing_figure`).
 """
@@ -27,13 +32,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from uges_cli.report import stats
-from uges_cli.report.groups import data_label
+from uges_cli.report.groups import compare_speed, data_label, final_score
 from uges_cli.sampling.decisions import FILENAME as DECISIONS, read_decisions, timing_stats
 
 HORIZONS = (0.25, 0.5, 1.0)
 #: The controls that hold UGES's expert share fixed and change only when the expert data comes.
 MATCHED_CONTROLS = ("ratio", "shuffled")
-FINAL_KEYS = {"return": "return_mean", "success": "success_rate", "normalized": "normalized_score"}
 
 
 @dataclass
@@ -44,15 +48,6 @@ class StatsSection:
     data: dict[str, Any] = field(default_factory=dict)
     #: the lines a terminal shows: UGES against the baseline and the matched controls, and the multipliers
     key_lines: list[str] = field(default_factory=list)
-
-
-def _final_score(run, metric: str) -> float:
-    fe = getattr(run, "final_eval", None) or {}
-    v = fe.get(FINAL_KEYS.get(metric, "return_mean"))
-    if v is None:
-        steps, vals = run.curve(metric)
-        return float(vals[-1]) if len(vals) else math.nan
-    return float(v)
 
 
 def _at_horizons(group) -> dict[float, np.ndarray]:
@@ -77,17 +72,18 @@ def build_section(rep, runs: Sequence, reps: int = stats.DEFAULT_REPS) -> StatsS
     for (sampler, key), g in groups.items():
         if sampler != opts.uges:
             continue
-        u_final = np.array([_final_score(r, opts.metric) for r in by_group[(sampler, key)]])
+        u_final = np.array([final_score(r, opts.metric) for r in by_group[(sampler, key)]])
         block = {"data": g.data, "samplers": {}, "comparisons": []}
         for (other, okey), og in groups.items():
             if okey != key:
                 continue
-            o_final = np.array([_final_score(r, opts.metric) for r in by_group[(other, okey)]])
+            o_final = np.array([final_score(r, opts.metric) for r in by_group[(other, okey)]])
             agg = stats.aggregate(o_final, reps=reps, level=level, seed=seed)
             block["samplers"][other] = {"n": len(o_final), "final_iqm": agg.to_dict()}
             if other == sampler:
                 continue
-            comp = _compare(g, og, u_final, o_final, rep.threshold, opts, reps)
+            headline = next((sp for sp in rep.speed if sp.data == g.data and sp.other == other), None)
+            comp = _compare(g, og, u_final, o_final, rep.threshold, opts, reps, headline)
             block["comparisons"].append(comp["data"])
             sec.lines.extend(comp["lines"])
             if other in (opts.baseline, *MATCHED_CONTROLS):
@@ -99,9 +95,7 @@ def build_section(rep, runs: Sequence, reps: int = stats.DEFAULT_REPS) -> StatsS
             sec.lines.append(timing_line)
             sec.key_lines.append(timing_line)
     sec.data["by_data"] = comparisons
-    multiplier_lines = _multiplier_lines(rep, groups, by_group, reps, sec)
-    sec.lines.extend(multiplier_lines)
-    sec.key_lines.extend(multiplier_lines)
+    sec.data["multipliers"] = [m.to_dict() for m in rep.multipliers]
     sec.data["timing"] = timing_summary(runs)
     for name, t in sec.data["timing"].items():
         sec.lines.append(f"expert batches of {name}: share {t['share']:.2f}, pool switches {t['switch_ratio']:.2f}x "
@@ -109,7 +103,8 @@ def build_section(rep, runs: Sequence, reps: int = stats.DEFAULT_REPS) -> StatsS
     return sec
 
 
-def _compare(g, og, u_final, o_final, threshold, opts, reps) -> dict[str, Any]:
+def _compare(g, og, u_final, o_final, threshold, opts, reps, headline=None) -> dict[str, Any]:
+    """UGES's group ``g`` against ``og``; ``headline``: the report's speed comparison of the pair, if it has one."""
     level, seed, u, o = opts.ci, opts.seed, opts.uges, og.sampler
     if min(len(u_final), len(o_final)) < 2:
         return {"data": {"other": o, "runs": [len(u_final), len(o_final)]},
@@ -126,10 +121,11 @@ def _compare(g, og, u_final, o_final, threshold, opts, reps) -> dict[str, Any]:
             est = stats.probability_of_improvement(uh[h], oh[h], reps=reps, level=level, seed=seed)
             data["horizons"][str(h)] = {"step": float(g.grid[int(np.argmin(np.abs(g.grid - h * g.grid[-1])))]),
                                         "poi": est.to_dict()}
-        sp = stats.speedup(g.grid, g.values, og.values, threshold, reps=reps, level=level, seed=seed)
-        data["speedup"] = sp.to_dict()
+    speed = headline or compare_speed(g, og, threshold, opts)
+    data["speedup"] = speed.speedup.to_dict()
+    if headline is None:
         lines.append(stats.verdict(f"[{g.data}] steps to {threshold:g} (on the evaluation grid), {o} / {u}",
-                                   sp, 1.0, ".2f", "x"))
+                                   speed.speedup, 1.0, ".2f", "x"))
     return {"data": data, "lines": lines}
 
 
@@ -145,46 +141,36 @@ def _horizon_lines(data: str, u: str, comparisons: list[dict[str, Any]]) -> list
 
 
 def _timing_adds_line(data: str, u: str, comparisons: list[dict[str, Any]]) -> str | None:
-    """Whether UGES's timing adds anything over its expert share, in words (None without the controls)."""
+    """Whether UGES's timing adds anything over its expert share, in words (None without the controls).
+
+    An interval above no effect against a matched control is a gain, one below it a
+    loss; only where neither exists does the timing add nothing measurable.
+    """
     against = {c["other"]: c for c in comparisons if c["other"] in MATCHED_CONTROLS and "final_poi" in c}
     if not against:
         return None
-    better = [o for o, c in against.items() if stats.Estimate(**c["final_poi"]).lo > 0.5
-              or ("speedup" in c and stats.Estimate(**c["speedup"]).lo > 1.0)]
+    gains, losses = [], []
+    for o, c in against.items():
+        poi = stats.Estimate(**c["final_poi"])
+        sp = stats.Estimate(**c["speedup"]) if "speedup" in c else None
+        if poi.lo > 0.5 or (sp is not None and sp.lo > 1.0):
+            gains.append(o)
+        if poi.hi < 0.5:
+            losses.append(f"scores lower than {o}")
+        if sp is not None and sp.hi < 1.0:
+            losses.append(f"is slower than {o}")
     names = " and ".join(f"{o} ({'ratio at its share' if o == 'ratio' else 'its expert batches at random steps'})"
                          for o in against)
-    if not better:
+    if losses:
+        head = (f"[{data}] {u}'s timing costs against its expert share: it " if not gains else
+                f"[{data}] {u}'s timing has mixed effects over its expert share: it beats {' and '.join(gains)} "
+                "but ")
+        return head + f"{' and '.join(losses)}, with an interval excluding no effect"
+    if not gains:
         return (f"[{data}] {u}'s timing adds nothing measurable over its expert share: against {names} "
                 f"no interval excludes no effect")
-    return f"[{data}] {u}'s timing adds to its expert share: it beats {' and '.join(better)} with an interval excluding no effect"
-
-
-def _multiplier_lines(rep, groups, by_group, reps, sec) -> list[str]:
-    opts = rep.options
-    tol = opts.tolerance * (rep.optimum if rep.optimum is not None else 1.0)
-
-    def scores(runs):
-        if opts.match == "final":
-            return np.array([_final_score(r, opts.metric) for r in runs])
-        g = groups[(runs[0].sampler, runs[0].data_key)]
-        return g.values.mean(axis=1)  # each seed's mean over the grid: its normalised AUC
-
-    sweep = {k[1]: scores(v) for (s, k), v in by_group.items()
-             if s == opts.baseline and k[0] == "mix" and k[1] is not None}
-    lines, out = [], []
-    if len(sweep) < 2 or min(len(v) for v in sweep.values()) < 2:
-        return lines
-    for (s, k), v in sorted(by_group.items(), key=lambda kv: str(kv[0])):
-        if s != opts.uges or k[0] != "mix" or k[1] is None:
-            continue
-        est = stats.data_multiplier(scores(v), sweep, k[1], tol, reps=reps, level=opts.ci, seed=opts.seed)
-        out.append({"uges_expert": k[1], "tolerance": tol, "match": opts.match, "multiplier": est.to_dict(),
-                    "sweep": sorted(sweep)})
-        lines.append(stats.verdict(f"[e{k[1]}] expert data {opts.baseline} needs to match {opts.uges} "
-                                   f"(sweep {', '.join(map(str, sorted(sweep)))}; tolerance {tol:g}, {opts.match})",
-                                   est, 1.0, ".1f", "x"))
-    sec.data["multipliers"] = out
-    return lines
+    return (f"[{data}] {u}'s timing adds to its expert share: it beats {' and '.join(gains)} "
+            "with an interval excluding no effect")
 
 
 def timing_summary(runs: Sequence) -> dict[str, dict[str, float]]:
@@ -249,7 +235,7 @@ def profiles_figure(rep, runs: Sequence, reps: int = 500):
     by_group: dict[tuple, list] = {}
     for r in runs:
         if r.evals:
-            by_group.setdefault(r.data_key, {}).setdefault(r.sampler, []).append(_final_score(r, opts.metric))
+            by_group.setdefault(r.data_key, {}).setdefault(r.sampler, []).append(final_score(r, opts.metric))
     keys = [k for k, v in by_group.items() if opts.uges in v]
     if not keys:
         return None, {}
