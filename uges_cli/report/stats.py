@@ -10,7 +10,8 @@ estimates; the tests check both agree where it is installed):
 - **Stratified bootstrap** intervals: each replicate resamples runs with
   replacement *within each task*; the interval is the percentile interval of
   the statistic over replicates. Two groups compared are resampled independently
-  (an unpaired comparison: no run of one group is matched with a run of the other).
+  (unpaired), or, when their runs are matched one to one (same seed and data),
+  with the same rows for both (paired: :func:`aggregate_difference`).
 - **Probability of improvement** P(X > Y): per task, the Mann-Whitney U statistic
   over all run pairs divided by ``n m`` (ties count 1/2), averaged over tasks.
 - **Performance profiles**: the share of runs with a score above tau (strictly
@@ -104,11 +105,15 @@ def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
     return float(np.percentile(s, 100 * a)), float(np.percentile(s, 100 * (1 - a)))
 
 
-def _stratified_resample(x: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
-    """``[runs, tasks] -> [reps, runs, tasks]``: runs resampled with replacement within each task."""
+def _stratified_resample(x: np.ndarray, reps: int, rng: np.random.Generator, *more: np.ndarray):
+    """``[runs, tasks] -> [reps, runs, tasks]``: runs resampled with replacement within each task.
+
+    Arrays in ``more`` (of ``x``'s shape) get the same draw: one tuple of all.
+    """
     n, k = x.shape
     idx = rng.integers(0, n, size=(reps, n, k))
-    return x[idx, np.arange(k)[None, None, :]]
+    picked = [a[idx, np.arange(k)[None, None, :]] for a in (x, *more)]
+    return tuple(picked) if more else picked[0]
 
 
 # ------------------------------------------------------------------ aggregates
@@ -148,12 +153,24 @@ def aggregate(scores, how: str = "iqm", reps: int = DEFAULT_REPS, level: float =
 
 
 def aggregate_difference(x, y, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
-                         seed: int = 0) -> Estimate:
-    """``agg(x) - agg(y)`` with an interval from independent stratified bootstraps of both."""
+                         seed: int = 0, paired: bool = False) -> Estimate:
+    """``agg(x) - agg(y)`` with a stratified bootstrap interval.
+
+    Unpaired (the default), ``x`` and ``y`` are resampled independently. Paired,
+    row ``i`` of ``x`` and of ``y`` are runs that share what they were drawn
+    from (a seed, a data mix, evaluation starts): each replicate draws one set
+    of rows for both, so what the pair shares cancels out of the interval.
+    """
     x, y = _as_matrix(x), _as_matrix(y)
+    if paired and x.shape != y.shape:
+        raise ValueError(f"a paired difference needs runs matched one to one, got shapes {x.shape} and {y.shape}")
     f = AGGREGATES[how]
     rng = np.random.Generator(np.random.PCG64(seed))
-    boot = f(_stratified_resample(x, reps, rng)) - f(_stratified_resample(y, reps, rng))
+    if paired:
+        xs, ys = _stratified_resample(x, reps, rng, y)  # the same rows for x and y
+        boot = f(xs) - f(ys)
+    else:
+        boot = f(_stratified_resample(x, reps, rng)) - f(_stratified_resample(y, reps, rng))
     return Estimate(float(f(x[None])[0] - f(y[None])[0]), *_interval(boot, level), level)
 
 

@@ -46,6 +46,20 @@ def test_stratified_bootstrap_resamples_within_tasks():
     assert set(np.unique(boot[:, :, 0])) <= {0.0, 1.0} and set(np.unique(boot[:, :, 1])) <= {10.0, 11.0}
 
 
+def test_a_paired_difference_cancels_what_matched_runs_share():
+    # Each seed shifts both samplers' scores alike (its data draw); the samplers differ by 0.05 on every seed.
+    rng = np.random.default_rng(0)
+    seed_effect = rng.normal(0, 0.3, size=20)
+    x, y = seed_effect + 0.05, seed_effect.copy()
+    paired = stats.aggregate_difference(x, y, how="mean", reps=500, paired=True)
+    unpaired = stats.aggregate_difference(x, y, how="mean", reps=500)
+    assert paired.point == pytest.approx(0.05) and unpaired.point == pytest.approx(0.05)
+    assert paired.lo == pytest.approx(0.05) and paired.hi == pytest.approx(0.05)  # the shift is all there is
+    assert unpaired.lo < 0 < unpaired.hi  # independent resampling sees the seeds' spread
+    with pytest.raises(ValueError, match="matched one to one"):
+        stats.aggregate_difference(x, y[:10], paired=True)
+
+
 def test_steps_to_threshold_reads_the_grid_only():
     grid = np.array([0, 250, 500, 750])
     curves = np.array([[0.0, 0.7, 0.9, 0.9], [0.0, 0.75, 0.85, 0.9], [0.1, 0.79, 0.95, 1.0]])
