@@ -110,10 +110,8 @@ def test_the_pool_runs_datasets_and_cells_two_at_a_time_in_two_processes(serial,
     out = run_recipe(recipe, RunDir(tmp_path / "run"), on_event=timeline, executor=ProcessExecutor(2, 1))
     assert not out.failures
     assert timeline.most_at_once() == 2
-    # The first collection starts in this process while the pool starts; each worker then runs one
-    # task after another (warm).
-    here = worker_label()
-    assert here in timeline.workers and len(timeline.workers - {here}) == 2
+    # Every task runs in one of the pool's two workers, one task after another (warm), none in this process.
+    assert worker_label() not in timeline.workers and len(timeline.workers) == 2
     started = timeline.order("start")
     assert {started[0], started[1]} == {("collect", "soa"), ("collect", "expert")}  # side by side
     assert differences(serial, tmp_path / "run") == []
@@ -122,7 +120,7 @@ def test_the_pool_runs_datasets_and_cells_two_at_a_time_in_two_processes(serial,
 def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
     ray = pytest.importorskip("ray")
     from uges_cli.errors import UgesError
-    from uges_cli.run.executors.ray_backend import RayExecutor
+    from uges_cli.run.executors.ray_tasks import RayExecutor
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -131,14 +129,14 @@ def test_a_local_ray_instance_gives_the_serial_result(serial, tmp_path):
         with RayExecutor(2, 1) as ex, pytest.raises(UgesError, match="not shared with the worker"):
             ex.check_storage((str(tmp_path / "elsewhere" / "token"), "x"))  # a path the workers do not see
         executor = make_executor("ray", 2, 1)
-        assert "warm Ray actors of 1 CPU(s) each" in executor.describe_plan()
+        assert "Ray tasks of 1 CPU(s) each" in executor.describe_plan()
         out = run_recipe(load_recipe(SMOKE, ["train.checkpoint_every=20"]), RunDir(tmp_path / "run"),
                          on_event=timeline, executor=executor)
     finally:
         ray.shutdown()
     assert not out.failures
-    # A task that waited on Ray would lend its CPU to a third task (and a fresh worker process).
-    assert timeline.most_at_once() <= 2 and len(timeline.workers - {worker_label()}) <= 2
+    # Each task holds its CPU while it runs: never more at once than the instance's 2 CPUs, none in this process.
+    assert timeline.most_at_once() <= 2 and worker_label() not in timeline.workers
     assert differences(serial, tmp_path / "run") == []
 
 
@@ -146,10 +144,10 @@ def test_uges_run_starts_and_stops_its_own_ray_instance(serial, tmp_path):
     ray = pytest.importorskip("ray")
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     assert not ray.is_initialized()
-    # The command's own instance (2 CPUs, no dashboard) starts while the first collection runs here.
+    # The command's own instance (2 CPUs, no dashboard), shut down at the end.
     r = _invoke("--run-dir", str(tmp_path / "run"), "--executor", "ray", "--jobs", "2")
     assert r.exit_code == 0, r.output
-    assert "warm Ray actors of 1 CPU(s) each on a local Ray instance of 2 CPUs" in r.output
+    assert "Ray tasks of 1 CPU(s) each on a local Ray instance of 2 CPUs" in r.output
     assert not ray.is_initialized()
     assert differences(serial, tmp_path / "run") == []
     entry = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"][-1]
@@ -172,10 +170,12 @@ def test_a_killed_cell_resumes_to_the_same_result(serial, tmp_path):
             killed.append(rec["step"])
 
     first = run_recipe(recipe, run, on_event=on_event, on_train_progress=on_train, executor=ProcessExecutor(2, 1))
-    assert killed and [f.name for f in first.failures] == [victim]
-    assert "killed by SIGKILL" in first.failures[0].error and first.report is None
+    # The dead worker breaks the pool, which stops the other worker: the cells in flight fail, the rest finish.
+    failed = {f.name for f in first.failures}
+    assert killed and victim in failed and first.report is None
+    assert all("ended abruptly" in f.error for f in first.failures), [f.error for f in first.failures]
     done_first = {s.label for s in first.steps if s.kind == "eval" and s.status == "done"}
-    assert done_first == {c.run_name(c.dataset) for c in recipe.train_configs()} - {victim}
+    assert done_first == {c.run_name(c.dataset) for c in recipe.train_configs()} - failed
 
     second = run_recipe(recipe, run, executor=ProcessExecutor(2, 1))
     by = {(s.kind, s.label): s for s in second.steps}
