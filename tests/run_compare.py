@@ -53,7 +53,7 @@ def tensors(obj, prefix=""):
 
 
 #: Keys whose values differ between identical runs (timings, times, where the run was).
-VOLATILE = {"time", "steps_per_s", "checkpoint", "created", "date", "elapsed_s", "wall_s", "path",
+VOLATILE = {"time", "steps_per_s", "train_seconds", "checkpoint", "created", "date", "elapsed_s", "wall_s", "path",
             "run_dir", "seconds", "started", "finished", "duration_s"}
 
 
