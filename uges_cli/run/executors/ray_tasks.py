@@ -47,6 +47,10 @@ STOP_GRACE_S = 10.0
 RETRIES = 2
 #: Bytes of object store for a local instance (Ray's minimum is 75 MiB): tasks exchange only small messages.
 OBJECT_STORE_BYTES = 128 * 1024**2
+#: Seconds Ray waits for its GCS server to start (its default, 30 s, was too short on a loaded 2-core machine).
+GCS_WAIT_S = 120
+#: Tries to start a local instance: Ray's raylet must register within a fixed 30 s, which load can exceed.
+LOCAL_STARTS = 3
 #: How this process connects to Ray: no dashboard, no worker output, warnings only.
 QUIET = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
 
@@ -93,24 +97,33 @@ class RayExecutor(Executor):
         # Ray runs its workers at nice 15 by default; the tasks are this command's work, and serial
         # or --jobs tasks run at normal priority, so a local instance's workers do too.
         os.environ.setdefault("RAY_worker_niceness", "0")
+        # Ray waits 30 s for its GCS server to publish its port; on a loaded machine that start took longer.
+        os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(GCS_WAIT_S))
         t0 = time.perf_counter()
         ray = self.ray = import_ray()
         if not ray.is_initialized():
-            try:
-                if self.address:
-                    ray.init(address=self.address, **QUIET)
-                else:
-                    ray.init(num_cpus=self.jobs * self.threads, object_store_memory=OBJECT_STORE_BYTES, **QUIET)
-            except Exception as exc:
-                where = f"the Ray cluster at {self.address}" if self.address else "a local Ray instance"
-                why = one_line(exc).removeprefix("unexpected ")
-                raise UgesError(f"could not start or reach {where} ({why})") from None
+            self._connect(ray)
             self._owns_connection = True
             self._local = not self.address
         self.startup_s = time.perf_counter() - t0
         self._total = ray.cluster_resources()
         self.cpus = int(self._total.get("CPU", 0))
         return self
+
+    def _connect(self, ray: Any) -> None:
+        """``ray.init``: a cluster once; a local instance up to :data:`LOCAL_STARTS` times (a start can time out under load)."""
+        where = f"the Ray cluster at {self.address}" if self.address else "a local Ray instance"
+        for _ in range(1 if self.address else LOCAL_STARTS):
+            try:
+                if self.address:
+                    ray.init(address=self.address, **QUIET)
+                else:
+                    ray.init(num_cpus=self.jobs * self.threads, object_store_memory=OBJECT_STORE_BYTES, **QUIET)
+                return
+            except Exception as exc:
+                why = one_line(exc).removeprefix("unexpected ")
+                ray.shutdown()  # what the failed start left running
+        raise UgesError(f"could not start or reach {where} ({why})")
 
     def __exit__(self, *exc: object) -> None:
         if self._owns_connection and self.ray is not None:
