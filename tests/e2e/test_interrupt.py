@@ -90,7 +90,7 @@ def test_ctrl_c_mid_training_stops_every_cell_and_the_rerun_finishes(tmp_path, e
     args = ["run", str(SMOKE), "--run-dir", str(run), *executor,
             "--set", "train.steps=600", "--set", "train.checkpoint_every=20"]
     code, out, _ = _interrupted(args, lambda: any(run.glob("train/*/last.pt")))
-    _assert_clean_stop(code, out, run)  # the cells on workers or Ray actors removed their temporary files too
+    _assert_clean_stop(code, out, run)  # the cells on workers or Ray tasks removed their temporary files too
     assert not (run / "report").exists()
     if "ray" in executor:
         return  # the rerun is the same on either executor: once is enough for the suite
@@ -102,9 +102,9 @@ def test_ctrl_c_mid_training_stops_every_cell_and_the_rerun_finishes(tmp_path, e
     assert (run / "report").is_dir()
 
 
-def test_ctrl_c_while_the_driver_makes_the_first_dataset(tmp_path):
-    # A long first collection runs in the command's own thread while the pool runs the second one:
-    # once the second is written, Ctrl-C lands while the driver's thread is in the first.
+def test_ctrl_c_while_a_worker_makes_a_dataset(tmp_path):
+    # The two collections run side by side in the pool; the first is long: once the second is
+    # written, Ctrl-C lands while a worker is in the middle of the first.
     run = tmp_path / "run"
     args = ["run", str(SMOKE), "--run-dir", str(run), "--jobs", "2", "--set", "collect.soa.successful=1000"]
     code, out, _ = _interrupted(args, lambda: (run / "datasets" / "expert-v0" / "data" / "metadata.json").exists())
