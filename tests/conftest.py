@@ -120,3 +120,26 @@ def xvfb_env():
     finally:
         proc.kill()
         proc.wait()
+
+
+SMOKE_RECIPE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "recipes", "smoke.toml")
+
+
+@pytest.fixture(scope="session")
+def smoke_run_dir(tmp_path_factory):
+    """``uges run recipes/smoke.toml`` once for the session (about 20 s), in a fresh process.
+
+    It runs from a temporary folder with ``--run-dir run`` (relative), so the absolute
+    path of the run directory appears nowhere on its command line: a file that holds it
+    got it from uges. Returns the run directory. Read-only for the tests: a test that
+    changes it copies it first (``shutil.copytree``).
+    """
+    import subprocess
+    import sys
+
+    where = tmp_path_factory.mktemp("smoke-run")
+    code = "import sys; from uges_cli.cli import main; sys.argv[0] = 'uges'; sys.exit(main())"
+    r = subprocess.run([sys.executable, "-c", code, "run", SMOKE_RECIPE, "--run-dir", "run"], cwd=where,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return where / "run"

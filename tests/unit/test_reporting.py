@@ -262,11 +262,11 @@ def test_a_damaged_log_is_an_error_but_a_cut_last_line_is_not(tmp_path):
     log.write_text('{"kind": "eval", "step": 0}\n{"kind": "ev')
     assert read_jsonl(log) == [{"kind": "eval", "step": 0}]
     log.write_text('{"kind": "eval", "step": 0}\nnot json\n{"kind": "eval", "step": 1}\n')
-    with pytest.raises(UgesError, match="line 2 is not JSON"):
+    with pytest.raises(UgesError, match="line 2 is not a JSON record"):
         read_jsonl(log)
 
 
-def test_the_printed_command_regenerates_the_same_report(tmp_path):
+def test_the_printed_command_regenerates_the_same_report(tmp_path, monkeypatch):
     """summary.md's Regenerate line states every option that is not at its default: running it gives the same files."""
     import shlex
     from dataclasses import fields
@@ -290,6 +290,7 @@ def test_the_printed_command_regenerates_the_same_report(tmp_path):
     assert argv[:2] == ["uges", "report"]
     for flag in ("--n-boot", "--ci", "--seed", "--tolerance", "--target", "--match"):
         assert flag in argv, flag
+    monkeypatch.chdir(res.out.parent)  # run from the folder that holds the report folder (paths relative to it)
     r = CliRunner().invoke(app, argv[1:])
     assert r.exit_code == 0, r.output
     for name, data in first.items():

@@ -20,6 +20,7 @@ from uges_cli.agents.sac_agent import AGENT_JSON, DEFAULT_TOLERANCE, Reference, 
 from uges_cli.config.collect import DEFAULT_TARGET, CollectConfig
 from uges_cli.errors import UgesError
 from uges_cli.storage.atomic import file_sha256
+from uges_cli.storage.run_paths import run_relative
 from uges_cli.run.run_dir import RunDir
 
 
@@ -64,11 +65,7 @@ def prepare_agent(cfg: CollectConfig, run: RunDir, env: Any, continuous: bool,
 
 def _run_relative(path: Path, run: RunDir) -> str:
     """``path`` relative to the run directory when it lies inside it, else absolute."""
-    p = Path(path).absolute()
-    try:
-        return str(p.relative_to(run.path.absolute()))
-    except ValueError:
-        return str(p)
+    return run_relative(path, run.path)
 
 
 def _agent_mismatch(meta: dict[str, Any], env: Any, target: float, optimal: float | None) -> list[str]:

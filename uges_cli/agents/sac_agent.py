@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from uges_cli.agents.online import first_confirmed
+from uges_cli.storage.textfiles import read_json_object
 from uges_cli.storage.torch_files import torch_load
 from uges_cli.algos.cql_sac import policy_from_state
 from uges_cli.errors import UgesError, UsageError
@@ -363,11 +364,8 @@ def load_sac_agent(path: Path | str) -> SACAgent:
     if not file.is_file():
         raise UgesError(f"no SAC agent at {path} (expected an agent folder holding {AGENT_JSON}, made by "
                         f"`uges collect --policy expert|soa` on a MuJoCo env)")
-    try:
-        meta = json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UgesError(f"{file} is not readable JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
+    meta = read_json_object(file, "SAC agent file")
+    if meta.get("format") != AGENT_FORMAT:
         raise UgesError(f"{file} is not a uges SAC agent file")
     if int(meta.get("version", 0)) > AGENT_VERSION:
         raise UgesError(f"{file} is SAC agent format {meta.get('version')}; this uges reads up to {AGENT_VERSION}")

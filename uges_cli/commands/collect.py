@@ -39,6 +39,7 @@ from uges_cli.errors import UgesError
 from uges_cli.rollout.policies import COLLECT_POLICIES, check_policy_env, make_policy
 from uges_cli.rollout.core import SuccessRule, collect_episodes
 from uges_cli.run.run_dir import RunDir, default_author
+from uges_cli.storage.run_paths import relativize
 
 from uges_cli.config.collect import (  # noqa: E402  (the options live in uges_cli.config)
     KNOWN_REPORTS_SUCCESS, CollectConfig, ImportConfig)
@@ -323,6 +324,7 @@ def import_dataset(
         ref_from = refs.describe() if refs else None
     origin = {**src.describe(), **importing.source_fingerprint(src), "source_env_id": reader.env_id,
               "env_checked_against": f"{env_id} ({env_from})" if env_from != "none" else "none"}
+    origin = relativize(origin, run.path)  # a source inside the run: relative to it (storage.run_paths)
     if on_start is not None:
         on_start(reader.total_episodes)
 

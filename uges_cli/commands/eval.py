@@ -33,6 +33,8 @@ from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_STARTS, EvalResult, evaluate
 from uges_cli.storage.atomic import atomic_write_json, refuse_existing
+from uges_cli.storage.run_paths import relativize, resolve_in_run
+from uges_cli.storage.textfiles import read_json_object
 from uges_cli.rollout.video import check_writable, record_episode, video_path
 from uges_cli.run.run_dir import EVAL, TRAIN, RunDir
 
@@ -173,7 +175,8 @@ def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
     from uges_cli.data.minari_read import open_dataset
     from uges_cli.envs.reference import reference_scores
 
-    recorded = Path(str(saved.get("dataset_path", "")))
+    stored = str(saved.get("dataset_path", ""))
+    recorded = resolve_in_run(stored, ck.run_dir) if stored else Path("")  # relative: inside the run
     candidates = [recorded]
     if ck.run_dir is not None:
         candidates.insert(0, ck.run_dir / "datasets" / recorded.name)
@@ -220,6 +223,8 @@ def evaluate_checkpoint(ck: Checkpoint, cfg: EvalConfig, out: Path | None = None
     if video is not None:
         vid, frames, ret = record_episode(act, env_id, env_options, video, seed=seed)
         rec["video"] = {"path": str(vid), "frames": frames, "return": ret}
+    if ck.run_dir is not None:
+        rec = relativize(rec, ck.run_dir)  # the run's own files relative to it (storage.run_paths)
     atomic_write_json(dest, rec)
     if ck.run_dir is not None:
         RunDir(ck.run_dir).record(
@@ -260,8 +265,8 @@ def eval_run(cfg: EvalConfig, on_checkpoint: Callable[[Checkpoint], None] | None
 def is_current(path: Path, step: int, episodes: int, starts: str = "held-out") -> bool:
     """Whether an evaluation JSON exists for this checkpoint step, episode count and starts (``uges run`` skips it)."""
     try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError):
+        d = read_json_object(Path(path), "evaluation result")
+    except UgesError:  # missing or damaged: evaluated again, and the result replaced
         return False
     return (d.get("step") == step and d.get("episodes") == episodes and d.get("eval_seed") == EVAL_STARTS[starts]
-            and not math.isnan(d.get("return_mean", math.nan)))
+            and isinstance(d.get("return_mean"), (int, float)) and not math.isnan(d["return_mean"]))

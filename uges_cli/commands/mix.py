@@ -23,6 +23,7 @@ sizes, existing outputs) before the first dataset is written.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ from uges_cli.data.dataset_stats import DatasetStats
 from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.data.minari_read import DatasetReader, open_dataset
 from uges_cli.data.minari_write import write_dataset
+from uges_cli.storage.run_paths import resolve_in_run, run_relative
 from uges_cli.data.mixing import (
     DEFAULT_RATIO,
     MixSize,
@@ -166,30 +168,44 @@ def _plan(cfg: MixConfig, run: RunDir, soa: _Source, expert: _Source) -> list[_P
         if dest.exists() and not cfg.force:
             # The same mix of the same sources (a sweep killed part-way and run again) is kept
             # as it is; anything else under that name is refused, before anything is written.
-            if not _is_this_mix(dest, _composition(plan, cfg, [soa, expert])):
+            if not _is_this_mix(dest, _composition(plan, cfg, [soa, expert], run), run):
                 raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
             plan.already_made = True
         plans.append(plan)
     return plans
 
 
-def _is_this_mix(dest: Path, composition: dict[str, Any]) -> bool:
-    """Whether the dataset at ``dest`` is a complete mix with exactly this composition."""
+def _is_this_mix(dest: Path, composition: dict[str, Any], run: RunDir) -> bool:
+    """Whether the dataset at ``dest`` is a complete mix with exactly this composition.
+
+    The sources' paths are compared as the folders they name: a mix made before paths
+    were recorded relative to the run directory (absolute ones) is the same mix.
+    """
     try:
         made = open_dataset(dest).uges.get("composition")
     except UgesError:
         return False
-    return made == json.loads(to_json(composition))
+    return _same_places(made, run) == _same_places(json.loads(to_json(composition)), run)
 
 
-def _composition(plan: _Plan, cfg: MixConfig, sources: list[_Source]) -> dict[str, Any]:
+def _same_places(composition: Any, run: RunDir) -> Any:
+    """``composition`` with each source's ``path`` as an absolute path (relative ones: from the run)."""
+    if not isinstance(composition, dict) or not isinstance(composition.get("sources"), dict):
+        return composition
+    sources = {role: {**s, "path": os.path.abspath(resolve_in_run(s["path"], run.path))}
+               if isinstance(s, dict) and isinstance(s.get("path"), str) else s
+               for role, s in composition["sources"].items()}
+    return {**composition, "sources": sources}
+
+
+def _composition(plan: _Plan, cfg: MixConfig, sources: list[_Source], run: RunDir) -> dict[str, Any]:
     per_source = {}
     for src in sources:
         sel = plan.selections[src.role]
         per_source[src.role] = {
             "role": src.role,
             "dataset_id": src.reader.dataset_id,
-            "path": str(src.path.resolve()),
+            "path": run_relative(src.path, run.path),  # relative inside the run (storage.run_paths)
             "content_hash": src.reader.content_hash or None,
             "trajectories": len(sel),
             "successful": sel.successful,
@@ -268,7 +284,7 @@ def mix(
         meta = soa.reader.metadata  # same env: the SOA source's reference scores serve as well
     results = []
     for plan in plans:
-        composition = _composition(plan, cfg, sources)
+        composition = _composition(plan, cfg, sources, run)
         if plan.already_made:
             made = open_dataset(plan.dest)
             if not _recorded(run, plan.dest):

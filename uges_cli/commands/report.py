@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Sequence
 
 from uges_cli.storage.atomic import atomic_dir, to_json
+from uges_cli.storage.run_paths import run_relative
 from uges_cli.report.figures import report_figures, save_figure
 from uges_cli.report.groups import METRICS, Report, ReportOptions, build_report, finite_json, parse_formats
 from uges_cli.report.runs import REPORT_DIR, default_out, load_runs
@@ -76,7 +77,11 @@ def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, 
     rep = build_report(runs, opts, ref_max)
     out = Path(out) if out is not None else default_out(paths)
     rows = score_rows(rep)
-    command = regenerate_command(paths, opts, out)
+    # Run from the folder that holds the report folder (the run directory for RUN/report): the
+    # report names the runs relative to it, never by where they lay (storage.run_paths).
+    base = out.absolute().parent
+    shown = [Path(run_relative(p, base)) for p in paths]
+    command = regenerate_command(shown, opts, Path(run_relative(out, base)))
     figures = report_figures(rep)  # built before the folder is touched: a failure leaves nothing behind
     section = build_section(rep, runs, reps=opts.n_boot)
     profiles, profile_data = profiles_figure(rep, runs, reps=min(opts.n_boot, 500))
@@ -89,7 +94,8 @@ def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, 
             names += [p.name for p in save_figure(fig, tmp / stem, formats)]
         figure_names = list(names)
         (tmp / "scores.csv").write_text(csv_text(rows))
-        (tmp / "report.json").write_text(to_json({**rep.to_dict(), "command": command, "paths": list(map(str, paths))}))
+        (tmp / "report.json").write_text(to_json({**rep.to_dict(), "command": command, "command_from": "the folder holding this report folder",
+                                               "paths": list(map(str, shown))}))
         (tmp / "stats.json").write_text(to_json(stats_data))
         names += ["scores.csv", "report.json", "stats.json", "summary.md"]
         (tmp / "summary.md").write_text(summary_md(rep, rows, figure_names, command) + _verdicts_md(section.lines))

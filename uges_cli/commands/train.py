@@ -50,6 +50,7 @@ from uges_cli.data.replay import ReplayData
 from uges_cli.config.train import (ALGOS, RESUMABLE_CHANGES, TrainConfig, algo_defaults,
                                     options_without_effect)
 from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.storage.run_paths import run_relative
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.envs.make import make_env
@@ -144,7 +145,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     out = run.train_dir(name)
     attempt["out"] = out
     resolved = asdict(cfg)
-    resolved["dataset_path"] = str(ds_path)
+    resolved["dataset_path"] = run_relative(ds_path, run.path)  # relative inside the run (storage.run_paths)
     resolved["dataset_hash"] = reader.content_hash
     resolved["env_id"] = env_spec.id
     resolved["env_options"] = dict(env_spec.kwargs)

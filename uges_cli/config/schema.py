@@ -22,7 +22,7 @@ from typing import Any, Callable, Union, get_args, get_origin, get_type_hints
 
 from pydantic import TypeAdapter, ValidationError
 
-from uges_cli.errors import UsageError
+from uges_cli.errors import UgesError, UsageError
 
 
 #: ``OptionMeta.cli_default`` when the command line takes the field's own default.
@@ -232,12 +232,16 @@ def read_table_file(path: Path | str, what: str = "config file") -> dict[str, An
         UsageError: missing, unreadable, not JSON/TOML, or not a table.
     """
     path = Path(path)
+    if not path.exists():
+        raise UsageError(f"no {what} at {path}")
+    from uges_cli.storage.textfiles import read_text
+
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise UsageError(f"no {what} at {path}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"cannot read {what} {path} ({getattr(exc, 'strerror', None) or exc})") from None
+        text = read_text(path, what)  # binary (NUL bytes) or not UTF-8: one line naming the file
+    except UgesError as exc:
+        raise UsageError(str(exc)) from None
+    if not text.strip():
+        raise UsageError(f"{what} {path} is empty")
     try:
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:

@@ -265,7 +265,6 @@ def resume_config(train_dir, given: dict[str, Any]) -> tuple[TrainConfig, int | 
         UsageError: not a training run folder, or options that differ from the saved ones.
         UgesError: the folder has no ``config.json`` (nothing was trained there).
     """
-    import json
     from pathlib import Path
 
     from uges_cli.errors import UgesError
@@ -274,12 +273,9 @@ def resume_config(train_dir, given: dict[str, Any]) -> tuple[TrainConfig, int | 
     if train_dir.parent.name != "train":
         raise UsageError(f"--resume {train_dir}: not a training run folder (RUN/train/NAME)")
     path = train_dir / "config.json"
-    try:
-        saved = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise UgesError(f"nothing to resume: {path} does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise UgesError(f"cannot read {path} ({exc}); it was not used") from None
+    if not path.exists():
+        raise UgesError(f"nothing to resume: {path} does not exist")
+    saved = read_training_config(path)
     cfg = TrainConfig.from_dict(saved)
     by_name = {f.name: f for f in fields(TrainConfig)}
     differ = [k for k, v in given.items() if k not in RESUMABLE_CHANGES and v != getattr(cfg, k)
@@ -328,3 +324,31 @@ def resume_hint(cfg: TrainConfig, run) -> str | None:
     name = cfg.name or cfg.run_name(base_name(resolve_dataset(cfg.dataset, run).name))
     folder = run.train_dir(name)
     return f"uges train --resume {shlex.quote(str(folder))}" if (folder / "last.pt").exists() else None
+
+
+def read_training_config(path: Path) -> dict[str, Any]:
+    """A training run's ``config.json``: a JSON object in UTF-8 whose known keys have their types.
+
+    Raises:
+        UgesError: one line naming the file and what is wrong; the file was not used.
+    """
+    from uges_cli.storage.textfiles import check_fields, read_json_object
+
+    saved = read_json_object(path, "training config")
+    types = {f.name: _json_types(f.type) for f in fields(TrainConfig)}
+    return check_fields(saved, path, "training config", **{k: t for k, t in types.items() if t is not None},
+                        env_id=str, env_options=dict, dataset_hash=str, torch_threads=int)
+
+
+def _json_types(annotation: Any) -> tuple[type, ...] | None:
+    """The JSON types a field annotated ``annotation`` may hold in config.json (None: not checked)."""
+    known = {"list": (list,), "dict": (dict,), "float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}
+    kinds: tuple[type, ...] = ()
+    for part in str(annotation).split("|"):
+        part = part.strip().split("[")[0]
+        if part == "None":
+            continue
+        if part not in known:
+            return None
+        kinds += known[part]
+    return kinds or None

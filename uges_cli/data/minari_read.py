@@ -9,7 +9,6 @@ say) is recovered from its arrays and per-step infos. Minari's arrow format
 from __future__ import annotations
 
 import importlib.util
-import json
 import warnings
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -23,6 +22,7 @@ from uges_cli.data.dataset_stats import DatasetStats
 from uges_cli.data.episodes import Episode, InvalidEpisode
 from uges_cli.data.minari_ids import is_dataset_dir, minari_modules
 from uges_cli.errors import UgesError
+from uges_cli.storage.textfiles import check_fields, read_json_object
 
 #: What reading a damaged or foreign dataset raises (h5py: OSError; JSON, spaces and
 #: Minari's checks: ValueError, KeyError, TypeError). Anything else is a bug and surfaces.
@@ -41,6 +41,7 @@ class DatasetReader:
         self._metadata_cache: list[dict[str, Any]] | None = None
         try:
             path = self.path.absolute()  # MinariStorage mishandles relative paths
+            read_metadata_file(path / "data" / "metadata.json")  # its type and encoding, before Minari reads it
             self.metadata: dict[str, Any] = MinariStorage.read_raw_metadata(path / "data")
             self.data_format = str(self.metadata.get("data_format", "hdf5"))
             if self.data_format == "arrow" and importlib.util.find_spec("pyarrow") is None:
@@ -364,10 +365,22 @@ def read_raw_metadata(path: Path) -> dict[str, Any]:
     meta = Path(path) / "data" / "metadata.json"
     if not meta.is_file():
         return {}
-    try:
-        return json.loads(meta.read_text())
-    except (OSError, ValueError) as exc:  # ValueError covers JSON and UTF-8 decoding errors
-        raise UgesError(f"{meta} is not readable JSON ({_short(exc)})") from None
+    return read_metadata_file(meta)
+
+
+def read_metadata_file(meta: Path) -> dict[str, Any]:
+    """A dataset's ``metadata.json``: a JSON object in UTF-8 whose ``uges`` block is an object.
+
+    Raises:
+        UgesError: one line naming the file and what is wrong (binary, empty, not JSON,
+            a list or string or number instead of an object...).
+    """
+    data = read_json_object(meta, "dataset metadata")
+    check_fields(data, meta, "dataset metadata", uges=dict, data_format=str, dataset_id=str)
+    uges = data.get("uges") or {}
+    check_fields(uges, meta, "dataset metadata (uges block)", composition=dict, content_hash=str)
+    check_fields(uges.get("composition") or {}, meta, "dataset metadata (uges.composition)", sources=dict)
+    return data
 
 
 def episodes_with_infos(reader: "DatasetReader") -> Iterator[Any]:

@@ -7,7 +7,6 @@ the mix held, and ``RUN/eval/<name>.json`` holds a separate ``uges eval`` if one
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -16,6 +15,9 @@ from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.report.groups import RunRecord
 from uges_cli.run.run_dir import DATASETS, EVAL, TRAIN
+from uges_cli.storage.run_paths import resolve_in_run
+from uges_cli.storage.textfiles import check_fields, read_json_object
+from uges_cli.storage.textfiles import read_jsonl as read_records
 
 REPORT_DIR = "report"
 
@@ -24,29 +26,15 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     """The records of a JSON-lines log; a last line cut by an interruption is left out.
 
     Raises:
-        UgesError: a line other than the last is not JSON (the log is damaged).
+        UgesError: binary, not UTF-8, or a line other than a cut last one is not a JSON object.
     """
     if not path.exists():
         return []
-    lines = path.read_text().splitlines()
-    out = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:
-                continue  # the line being written when the run was stopped
-            raise UgesError(f"{path} line {i + 1} is not JSON: the log is damaged") from None
-    return out
+    return read_records(path, "metrics log")
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UgesError(f"{path} is not readable JSON ({exc})") from None
+def _read_json(path: Path, what: str = "JSON file") -> dict[str, Any]:
+    return read_json_object(path, what)
 
 
 def train_dirs(path: Path) -> list[Path]:
@@ -71,9 +59,9 @@ def run_root(train_dir: Path) -> Path | None:
 def _dataset_meta(cfg: dict[str, Any], train_dir: Path) -> dict[str, Any]:
     """metadata.json of the dataset a run trained on (also when the run directory moved)."""
     candidates = []
-    if cfg.get("dataset_path"):
-        candidates.append(Path(cfg["dataset_path"]))
     root = run_root(train_dir)
+    if cfg.get("dataset_path"):  # relative: inside the run directory (storage.run_paths); absolute: as it is
+        candidates.append(resolve_in_run(cfg["dataset_path"], root))
     if root is not None and cfg.get("dataset_path"):
         candidates.append(root / DATASETS / Path(cfg["dataset_path"]).name)
     for c in candidates:
@@ -85,7 +73,9 @@ def _dataset_meta(cfg: dict[str, Any], train_dir: Path) -> dict[str, Any]:
 
 def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     """One training run as a :class:`RunRecord`, and its dataset's ``ref_max_score`` (or None)."""
-    cfg = _read_json(train_dir / "config.json")
+    cfg = _read_json(train_dir / "config.json", "training config")
+    check_fields(cfg, train_dir / "config.json", "training config", env_id=str, sampler=str, dataset_path=str,
+                 dataset=str, seed=int, steps=int)
     if not cfg.get("env_id"):
         raise UgesError(f"{train_dir / 'config.json'} records no env_id")
     meta = _dataset_meta(cfg, train_dir)
@@ -101,7 +91,7 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     final_eval = None
     root = run_root(train_dir)
     if root is not None and (root / EVAL / f"{train_dir.name}.json").is_file():
-        final_eval = _read_json(root / EVAL / f"{train_dir.name}.json")
+        final_eval = _read_json(root / EVAL / f"{train_dir.name}.json", "evaluation result")
     ref = meta.get("ref_max_score")
     record = RunRecord(
         name=train_dir.name, path=str(train_dir), sampler=str(cfg.get("sampler", "?")),

@@ -137,7 +137,8 @@ def summary_md(rep: Report, rows: list[dict[str, Any]], figures: Sequence[str], 
     out += ["", "## Plots", ""] + figure_lines(figures)
     if rep.notes:
         out += ["", "## Notes", ""] + [f"- {n}" for n in rep.notes]
-    out += ["", "## Regenerate", "", "    " + command, ""]
+    out += ["", "## Regenerate", "", "From the folder that holds this report folder (the run directory, for a report in "
+            "RUN/report):", "", "    " + command, ""]
     return "\n".join(out)
 
 

@@ -290,14 +290,16 @@ def load_recipe(path: Path | str, overrides: list[str] | None = None) -> Recipe:
         UsageError: missing file, bad TOML, or anything :func:`parse_recipe` rejects.
     """
     path = Path(path)
+    if not path.exists():
+        raise UsageError(f"no recipe at {path}")
+    from uges_cli.storage.textfiles import read_text
+
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise UsageError(f"no recipe at {path}") from None
-    except OSError as exc:
-        raise UsageError(f"cannot read recipe {path} ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise UsageError(f"recipe {path} is not UTF-8 text (a binary file?)") from None
+        text = read_text(path, "recipe")  # binary (NUL bytes) or not UTF-8: one line naming the file
+    except UgesError as exc:
+        raise UsageError(str(exc)) from None
+    if not text.strip():
+        raise UsageError(f"recipe {path} is empty (a recipe needs at least an [env] table)")
     return loads_recipe(text, str(path), path.stem, overrides)
 
 

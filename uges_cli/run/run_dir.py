@@ -24,7 +24,6 @@ import contextlib
 import datetime as _dt
 import fcntl
 import functools
-import json
 import os
 import platform
 import shlex
@@ -39,6 +38,7 @@ from uges_cli.data.minari_ids import (base_name, dataset_id_for, find_in_minari_
                                      minari_local_path, version_of)
 from uges_cli.errors import UgesError
 from uges_cli.storage.atomic import atomic_write_json, clean_stale_temps
+from uges_cli.storage.textfiles import check_fields, json_type, read_json_object
 from uges_cli.storage.names import check_name, safe_child  # noqa: F401  (names that become paths)
 
 MANIFEST = "manifest.json"
@@ -153,10 +153,7 @@ class RunDir:
         p = self.path / MANIFEST
         if not p.exists():
             return {"uges_manifest": 1, "entries": []}
-        try:
-            return json.loads(p.read_text())
-        except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
-            raise UgesError(f"{p} is not readable JSON ({exc})") from None
+        return read_manifest(p)
 
     @contextlib.contextmanager
     def _lock(self) -> Iterator[None]:
@@ -180,7 +177,11 @@ class RunDir:
         Every entry carries the command line, the time, the uges and dependency
         versions, the git commit when the code runs from a checkout, the Python and
         platform; ``facts`` adds what the command knows (seeds, datasets with hashes...).
+        Paths inside the run directory are recorded relative to it
+        (:mod:`uges_cli.storage.run_paths`); the command line is recorded as typed.
         """
+        from uges_cli.storage.run_paths import relativize
+
         entry = {
             "command": command,
             "argv": shlex.join(sys.argv),
@@ -189,7 +190,7 @@ class RunDir:
             "git_commit": git_commit(),
             "python": platform.python_version(),
             "platform": platform.platform(),
-            **facts,
+            **relativize(facts, self.path),
         }
         with self._lock():
             m = self.manifest()
@@ -265,3 +266,19 @@ def default_author() -> str:
         import getpass
 
         return getpass.getuser()
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """``manifest.json``: a JSON object in UTF-8 whose ``entries`` is a list of objects.
+
+    Raises:
+        UgesError: one line naming the file and what is wrong.
+    """
+    m = read_json_object(path, "manifest")
+    check_fields(m, path, "manifest", entries=list)
+    for i, e in enumerate(m.get("entries") or []):
+        if not isinstance(e, dict):
+            raise UgesError(f"manifest {path}: entry {i + 1} holds {json_type(e)}, not a JSON object "
+                            f"(the file is damaged; move it away to start a fresh record)")
+        check_fields(e, path, f"manifest (entry {i + 1})", command=str, outputs=dict, config=dict, stats=dict)
+    return m

@@ -16,6 +16,7 @@ Helpers read it back for the matched controls (:func:`matched_share`,
 from __future__ import annotations
 
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,8 +117,12 @@ def read_decisions(path: Path) -> Decisions:
     try:
         with np.load(path, allow_pickle=False) as z:
             return Decisions(z["step"], z["expert_share"], z["signal"], z["eps"], str(z["sampler"]), str(z["rule"]))
-    except (OSError, KeyError, ValueError) as e:
-        raise UgesError(f"cannot read the decisions log {path}: {e}") from None
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        if not path.is_file():
+            raise UgesError(f"cannot read the decisions log {path}: {first}") from None
+        kind = "is empty" if path.stat().st_size == 0 else f"is not a decisions log ({first})"
+        raise UgesError(f"decisions log {path} {kind} (the file is damaged)") from None
 
 
 def matched_share(path: Path) -> float:

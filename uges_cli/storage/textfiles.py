@@ -46,13 +46,53 @@ def read_json(path: Path, what: str = "JSON file") -> Any:
     """The JSON value in ``path``.
 
     Raises:
-        UnreadableFile: see :func:`read_text`, or the text is not JSON.
+        UnreadableFile: see :func:`read_text`, or the text is empty or not JSON.
     """
     text = read_text(path, what)
+    if not text.strip():
+        raise UnreadableFile(f"{what} {path} is empty (the file is damaged)")
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise UnreadableFile(f"{what} {path} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+
+
+def json_type(value: Any) -> str:
+    """How a JSON value reads in a message: 'a list', 'a string', 'null'..."""
+    if value is None:
+        return "null"
+    names = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", int: "a number", float: "a number"}
+    return names.get(type(value), f"a {type(value).__name__}")
+
+
+def read_json_object(path: Path, what: str = "JSON file") -> dict[str, Any]:
+    """The JSON object (a dict) in ``path``: every uges JSON file holds one at its top.
+
+    Raises:
+        UnreadableFile: see :func:`read_json`, or the JSON is a list, string, number or null.
+    """
+    data = read_json(path, what)
+    if not isinstance(data, dict):
+        raise UnreadableFile(f"{what} {path} holds {json_type(data)}, not a JSON object (the file is damaged)")
+    return data
+
+
+def check_fields(data: dict[str, Any], path: Path, what: str, **types: type | tuple[type, ...]) -> dict[str, Any]:
+    """Check that the keys of ``data`` named in ``types`` (where present and not null) have those types.
+
+    Raises:
+        UnreadableFile: naming the file, the key and what it holds instead.
+    """
+    for key, kind in types.items():
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        value = data.get(key)
+        if value is None:
+            continue
+        if not isinstance(value, kinds) or isinstance(value, bool) and bool not in kinds:
+            wanted = " or ".join(dict.fromkeys(json_type(k()) for k in kinds))
+            raise UnreadableFile(f"{what} {path}: {key!r} holds {json_type(value)}, not {wanted} "
+                                 f"(the file is damaged)")
+    return data
 
 
 def read_jsonl(path: Path, what: str = "log", drop_cut_last_line: bool = True) -> list[dict[str, Any]]:
@@ -73,6 +113,8 @@ def read_jsonl(path: Path, what: str = "log", drop_cut_last_line: bool = True) -
         raise UnreadableFile(f"{what} {path} does not exist") from None
     except OSError as exc:
         raise UnreadableFile(f"cannot read {what} {path} ({exc.strerror})") from None
+    if b"\x00" in data:
+        raise UnreadableFile(f"{what} {path} is a binary file, not JSON lines (the file is damaged)")
     lines = data.split(b"\n")
     cut_last = not data.endswith(b"\n")
     records = []
@@ -84,7 +126,9 @@ def read_jsonl(path: Path, what: str = "log", drop_cut_last_line: bool = True) -
             if not isinstance(rec, dict):
                 raise ValueError("not an object")
         except (UnicodeDecodeError, ValueError):
-            if drop_cut_last_line and cut_last and n == len(lines):
+            # Only a record cut short (it starts like one, ``{``) is dropped; a last line
+            # that is some other JSON value or other bytes is damage, not an interruption.
+            if drop_cut_last_line and cut_last and n == len(lines) and raw.lstrip().startswith(b"{"):
                 break
             raise UnreadableFile(
                 f"{what} {path}: line {n} is not a JSON record (the file is damaged)"
