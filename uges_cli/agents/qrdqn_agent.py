@@ -12,7 +12,6 @@ written before, from ``agent.pt`` itself).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Callable
 
@@ -20,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from uges_cli.storage.textfiles import check_fields, read_json_object
 from uges_cli.storage.torch_files import torch_load
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.errors import UgesError
@@ -165,11 +165,21 @@ def load_agent(path: Path | str, device: str = "cpu") -> SOAAgent:
     state = torch_load(p, "agent file", device)
     if not isinstance(state, dict) or state.get("format") != AGENT_FORMAT:
         raise UgesError(f"{p} is not a uges SOA agent file (made by `uges collect --policy soa`)")
-    if int(state.get("version", 0)) > AGENT_VERSION:
+    check_fields(state, p, "agent file", version=int, learner_config=dict, obs_shape=(list, tuple), n_actions=int,
+                 learner=dict, obs_dtype=str, env_id=str)
+    missing = [k for k in ("learner_config", "obs_shape", "n_actions", "learner") if k not in state]
+    if missing or not all(isinstance(n, int) and n > 0 for n in state["obs_shape"]):
+        what = f"has no {', '.join(missing)}" if missing else f"has obs_shape {state['obs_shape']!r}"
+        raise UgesError(f"agent file {p} {what} (the file is damaged, or not made by this uges)")
+    if state.get("version", 0) > AGENT_VERSION:
         raise UgesError(f"{p} is agent format {state.get('version')}; this uges reads up to {AGENT_VERSION}")
     meta = {**{k: v for k, v in state.items() if k != "learner"}, **_timing_facts(p.parent / CONFIG_FILE)}
-    lcfg = DiscreteCQLConfig(**{**state["learner_config"], "device": device})
-    learner = DiscreteCQLLearner(tuple(state["obs_shape"]), int(state["n_actions"]), lcfg)
+    try:
+        lcfg = DiscreteCQLConfig(**{**state["learner_config"], "device": device})
+        learner = DiscreteCQLLearner(tuple(state["obs_shape"]), int(state["n_actions"]), lcfg)
+    except (TypeError, ValueError) as exc:
+        raise UgesError(f"agent file {p}: its learner config does not fit this uges ({str(exc)[:200]}; "
+                        f"the file is damaged, or not made by this uges)") from None
     try:
         learner.load_state_dict(state["learner"])
     except (KeyError, RuntimeError) as exc:
@@ -180,14 +190,12 @@ def load_agent(path: Path | str, device: str = "cpu") -> SOAAgent:
 
 
 def _timing_facts(sidecar: Path) -> dict[str, Any]:
-    """The :data:`TIMING_FACTS` recorded in the agent's ``config.json`` (none if it is missing or unreadable).
+    """The :data:`TIMING_FACTS` recorded in the agent's ``config.json`` (none if it is missing).
 
-    A copied ``agent.pt`` without its sidecar still loads; it just has no timings.
+    A copied ``agent.pt`` without its sidecar still loads; it just has no timings. A
+    sidecar that is there but damaged is a one-line error naming it.
     """
-    try:
-        config = json.loads(sidecar.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    if not sidecar.exists():
         return {}
-    if not isinstance(config, dict):
-        return {}
+    config = read_json_object(sidecar, "agent config")  # present but damaged: one line naming it
     return {k: config[k] for k in TIMING_FACTS if k in config}

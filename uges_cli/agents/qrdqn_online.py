@@ -96,6 +96,7 @@ from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
+from uges_cli.storage.textfiles import check_fields, read_jsonl
 from uges_cli.storage.torch_files import atomic_torch_save, torch_load
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.envs.make import make_env
@@ -430,6 +431,8 @@ def train_soa(cfg: SOAConfig, agent_dir: Path | str,
                            hint="; remove it to train from scratch")
         if not isinstance(saved, dict) or saved.get("format") != TRAINING_FORMAT:
             raise UgesError(f"{agent_dir / TRAINING_FILE} is not a uges SOA training state; remove it")
+        check_fields(saved, agent_dir / TRAINING_FILE, "SOA training state", config=dict, step=int, history=str,
+                     rng=str, learner=dict, buffer=dict)
         diff = _config_diff(saved["config"], _config_dict(cfg), ignore=RESUMABLE_CHANGES)
         if diff:
             raise UgesError(f"{agent_dir} holds an unfinished training for another setup ({'; '.join(diff)}); "
@@ -439,7 +442,12 @@ def train_soa(cfg: SOAConfig, agent_dir: Path | str,
         try:
             _trim_metrics(agent_dir / METRICS_FILE, int(saved["step"]) if saved is not None else 0)
             if saved is not None:
-                trainer.restore(saved)
+                try:
+                    trainer.restore(saved)
+                except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+                    raise UgesError(f"SOA training state {agent_dir / TRAINING_FILE} does not restore "
+                                    f"({type(exc).__name__}: {str(exc)[:150]}); remove it to train from "
+                                    f"scratch") from None
                 if trainer.step >= cfg.agent_steps:
                     raise UgesError(_budget_message(trainer, cfg, resumed_over=True))
             if on_progress is not None:
@@ -462,11 +470,18 @@ def _trim_metrics(path: Path, step: int) -> None:
         return
     keep = []
     if step > 0:
-        for line in path.read_text(encoding="utf-8").splitlines():
-            with contextlib.suppress(json.JSONDecodeError, TypeError):
-                rec = json.loads(line)
-                if rec.get("at_step", rec.get("step", 0)) <= step:
-                    keep.append(line)
+        # Checked whole first (binary, not UTF-8, a damaged line: one error naming it, nothing
+        # rewritten); a last line cut by the interruption is dropped.
+        records = iter(read_jsonl(path, "SOA metrics log"))
+        for line in path.read_bytes().decode("utf-8").splitlines():
+            if not line.strip():
+                continue
+            rec = next(records, None)
+            if rec is None:
+                break
+            at = rec.get("at_step", rec.get("step", 0))
+            if isinstance(at, (int, float)) and not isinstance(at, bool) and at <= step:
+                keep.append(line)
     atomic_write_text(path, "".join(line + "\n" for line in keep))
 
 

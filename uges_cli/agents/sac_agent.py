@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from uges_cli.agents.online import first_confirmed
-from uges_cli.storage.textfiles import read_json_object
+from uges_cli.storage.textfiles import check_fields, read_json_object
 from uges_cli.storage.torch_files import torch_load
 from uges_cli.algos.cql_sac import policy_from_state
 from uges_cli.errors import UgesError, UsageError
@@ -365,6 +365,9 @@ def load_sac_agent(path: Path | str) -> SACAgent:
         raise UgesError(f"no SAC agent at {path} (expected an agent folder holding {AGENT_JSON}, made by "
                         f"`uges collect --policy expert|soa` on a MuJoCo env)")
     meta = read_json_object(file, "SAC agent file")
+    check_fields(meta, file, "SAC agent file", version=int, env_id=str, env_options=dict, seed=int, agent_steps=int,
+                 obs_dim=int, act_dim=int, action_low=list, action_high=list, snapshots=list, expert=dict,
+                 random=dict, training_config=dict, selections=list)
     if meta.get("format") != AGENT_FORMAT:
         raise UgesError(f"{file} is not a uges SAC agent file")
     if int(meta.get("version", 0)) > AGENT_VERSION:

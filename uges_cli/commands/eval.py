@@ -21,7 +21,6 @@ as an MP4 when imageio is installed.
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -29,12 +28,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint  # noqa: F401  (re-exported)
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.rollout.evaluation import EVAL_STARTS, EvalResult, evaluate
+from uges_cli.rollout.evaluation import EVAL_STARTS, EvalResult, evaluate, read_eval_result
 from uges_cli.storage.atomic import atomic_write_json, refuse_existing
 from uges_cli.storage.run_paths import relativize, resolve_in_run
-from uges_cli.storage.textfiles import read_json_object
 from uges_cli.rollout.video import check_writable, record_episode, video_path
 from uges_cli.run.run_dir import EVAL, TRAIN, RunDir
 
@@ -127,11 +125,10 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
 
     hint = "evaluate another checkpoint, or train that run again with --force"
     state = load_checkpoint(path, required=("config", "step", "learner"), map_location=device, hint=hint)
-    try:
-        saved = json.loads(state["config"])
-        step = int(state["step"])
-    except (TypeError, ValueError):  # a torch file with uges' keys, but not their values
-        raise CheckpointError(f"checkpoint {path} has an unreadable config; it was not loaded ({hint})") from None
+    from uges_cli.config.train import checkpoint_config
+
+    saved = checkpoint_config(state, path, hint)  # a torch file with uges' keys, but not their values: refused
+    step = int(state["step"])
     env_id, env_options = saved.get("env_id"), dict(saved.get("env_options") or {})
     if not env_id:
         raise UgesError(f"{path}: its config records no env_id")
@@ -265,7 +262,7 @@ def eval_run(cfg: EvalConfig, on_checkpoint: Callable[[Checkpoint], None] | None
 def is_current(path: Path, step: int, episodes: int, starts: str = "held-out") -> bool:
     """Whether an evaluation JSON exists for this checkpoint step, episode count and starts (``uges run`` skips it)."""
     try:
-        d = read_json_object(Path(path), "evaluation result")
+        d = read_eval_result(Path(path))
     except UgesError:  # missing or damaged: evaluated again, and the result replaced
         return False
     return (d.get("step") == step and d.get("episodes") == episodes and d.get("eval_seed") == EVAL_STARTS[starts]

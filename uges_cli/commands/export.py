@@ -160,8 +160,10 @@ def load_policy_module(path: Path) -> LoadedPolicy:
     from uges_cli.config.train import TrainConfig
     from uges_cli.envs.make import make_env
 
+    from uges_cli.config.train import checkpoint_config
+
     state = load_checkpoint(path, required=("config", "learner", "step"), hint="", what="checkpoint")
-    saved = json.loads(state["config"])
+    saved = checkpoint_config(state, path)
     env_id, env_options = saved.get("env_id"), dict(saved.get("env_options") or {})
     if not env_id:
         raise UgesError(f"{path}: its config records no env_id")

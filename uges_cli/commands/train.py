@@ -47,7 +47,7 @@ from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
-from uges_cli.config.train import (ALGOS, RESUMABLE_CHANGES, TrainConfig, algo_defaults,
+from uges_cli.config.train import (ALGOS, checkpoint_config, RESUMABLE_CHANGES, TrainConfig, algo_defaults,
                                     options_without_effect)
 from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.storage.run_paths import run_relative
@@ -93,6 +93,27 @@ def _comparable(d: dict[str, Any]) -> dict[str, Any]:
     ignored = (set(RESUMABLE_CHANGES) | {"name", "dataset_path"}
                | options_without_effect(d.get("sampler")))
     return {k: v for k, v in d.items() if k not in ignored}
+
+
+def _check_resume_state(checkpoint: dict[str, Any], path: Path, hint: str) -> None:
+    """What a resume reads from a checkpoint besides its config, checked before anything is written.
+
+    Raises:
+        CheckpointError: the sampler state or the metrics in progress are not JSON objects,
+            or the random state is not a tensor; the checkpoint was not loaded.
+    """
+    for key in ("sampler", "metrics_pending"):
+        if key not in checkpoint and key == "metrics_pending":
+            continue
+        try:
+            ok = isinstance(json.loads(checkpoint[key]), dict)
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise CheckpointError(f"checkpoint {path} has an unreadable {key.replace('_', ' ')}; it was not "
+                                  f"loaded ({hint})")
+    if not isinstance(checkpoint.get("torch_rng"), torch.Tensor):
+        raise CheckpointError(f"checkpoint {path} has no random state; it was not loaded ({hint})")
 
 
 def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) -> TrainResult:
@@ -175,10 +196,8 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
             raise UgesError(f"nothing to resume: {out} does not exist")
         hint = f"use --force to start training run {name} again"
         checkpoint = load_checkpoint(ckpt_path, map_location=cfg.device, hint=hint)
-        try:
-            saved = json.loads(checkpoint["config"])
-        except (TypeError, ValueError):
-            raise CheckpointError(f"checkpoint {ckpt_path} has an unreadable config; it was not loaded ({hint})") from None
+        saved = checkpoint_config(checkpoint, ckpt_path, hint)  # a JSON object of the right types
+        _check_resume_state(checkpoint, ckpt_path, hint)
         diff = sorted(k for k in set(_comparable(saved)) | set(_comparable(resolved))
                       if _comparable(saved).get(k) != _comparable(resolved).get(k))
         if diff:

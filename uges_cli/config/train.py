@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from uges_cli.config.schema import check_bounds, flag_of, option
-from uges_cli.errors import UsageError
+from uges_cli.errors import UgesError, UsageError
 
 ALGOS = ("auto", "discrete-cql", "cql-sac")
 #: Options that only one learner reads (a non-default value for the other is an error).
@@ -332,12 +332,52 @@ def read_training_config(path: Path) -> dict[str, Any]:
     Raises:
         UgesError: one line naming the file and what is wrong; the file was not used.
     """
-    from uges_cli.storage.textfiles import check_fields, read_json_object
+    from uges_cli.storage.textfiles import read_json_object
 
-    saved = read_json_object(path, "training config")
+    return check_training_config(read_json_object(path, "training config"), path, "training config")
+
+
+def check_training_config(saved: dict[str, Any], path: Path, what: str) -> dict[str, Any]:
+    """``saved`` (a training run's resolved config) when its known keys have their types.
+
+    Raises:
+        UgesError: one line naming ``path``, the key and what it holds instead.
+    """
+    from uges_cli.storage.textfiles import check_fields
+
     types = {f.name: _json_types(f.type) for f in fields(TrainConfig)}
-    return check_fields(saved, path, "training config", **{k: t for k, t in types.items() if t is not None},
-                        env_id=str, env_options=dict, dataset_hash=str, torch_threads=int)
+    return check_fields(saved, path, what, **{k: t for k, t in types.items() if t is not None},
+                        env_id=str, env_options=dict, dataset_hash=str, dataset_path=str, torch_threads=int)
+
+
+def checkpoint_config(state: dict[str, Any], path: Path, hint: str = "") -> dict[str, Any]:
+    """The training config a checkpoint holds (a JSON object in its ``config``), its types checked.
+
+    Raises:
+        CheckpointError: the config is not a JSON object of the right types, or the step is
+            not a whole number; the checkpoint was not loaded.
+    """
+    import json
+
+    from uges_cli.storage.checkpoints import CheckpointError
+
+    tail = f"; it was not loaded ({hint})" if hint else "; it was not loaded"
+    raw = state.get("config")
+    try:
+        saved = json.loads(raw) if isinstance(raw, (str, bytes)) else None
+    except ValueError:
+        saved = None
+    if not isinstance(saved, dict):
+        raise CheckpointError(f"checkpoint {path} has an unreadable config (not a JSON object){tail}")
+    step = state.get("step")
+    if "step" in state and (isinstance(step, bool) or not isinstance(step, int) or step < 0):
+        raise CheckpointError(f"checkpoint {path} has step {step!r}, not a whole number{tail}")
+    if "learner" in state and not isinstance(state["learner"], dict):
+        raise CheckpointError(f"checkpoint {path} holds no network weights (its learner is not a table){tail}")
+    try:
+        return check_training_config(saved, path, "checkpoint config")
+    except UgesError as exc:
+        raise CheckpointError(f"{exc}{tail}") from None
 
 
 def _json_types(annotation: Any) -> tuple[type, ...] | None:

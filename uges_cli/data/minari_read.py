@@ -41,7 +41,10 @@ class DatasetReader:
         self._metadata_cache: list[dict[str, Any]] | None = None
         try:
             path = self.path.absolute()  # MinariStorage mishandles relative paths
-            read_metadata_file(path / "data" / "metadata.json")  # its type and encoding, before Minari reads it
+            try:  # its encoding and types, before Minari reads it
+                read_metadata_file(path / "data" / "metadata.json")
+            except UgesError as exc:
+                raise UgesError(f"{self.path} is not a readable Minari dataset: {exc}") from None
             self.metadata: dict[str, Any] = MinariStorage.read_raw_metadata(path / "data")
             self.data_format = str(self.metadata.get("data_format", "hdf5"))
             if self.data_format == "arrow" and importlib.util.find_spec("pyarrow") is None:
@@ -50,12 +53,11 @@ class DatasetReader:
             if self.data_format not in ("hdf5", "arrow"):
                 raise UgesError(f"{self.path}: Minari data format {self.data_format!r} is not supported "
                                 "(uges reads hdf5 and arrow)")
+            if self.data_format == "hdf5":
+                check_hdf5_file(path / "data" / "main_data.hdf5", self.path)  # named in the error, before Minari opens it
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 self._storage = MinariStorage.read(path / "data")
-            if self.data_format == "hdf5":
-                with h5py.File(self._storage.data_path / "main_data.hdf5", "r"):
-                    pass
         except UgesError:
             raise
         except _READ_ERRORS as exc:  # corrupt JSON, truncated HDF5, unknown space...
@@ -351,6 +353,20 @@ def _name(name: bytes) -> str | bytes:
         return name
 
 
+def check_hdf5_file(file: Path, dataset: Path | None = None) -> None:
+    """Raise a one-line UgesError naming ``file`` unless it is a readable HDF5 file."""
+    head = f"{dataset} is not a readable Minari dataset: " if dataset is not None else ""
+    if not file.is_file():
+        raise UgesError(f"{head}its data file {file} is missing")
+    if file.stat().st_size == 0:
+        raise UgesError(f"{head}its data file {file} is empty (the file is damaged)")
+    try:
+        with h5py.File(file, "r"):
+            pass
+    except OSError as exc:
+        raise UgesError(f"{head}its data file {file} is not HDF5 ({_short(exc)}; the file is damaged)") from None
+
+
 def _short(exc: BaseException) -> str:
     msg = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {msg[0]}" if msg else type(exc).__name__
@@ -376,11 +392,28 @@ def read_metadata_file(meta: Path) -> dict[str, Any]:
             a list or string or number instead of an object...).
     """
     data = read_json_object(meta, "dataset metadata")
-    check_fields(data, meta, "dataset metadata", uges=dict, data_format=str, dataset_id=str)
+    check_fields(data, meta, "dataset metadata", **METADATA_FIELDS)
     uges = data.get("uges") or {}
-    check_fields(uges, meta, "dataset metadata (uges block)", composition=dict, content_hash=str)
-    check_fields(uges.get("composition") or {}, meta, "dataset metadata (uges.composition)", sources=dict)
+    check_fields(uges, meta, "dataset metadata (uges block)", composition=dict, content_hash=str, stats=dict,
+                 source_policy=str, env_options=dict)
+    comp = uges.get("composition") or {}
+    check_fields(comp, meta, "dataset metadata (uges.composition)", sources=dict)
+    for role, src in (comp.get("sources") or {}).items():
+        if not isinstance(src, dict):
+            raise UgesError(f"dataset metadata {meta}: uges.composition.sources.{role} is not a JSON object "
+                            f"(the file is damaged)")
+        check_fields(src, meta, f"dataset metadata (uges.composition.sources.{role})", path=str, dataset_id=str,
+                     successful=int, trajectories=int, unsuccessful=int, steps=int)
     return data
+
+
+#: The keys of a dataset's metadata.json that uges reads, and the JSON types they hold.
+METADATA_FIELDS: dict[str, Any] = {
+    "uges": dict, "data_format": str, "dataset_id": str, "total_episodes": int, "total_steps": int,
+    "observation_space": (str, dict), "action_space": (str, dict), "env_spec": (str, dict),
+    "eval_env_spec": (str, dict), "algorithm_name": str, "description": str, "author": (str, list),
+    "ref_min_score": (int, float), "ref_max_score": (int, float), "minari_version": str,
+}
 
 
 def episodes_with_infos(reader: "DatasetReader") -> Iterator[Any]:

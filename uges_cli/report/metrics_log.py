@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from uges_cli.storage.atomic import atomic_write_text
-from uges_cli.storage.textfiles import read_jsonl
+from uges_cli.storage.textfiles import UnreadableFile, json_type, read_jsonl
 
 
 class MetricsLog:
@@ -19,17 +19,25 @@ class MetricsLog:
         self.path = path
 
     def truncate_after(self, step: int) -> None:
-        """Keep the lines up to ``step`` (a resumed run rewrites what came after)."""
+        """Keep the records up to ``step`` (a resumed run rewrites what came after).
+
+        Raises:
+            UgesError: the log is damaged (binary, empty, a line that is not a record):
+                nothing is rewritten, so nothing in it is lost. A last line cut by the
+                interruption is dropped.
+        """
         if not self.path.exists():
             return
+        records = iter(read_metrics(self.path, required=True))  # checked whole before anything changes
         keep = []
-        # Bytes decoded leniently: a damaged line is dropped like a cut one, never a UnicodeDecodeError.
-        for line in self.path.read_bytes().decode("utf-8", "replace").splitlines():
-            try:
-                if json.loads(line)["step"] <= step:
-                    keep.append(line)
-            except (json.JSONDecodeError, KeyError):
-                continue  # a line cut by the interruption
+        for line in self.path.read_bytes().decode("utf-8").splitlines():
+            if not line.strip():
+                continue
+            rec = next(records, None)
+            if rec is None:
+                break  # the last line, cut by the interruption
+            if rec["step"] <= step:
+                keep.append(line)  # as written: the resumed log is byte for byte the uninterrupted one
         atomic_write_text(self.path, "".join(k + "\n" for k in keep))
 
     def record_at(self, kind: str, step: int) -> dict[str, Any] | None:
@@ -45,10 +53,33 @@ class MetricsLog:
             f.write(json.dumps(record, default=float) + "\n")
 
 
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """All records of a metrics.jsonl file."""
-    # A damaged line is a one-line error naming the file and line (a cut last line is dropped).
-    return read_jsonl(Path(path), "metrics log")
+def read_metrics(path: Path, required: bool = False) -> list[dict[str, Any]]:
+    """All records of a metrics.jsonl file, each with its ``kind`` (a string) and ``step`` (an integer).
+
+    Args:
+        required: the log must hold records (a training run with a checkpoint has its
+            first evaluation in it): an empty one is damaged.
+
+    Raises:
+        UgesError: one line naming the file: binary, not UTF-8, a line that is not a
+            JSON record (a cut last line is dropped), a record without its kind and step,
+            or empty where ``required``.
+    """
+    path = Path(path)
+    records = read_jsonl(path, "metrics log")
+    for n, rec in enumerate(records, start=1):
+        if not isinstance(rec.get("kind"), str) or isinstance(rec.get("step"), bool) \
+                or not isinstance(rec.get("step"), int):
+            raise UnreadableFile(f"metrics log {path}: record {n} has no kind and step (the file is damaged)")
+        bad = next((k for k, v in rec.items() if k != "kind" and v is not None
+                    and (isinstance(v, bool) or not isinstance(v, (int, float)))), None)
+        if bad is not None:
+            raise UnreadableFile(f"metrics log {path}: record {n}'s {bad!r} holds {json_type(rec[bad])}, "
+                                 f"not a number (the file is damaged)")
+    if required and not records:
+        raise UnreadableFile(f"metrics log {path} is empty, but its training run has a checkpoint "
+                             f"(the file is damaged)")
+    return records
 
 
 def first_eval(path: Path) -> dict[str, Any]:

@@ -15,26 +15,26 @@ from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.report.groups import RunRecord
 from uges_cli.run.run_dir import DATASETS, EVAL, TRAIN
+from uges_cli.rollout.evaluation import read_eval_result
 from uges_cli.storage.run_paths import resolve_in_run
-from uges_cli.storage.textfiles import check_fields, read_json_object
-from uges_cli.storage.textfiles import read_jsonl as read_records
 
 REPORT_DIR = "report"
 
 
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """The records of a JSON-lines log; a last line cut by an interruption is left out.
+def read_jsonl(path: Path, required: bool = False) -> list[dict[str, Any]]:
+    """The records of a metrics log; a last line cut by an interruption is left out; none when it is missing.
 
     Raises:
-        UgesError: binary, not UTF-8, or a line other than a cut last one is not a JSON object.
+        UgesError: binary, not UTF-8, a line other than a cut last one is not a JSON record,
+            or empty where ``required`` (see :func:`uges_cli.report.metrics_log.read_metrics`).
     """
+    from uges_cli.report.metrics_log import read_metrics
+
     if not path.exists():
+        if required:
+            raise UgesError(f"metrics log {path} is missing, but its training run has a checkpoint")
         return []
-    return read_records(path, "metrics log")
-
-
-def _read_json(path: Path, what: str = "JSON file") -> dict[str, Any]:
-    return read_json_object(path, what)
+    return read_metrics(path, required=required)
 
 
 def train_dirs(path: Path) -> list[Path]:
@@ -73,9 +73,9 @@ def _dataset_meta(cfg: dict[str, Any], train_dir: Path) -> dict[str, Any]:
 
 def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     """One training run as a :class:`RunRecord`, and its dataset's ``ref_max_score`` (or None)."""
-    cfg = _read_json(train_dir / "config.json", "training config")
-    check_fields(cfg, train_dir / "config.json", "training config", env_id=str, sampler=str, dataset_path=str,
-                 dataset=str, seed=int, steps=int)
+    from uges_cli.config.train import read_training_config
+
+    cfg = read_training_config(train_dir / "config.json")  # a JSON object of the right types, or one line
     if not cfg.get("env_id"):
         raise UgesError(f"{train_dir / 'config.json'} records no env_id")
     meta = _dataset_meta(cfg, train_dir)
@@ -87,11 +87,13 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
         return int(src["successful"]) if isinstance(src, dict) and "successful" in src else None
 
     ds_name = base_name(Path(cfg.get("dataset_path") or cfg.get("dataset", "?")).name)
-    evals = [r for r in read_jsonl(train_dir / "metrics.jsonl") if r.get("kind") == "eval"]
+    # A run with a checkpoint has its first evaluation logged: an empty log is damaged, not new.
+    evals = [r for r in read_jsonl(train_dir / "metrics.jsonl", required=(train_dir / "last.pt").exists())
+             if r.get("kind") == "eval"]
     final_eval = None
     root = run_root(train_dir)
     if root is not None and (root / EVAL / f"{train_dir.name}.json").is_file():
-        final_eval = _read_json(root / EVAL / f"{train_dir.name}.json", "evaluation result")
+        final_eval = read_eval_result(root / EVAL / f"{train_dir.name}.json")
     ref = meta.get("ref_max_score")
     record = RunRecord(
         name=train_dir.name, path=str(train_dir), sampler=str(cfg.get("sampler", "?")),

@@ -51,6 +51,27 @@ class EvalResult:
         return d
 
 
+#: The keys of an evaluation result (``RUN/eval/<name>.json``) that uges reads, and their JSON types.
+EVAL_RESULT_FIELDS: dict[str, Any] = {
+    "train_run": str, "checkpoint": str, "step": int, "env_id": str, "env_options": dict, "sampler": str,
+    "seed": int, "dataset": str, "eval_seed": int, "starts": str, "episodes": int, "return_mean": (int, float),
+    "return_std": (int, float), "success_rate": (int, float), "length_mean": (int, float),
+    "normalized_score": (int, float), "returns": list, "lengths": list, "successes": list, "video": dict,
+}
+
+
+def read_eval_result(path) -> dict[str, Any]:
+    """An evaluation result: a JSON object in UTF-8 whose known keys have their types.
+
+    Raises:
+        UgesError: one line naming the file and what is wrong.
+    """
+    from uges_cli.storage.textfiles import check_fields, read_json_object
+
+    return check_fields(read_json_object(path, "evaluation result"), path, "evaluation result",
+                        **EVAL_RESULT_FIELDS)
+
+
 def _outcome(rule: SuccessRule) -> Callable[[EpisodeRecorder], tuple[float, int, bool | None]]:
     """(return, length, success) of a finished evaluation episode; success None where the rule defines none."""
     def finish(rec: EpisodeRecorder) -> tuple[float, int, bool | None]:

@@ -284,23 +284,19 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
 
 
 def load_recipe(path: Path | str, overrides: list[str] | None = None) -> Recipe:
-    """Read, override and validate the recipe at ``path``.
+    """Read, override and validate the recipe at ``path``: TOML, or JSON when it ends in ``.json``.
 
     Raises:
-        UsageError: missing file, bad TOML, or anything :func:`parse_recipe` rejects.
+        UsageError: missing, empty, binary or not UTF-8, not valid TOML/JSON, not a table
+            (one line naming the file, :func:`uges_cli.config.schema.read_table_file`),
+            or anything :func:`parse_recipe` rejects.
     """
-    path = Path(path)
-    if not path.exists():
-        raise UsageError(f"no recipe at {path}")
-    from uges_cli.storage.textfiles import read_text
+    from uges_cli.config.schema import read_table_file
 
-    try:
-        text = read_text(path, "recipe")  # binary (NUL bytes) or not UTF-8: one line naming the file
-    except UgesError as exc:
-        raise UsageError(str(exc)) from None
-    if not text.strip():
-        raise UsageError(f"recipe {path} is empty (a recipe needs at least an [env] table)")
-    return loads_recipe(text, str(path), path.stem, overrides)
+    path = Path(path)
+    data = read_table_file(path, "recipe")
+    data = apply_overrides(data, overrides or [], str(path))
+    return parse_recipe(data, str(path), path.stem)
 
 
 def loads_recipe(text: str, source: str, default_name: str = "recipe", overrides: list[str] | None = None) -> Recipe:

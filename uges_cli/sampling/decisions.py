@@ -115,14 +115,25 @@ def read_decisions(path: Path) -> Decisions:
     if path.is_dir():
         path = path / FILENAME
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return Decisions(z["step"], z["expert_share"], z["signal"], z["eps"], str(z["sampler"]), str(z["rule"]))
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a .npy file: one array, not the log's arrays
+            raise ValueError("one array, not the arrays of a decisions log")
+        with z:
+            d = Decisions(z["step"], z["expert_share"], z["signal"], z["eps"], str(z["sampler"]), str(z["rule"]))
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         if not path.is_file():
             raise UgesError(f"cannot read the decisions log {path}: {first}") from None
         kind = "is empty" if path.stat().st_size == 0 else f"is not a decisions log ({first})"
         raise UgesError(f"decisions log {path} {kind} (the file is damaged)") from None
+    arrays = {k: getattr(d, k) for k in _FIELDS}
+    n = len(d.step) if d.step.ndim == 1 else -1
+    bad = next((k for k, a in arrays.items() if a.ndim != 1 or len(a) != n or a.dtype.kind not in "iuf"), None)
+    if bad is not None:
+        a = arrays[bad]
+        raise UgesError(f"decisions log {path}: {bad!r} is a {a.dtype} array of shape {a.shape}, not one number "
+                        f"per step like 'step' (the file is damaged)")
+    return d
 
 
 def matched_share(path: Path) -> float:

@@ -77,7 +77,7 @@ def read_json_object(path: Path, what: str = "JSON file") -> dict[str, Any]:
     return data
 
 
-def check_fields(data: dict[str, Any], path: Path, what: str, **types: type | tuple[type, ...]) -> dict[str, Any]:
+def check_fields(data: dict[str, Any], path: Path, what: str, /, **types: type | tuple[type, ...]) -> dict[str, Any]:
     """Check that the keys of ``data`` named in ``types`` (where present and not null) have those types.
 
     Raises:

@@ -143,11 +143,12 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
         return "new", 0
     cfg_path = out / "config.json"
     if cfg_path.exists():
+        from uges_cli.config.train import read_training_config
+
         try:
-            saved = json.loads(cfg_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise UgesError(f"{cfg_path} is not readable JSON ({type(exc).__name__}); "
-                            f"remove {out} to train that cell again") from None
+            saved = read_training_config(cfg_path)  # a JSON object of the right types (storage.textfiles)
+        except UgesError as exc:
+            raise UgesError(f"{exc}; remove {out} to train that cell again") from None
         # Options left to the learner's default (None, algo "auto") are resolved in config.json.
         want = {k: v for k, v in json_round_trip(asdict(cfg)).items()
                 if v is not None and not (k == "algo" and v == "auto")}
@@ -194,16 +195,13 @@ def _check_matched_target(run: RunDir, cfg: TrainConfig, saved: dict[str, Any], 
 
 
 def _has_eval_at(path: Path, step: int) -> bool:
+    """Whether the metrics log has the evaluation at ``step``; a damaged log is an error naming it
+    (a cut last line is not damage: :func:`uges_cli.report.metrics_log.read_metrics`)."""
+    from uges_cli.report.metrics_log import read_metrics
+
     if not path.exists():
         return False
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(r, dict) and r.get("kind") == "eval" and r.get("step") == step:
-            return True
-    return False
+    return any(r["kind"] == "eval" and r["step"] == step for r in read_metrics(path, required=True))
 
 
 # --------------------------------------------------------------------------- running a cell
