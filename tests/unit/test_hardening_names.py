@@ -107,7 +107,7 @@ def test_prepare_to_write_refuses_a_damaged_manifest_before_writing(tmp_path, co
     from uges_cli.run.run_dir import RunDir
 
     (tmp_path / "manifest.json").write_bytes(content)
-    with pytest.raises(UgesError, match="manifest.json is not") as info:
+    with pytest.raises(UgesError, match=r"manifest \S*manifest\.json( is | holds |: )") as info:
         RunDir(tmp_path).prepare_to_write()
     assert "\n" not in str(info.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]

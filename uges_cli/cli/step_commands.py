@@ -36,7 +36,8 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     resumed after an interruption), then collects with it. On MuJoCo envs one SAC training
     (RUN/agents/sac) gives --policy expert (its final snapshot) and --policy soa (the earliest
     snapshot in the band of the share (R - R_random)/(R_ref - R_random), R_ref = --optimal or the
-    expert's return). Prints the dataset's path on stdout.
+    expert's return). Prints the dataset's path on stdout. Every option's value is
+    checked, whatever the policy.
     """
     from uges_cli.commands.collect import collect as run_collect, import_dataset
     from uges_cli.config.collect import ImportConfig, collect_config
@@ -104,6 +105,9 @@ def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: in
 
     Discrete actions: CQL on QR-DQN critics. Continuous (Box) actions: CQL-SAC.
     `uges train --resume RUN/train/NAME` continues a run with nothing else to retype.
+
+    Every option's value is checked, also one the chosen sampler or UGES rule
+    does not read (--threshold-scale -1 is refused with every rule).
 
     Prints the training run's folder on stdout.
     """
@@ -175,6 +179,7 @@ def export_command(ctx: typer.Context, given: dict) -> None:
     from uges_cli.commands.export import export_policy
 
     cfg = ExportConfig(**given)
+    cfg.validate()
     path = export_policy(Path(cfg.target), cfg.format, out=cfg.out, step=cfg.checkpoint, force=cfg.force)
     say(f"exported {cfg.target} as {cfg.format}")
     typer.echo(str(path))

@@ -140,8 +140,10 @@ THREADS_HELP = ("Torch CPU threads for training and evaluation (0 = torch's defa
 
 def set_torch_threads(threads: int) -> None:
     """Apply --threads (0 keeps torch's default)."""
-    if threads < 0:
-        raise UsageError(f"--threads must be 0 or more, got {threads}")
+    from uges_cli.config.schema import MAX_THREADS
+
+    if not 0 <= threads <= MAX_THREADS:
+        raise UsageError(f"--threads must be in [0, {MAX_THREADS}], got {threads}")
     if threads:
         import torch
 

@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from uges_cli.config.schema import check_bounds, option
+from uges_cli.config.schema import MAX_ENVS, MAX_EPISODES, MAX_IMAGE_SIZE, MAX_SEED, MAX_STEPS, check_bounds, option
 from uges_cli.errors import UgesError, UsageError
 
 MONOLITH_ID = "uges/Monolith-v0"
@@ -40,8 +40,8 @@ def check_env_options(env_options: dict[str, Any]) -> None:
         if obs not in OBS_MODES:
             raise UsageError(f"--obs must be one of {', '.join(OBS_MODES)}, got {obs!r}")
     size = env_options.get("image_size")
-    if size is not None and (isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= 1024):
-        raise UsageError(f"--image-size must be a whole number of pixels in [1, 1024], got {size!r}")
+    if size is not None and (isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= MAX_IMAGE_SIZE):
+        raise UsageError(f"--image-size must be a whole number of pixels in [1, {MAX_IMAGE_SIZE}], got {size!r}")
 
 
 def check_dataset_name(name: str | None, flag: str = "--name") -> None:
@@ -56,9 +56,12 @@ def check_dataset_name(name: str | None, flag: str = "--name") -> None:
         raise UsageError(f"{flag}: {exc}") from None
 
 
-def for_policy(policies: str, help: str, default: Any = None) -> Any:
-    """An option that only some policies take: its help starts with ``--policy POLICIES:``."""
-    return option(default, help=f"--policy {policies}: {help}")
+def for_policy(policies: str, help: str, default: Any = None, **bounds: Any) -> Any:
+    """An option that only some policies take: its help starts with ``--policy POLICIES:``.
+
+    Its value is checked with every policy (``bounds``, as :func:`~uges_cli.config.schema.option`'s).
+    """
+    return option(default, help=f"--policy {policies}: {help}", **bounds)
 
 
 @dataclass
@@ -75,12 +78,15 @@ class CollectConfig:
         "scripted", help="Who acts: random | scripted | soa (a sub-optimal agent, trained first unless --agent or "
         "a matching one in RUN/agents: QR-DQN on Monolith, a SAC snapshot on MuJoCo) | expert (MuJoCo: the fully "
         "trained SAC agent) | human (a person at the keyboard, in a window) \\[default: scripted].")
-    episodes: int | None = option(None, help="Collect exactly this many episodes.", positive=True)
-    successful: int | None = option(None, help="Collect until this many successful trajectories.", positive=True)
+    episodes: int | None = option(None, help="Collect exactly this many episodes.", positive=True,
+                                  maximum=MAX_EPISODES)
+    successful: int | None = option(None, help="Collect until this many successful trajectories.", positive=True,
+                                    maximum=MAX_EPISODES)
     max_episodes: int | None = option(
-        None, help="With --successful: give up after this many episodes \\[default: 50 x N].", positive=True)
+        None, help="With --successful: give up after this many episodes \\[default: 50 x N].", positive=True,
+        maximum=50 * MAX_EPISODES)
     seed: int = option(0, help="Base seed; the same seed gives the same dataset (human: the same start poses) "
-                       "\\[default: 0].")
+                       "\\[default: 0].", minimum=0, maximum=MAX_SEED)
     env_options: dict[str, Any] = option(factory=dict, cli=False)
     name: str | None = option(None, help="Dataset name in the run \\[default: the policy's name; with --import: "
                               "the label].")
@@ -91,15 +97,17 @@ class CollectConfig:
                                 "source's author].")
     operator: str | None = for_policy(
         "human", "who drives; stored with every episode and as the dataset's author \\[default: your login].")
-    window_scale: float = for_policy("human", "size of the window's views, 1 = 256 pixels \\[default: 1].", 1.0)
+    window_scale: float = for_policy("human", "size of the window's views, 1 = 256 pixels \\[default: 1].", 1.0,
+                                     interval=(0, 4, "(]"))
     target: float | None = for_policy(
         "soa", "train the agent to this fraction of optimal, in (0, 1]; accepted: target..target+0.15 (MuJoCo: of "
-        "the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].")
+        "the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].", interval=(0, 1, "(]"))
     agent: str | None = for_policy(
         "soa|expert", "collect with this trained agent (QR-DQN: agent.pt or its folder; SAC: its folder); nothing "
         "is trained.")
     agent_steps: int | None = for_policy(
-        "soa|expert", "training budget in env steps \\[default: 100000 for QR-DQN, 1000000 for SAC].")
+        "soa|expert", "training budget in env steps \\[default: 100000 for QR-DQN, 1000000 for SAC].",
+        positive=True, maximum=MAX_STEPS)
     optimal: float | None = for_policy(
         "soa|expert", "the optimal mean return \\[default: the env's reference; Monolith: the scripted expert's "
         "measured success rate; MuJoCo: R_ref, e.g. a D4RL reference score, default the trained expert's measured "
@@ -109,7 +117,7 @@ class CollectConfig:
         "(SAC: env, options, seed and --agent-steps) \\[default: soa; SAC: sac].")
     device: str | None = for_policy(
         "soa|expert on MuJoCo", "torch device of the SAC training, cpu or cuda \\[default: cpu].")
-    lockstep_envs: int = option(16, cli=False)
+    lockstep_envs: int = option(16, cli=False, positive=True, maximum=MAX_ENVS)
 
     def validate(self) -> None:
         """Raise UsageError on bad or inconsistent options (UgesError: ``human`` without a display).
@@ -118,12 +126,12 @@ class CollectConfig:
         """
         from uges_cli.rollout.policies import COLLECT_POLICIES
 
+        check_bounds(self)  # first: every number in its declared range, whatever the policy
+        check_env_options(self.env_options)
         if self.policy not in COLLECT_POLICIES:
             raise UsageError(f"unknown policy {self.policy!r} (known: {', '.join(COLLECT_POLICIES)})")
         if (self.episodes is None) == (self.successful is None):
             raise UsageError("give exactly one of --episodes and --successful")
-        check_bounds(self)
-        check_env_options(self.env_options)
         check_dataset_name(self.name)
         if KNOWN_REPORTS_SUCCESS.get(self.env) is False:
             self.check_success_defined(reports_success=False)
@@ -254,6 +262,7 @@ class ImportConfig:
             )
         check_env_options(self.env_options)
         check_dataset_name(self.name)
+        check_bounds(self)
 
 
 @dataclass
@@ -261,7 +270,8 @@ class CollectCommand(CollectConfig):
     """``uges collect``'s command line (and ``--config`` file): CollectConfig's options and these."""
 
     obs: str | None = option(None, help="Monolith observations: state | depth | rgb | rgbd \\[default: state].")
-    image_size: int | None = option(None, help="Monolith camera image side in pixels \\[default: 48].")
+    image_size: int | None = option(None, help="Monolith camera image side in pixels \\[default: 48].",
+                                    interval=(1, MAX_IMAGE_SIZE, "[]"))
     import_source: str | None = option(
         None, flag="--import", help="Import this Minari dataset instead of collecting: a dataset folder, or an id "
         "under MINARI_DATASETS_PATH (else ~/.minari/datasets). Nothing is downloaded.")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from uges_cli.config.schema import check_bounds, option
+from uges_cli.config.schema import MAX_EVAL_EPISODES, check_bounds, option
 from uges_cli.errors import UsageError
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
@@ -18,7 +18,8 @@ class EvalConfig:
     target: str = option(
         argument=True, cli_type=Path,
         help="A run directory (every training run in it), a training run (RUN/train/<name>) or a checkpoint (.pt).")
-    episodes: int = option(50, help="Online episodes per checkpoint, from fixed evaluation seeds.", positive=True)
+    episodes: int = option(50, help="Online episodes per checkpoint, from fixed evaluation seeds (one env copy "
+                                    "each).", positive=True, maximum=MAX_EVAL_EPISODES)
     starts: str = option(
         "held-out", help="Start states: held-out (seeds no training run saw, in its data or its training-time "
                          "evaluations) | training (those of the training-time evaluations).")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from uges_cli.config.schema import check_bounds, option
+from uges_cli.config.schema import MAX_EPISODES, MAX_LIST, MAX_SEED, check_bounds, option
 from uges_cli.errors import UgesError, UsageError
 
 
@@ -36,13 +36,14 @@ class MixConfig:
         factory=list, cli_type=list[str], cli_default=None, parse=parse_counts, metavar="K,K...",
         help="Successful expert trajectories (the SOA count follows from the ratio). Several values "
              "(repeat the option or 10,20,30) make a sweep: one dataset each, named NAME-eK. "
-             "\\[default: the largest mix]")
+             "\\[default: the largest mix]", positive=True, maximum=MAX_EPISODES, max_items=MAX_LIST)
     soa_trajectories: int | None = option(
         None, help="Successful SOA trajectories (the expert count follows from the ratio). With "
-                   "--expert-trajectories and no --ratio, both sizes are fixed.", positive=True)
+                   "--expert-trajectories and no --ratio, both sizes are fixed.", positive=True,
+        maximum=MAX_EPISODES)
     include_unsuccessful: bool = option(
         False, help="Also keep the unsuccessful episodes met while drawing the successful ones.")
-    seed: int = option(0, help="Seed of the random choice of episodes.")
+    seed: int = option(0, help="Seed of the random choice of episodes.", minimum=0, maximum=MAX_SEED)
     name: str = option("mix", help="Dataset name in the run (a sweep appends -eK).")
     force: bool = option(False, help="Replace datasets of the same names.")
 
@@ -51,6 +52,7 @@ class MixConfig:
         from uges_cli.data.minari_ids import dataset_id_for
         from uges_cli.data.mixing import parse_ratio
 
+        check_bounds(self)  # first: every number in its declared range, whatever the other options
         if not self.soa or not self.expert:
             raise UsageError("give both --soa and --expert datasets")
         if self.ratio is not None:
@@ -60,7 +62,6 @@ class MixConfig:
                     "give --ratio with at most one of --soa-trajectories and --expert-trajectories "
                     "(with both sizes, their ratio is the mix's)"
                 )
-        check_bounds(self)
         for k in self.expert_trajectories:
             if k <= 0:
                 raise UsageError(f"--expert-trajectories must be positive numbers, got {k}")

@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Sequence
 
-from uges_cli.config.schema import check_bounds, option
+from uges_cli.config.schema import MAX_BOOT, MAX_EPISODES, MAX_SEED, check_bounds, option
 from uges_cli.errors import UsageError
 
 
@@ -63,23 +63,23 @@ class ReportOptions:
     baseline: str = option("naive", help="The sampler it is compared with.")
     uges_expert: int | None = option(
         None, help="Expert trajectories of the UGES runs the multiplier starts from \\[default: each].",
-        positive=True)
-    n_boot: int = option(2000, help="Bootstrap resamples.", positive=True)
+        positive=True, maximum=MAX_EPISODES)
+    n_boot: int = option(2000, help="Bootstrap resamples.", positive=True, maximum=MAX_BOOT)
     ci: float = option(0.95, help="Confidence level of the bands and intervals, in (0, 1).", interval=(0, 1, "()"))
-    seed: int = option(0, help="Seed of the bootstrap resamples.")
+    seed: int = option(0, help="Seed of the bootstrap resamples.", minimum=0, maximum=MAX_SEED)
     formats: list[str] = option(
         factory=lambda: ["png"], flag="--format", cli_type=list[str], cli_default=None, parse=parse_formats,
         help="Figure format: png | svg | pdf; repeat or comma-separate for several \\[default: png].")
 
     def validate(self) -> None:
         """Raise UsageError on bad values."""
+        check_bounds(self)  # first: every number in its declared range, whatever the other options
         if self.metric not in METRICS:
             raise UsageError(f"unknown metric {self.metric!r} (known: {', '.join(METRICS)})")
         if self.match not in MATCH_SCORES:
             raise UsageError(f"unknown --match {self.match!r} (known: {', '.join(MATCH_SCORES)})")
         if not 0 < self.target <= 1.5:
             raise UsageError(f"--target is a share of the optimum, in (0, 1.5], got {self.target}")
-        check_bounds(self)
         parse_formats(self.formats)
 
 

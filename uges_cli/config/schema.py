@@ -48,7 +48,13 @@ class OptionMeta:
         parse_file: converts a recipe or config-file value of ``file_type``.
         positive: the value (when not None) must be > 0 (and finite).
         minimum: the value (when not None) must be >= this.
+        maximum: the value (when not None) must be <= this: every count and size has an
+            upper bound a real machine can hold (the limits below), checked at the door.
         interval: ``(low, high, brackets)``, e.g. ``(0, 1, "(]")``.
+        max_items: a list value holds at most this many items (its items have the bounds above).
+
+    Every number is checked whatever other options say (a sampler or rule that does not
+    read it included), and a float must be finite.
     """
 
     help: str = ""
@@ -63,7 +69,9 @@ class OptionMeta:
     parse_file: Callable[[Any], Any] | None = None
     positive: bool = False
     minimum: float | None = None
+    maximum: float | None = None
     interval: tuple[float, float, str] | None = None
+    max_items: int | None = None
 
 
 def option(default: Any = MISSING, *, factory: Callable[[], Any] | Any = MISSING, **meta: Any) -> Any:
@@ -98,23 +106,74 @@ def field_map(cls: type) -> dict[str, Field]:
 
 # --------------------------------------------------------------------------- bounds
 
+#: Upper bounds of counts and sizes (``maximum=``): far above any run that makes sense on one
+#: machine, far below what ends in a MemoryError or a run that never finishes.
+MAX_SEED = 2**32 - 1  # numpy's and torch's seeds
+MAX_STEPS = 10_000_000  # gradient or env steps (a training run keeps a decision per step in memory)
+MAX_EPISODES = 1_000_000  # episodes or trajectories collected, mixed or counted
+MAX_EVAL_EPISODES = 1_000  # evaluation episodes run side by side, one env copy each
+MAX_BATCH = 65_536
+MAX_CRITICS = 1_000
+MAX_QUANTILES = 1_024
+MAX_WIDTH = 16_384  # a hidden layer's width
+MAX_LAYERS = 16
+MAX_ACTION_SAMPLES = 1_000
+MAX_WINDOW = 1_000_000  # steps of signal a UGES window holds
+MAX_BOOT = 100_000  # bootstrap resamples
+MAX_IMAGE_SIZE = 1_024  # pixels on a side
+MAX_ENVS = 1_024  # env copies stepped side by side
+MAX_LIST = 1_000  # values of a sweep or a train matrix's seeds
+MAX_THREADS = 1_024  # torch CPU threads
+MAX_JOBS = 256  # worker processes (cells at a time)
+MAX_CELLS = 100_000  # training runs of one recipe (datasets x samplers x seeds)
+#: The most critic weights a training run may hold (``n_critics`` x the hidden layers), and
+#: elements of the QR-DQN loss per batch (batch x critics x quantiles^2): float32 in a few GB.
+MAX_PARAMETERS = 1_000_000_000
+MAX_LOSS_ELEMENTS = 2_000_000_000
+
+
+def _number_name(v: Any) -> str:
+    return f"{v:,}" if isinstance(v, int) else f"{v:g}"
+
+
+def check_number(flag: str, m: OptionMeta, v: Any) -> None:
+    """Raise UsageError unless the number ``v`` of option ``flag`` is finite and within ``m``'s bounds."""
+    if isinstance(v, float) and not math.isfinite(v):
+        raise UsageError(f"{flag} must be a finite number, got {v}")
+    if m.positive and not v > 0:
+        raise UsageError(f"{flag} must be a positive number, got {v}")
+    if m.minimum is not None and not v >= m.minimum:
+        raise UsageError(f"{flag} must be >= {m.minimum:g}, got {v}")
+    if m.maximum is not None and not v <= m.maximum:
+        raise UsageError(f"{flag} must be at most {_number_name(m.maximum)}, got {_number_name(v)}")
+    if m.interval is not None:
+        lo, hi, br = m.interval
+        ok = (lo < v if br[0] == "(" else lo <= v) and (v < hi if br[1] == ")" else v <= hi)
+        if not ok:
+            raise UsageError(f"{flag} must be in {br[0]}{lo:g}, {hi:g}{br[1]}, got {_number_name(v)}")
+
 
 def check_bounds(cfg: Any) -> None:
-    """Raise UsageError for the first field outside its declared bounds (None is always allowed)."""
+    """Raise UsageError for the first field outside its declared bounds (None is always allowed).
+
+    Every field is checked, whatever the other options (a sampler or rule that does not
+    read it): a float must be finite, a list's items have the field's bounds and it holds
+    at most ``max_items`` of them.
+    """
     for f in fields(cfg):
         m, v = meta_of(f), getattr(cfg, f.name)
-        if v is None or isinstance(v, (bool, str, list, dict)):
+        if v is None or isinstance(v, (bool, str, dict)):
             continue
         flag = flag_of(f)
-        if m.positive and not (v > 0 and math.isfinite(v)):
-            raise UsageError(f"{flag} must be a positive number, got {v}")
-        if m.minimum is not None and not (v >= m.minimum and math.isfinite(v)):
-            raise UsageError(f"{flag} must be >= {m.minimum:g}, got {v}")
-        if m.interval is not None:
-            lo, hi, br = m.interval
-            ok = (lo < v if br[0] == "(" else lo <= v) and (v < hi if br[1] == ")" else v <= hi)
-            if not ok:
-                raise UsageError(f"{flag} must be in {br[0]}{lo:g}, {hi:g}{br[1]}, got {v}")
+        if isinstance(v, (list, tuple)):
+            if m.max_items is not None and len(v) > m.max_items:
+                raise UsageError(f"{flag} takes at most {m.max_items:,} values, got {len(v):,}")
+            for item in v:
+                if isinstance(item, (int, float)) and not isinstance(item, bool):
+                    check_number(flag, m, item)
+            continue
+        if isinstance(v, (int, float)):
+            check_number(flag, m, v)
 
 
 # --------------------------------------------------------------------------- recipe and file tables

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-from uges_cli.config.schema import check_bounds, flag_of, option
+from uges_cli.config.schema import (MAX_ACTION_SAMPLES, MAX_BATCH, MAX_CRITICS, MAX_EVAL_EPISODES, MAX_LAYERS,
+                                    MAX_LOSS_ELEMENTS, MAX_PARAMETERS, MAX_QUANTILES, MAX_SEED, MAX_STEPS,
+                                    MAX_WIDTH, MAX_WINDOW, check_bounds, flag_of, option)
 from uges_cli.errors import UgesError, UsageError
 
 ALGOS = ("auto", "discrete-cql", "cql-sac")
@@ -96,13 +97,15 @@ class TrainConfig:
                           "running mean), or a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
         file_type=float, parse_file=_threshold_text)
     threshold_scale: float = option(
-        1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean.")
+        1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean (checked "
+                  "with every rule).", positive=True)
     uges_quantile: float = option(
         0.8, help="With --threshold detrended or quantile: eps is this quantile of the recent signal.",
         interval=(0, 1, "()"))
     uges_window: int = option(500, help="With --threshold detrended or quantile: steps of signal (and of "
                                         "decisions, for the budget) eps is computed over; the moving level of "
-                                        "detrended has a half-life of a tenth of it.", minimum=2)
+                                        "detrended has a half-life of a tenth of it.", minimum=2,
+                       maximum=MAX_WINDOW)
     expert_budget: float | None = option(
         None, help="UGES: most expert share over the last --uges-window decisions \\[default: 0.25 with "
                    "detrended and quantile, none with the literal rules].", interval=(0, 1, "(]"))
@@ -114,12 +117,14 @@ class TrainConfig:
                                      "expert batches are placed at random steps.")
     rw_temperature: float = option(0.1, help="With --sampler return-weighted: softmax temperature over the "
                                              "trajectories' normalised returns.", positive=True)
-    steps: int = option(50_000, help="Gradient steps.", positive=True)
-    seed: int = option(0, help="Seeds network init and the sampler.")
-    batch_size: int | None = option(None, help="\\[default: 32 discrete-cql, 256 cql-sac]", positive=True)
-    n_critics: int = option(10, flag="--critics", help="Ensemble size M.", positive=True)
+    steps: int = option(50_000, help="Gradient steps.", positive=True, maximum=MAX_STEPS)
+    seed: int = option(0, help="Seeds network init and the sampler.", minimum=0, maximum=MAX_SEED)
+    batch_size: int | None = option(None, help="\\[default: 32 discrete-cql, 256 cql-sac]", positive=True,
+                                    maximum=MAX_BATCH)
+    n_critics: int = option(10, flag="--critics", help="Ensemble size M.", positive=True, maximum=MAX_CRITICS)
     n_quantiles: int = option(200, flag="--quantiles",
-                              help="discrete-cql: QR-DQN quantiles per action (1 = mean Q).", positive=True)
+                              help="discrete-cql: QR-DQN quantiles per action (1 = mean Q).", positive=True,
+                              maximum=MAX_QUANTILES)
     lr: float | None = option(None, help="Critic learning rate \\[default: 1e-4 discrete-cql, 3e-4 cql-sac].",
                               positive=True)
     gamma: float = option(0.99, interval=(0, 1, "(]"))
@@ -127,13 +132,16 @@ class TrainConfig:
         None, help="CQL conservative weight \\[default: 4 discrete-cql (d3rlpy's QR Atari setting), "
                    "5 cql-sac (d3rlpy's CQL)].", minimum=0)
     target_update_interval: int = option(500, flag="--target-update",
-                                         help="discrete-cql: steps between target-network copies.", positive=True)
+                                         help="discrete-cql: steps between target-network copies.", positive=True,
+                                         maximum=MAX_STEPS)
     hidden: list[int] = option(
         factory=lambda: [256, 256], cli_type=str, cli_default="256,256", parse=parse_widths,
-        help="Hidden layer widths of each critic (and of the cql-sac actor), comma-separated.")
+        help="Hidden layer widths of each critic (and of the cql-sac actor), comma-separated.",
+        positive=True, maximum=MAX_WIDTH, max_items=MAX_LAYERS)
     actor_lr: float | None = option(None, help="cql-sac: actor learning rate \\[default: 1e-4].", positive=True)
     n_action_samples: int = option(10, flag="--action-samples",
-                                   help="cql-sac: actions sampled per state for CQL's logsumexp.", positive=True)
+                                   help="cql-sac: actions sampled per state for CQL's logsumexp.", positive=True,
+                                   maximum=MAX_ACTION_SAMPLES)
     auto_alpha: bool = option(
         True, flag="--auto-alpha/--fixed-alpha",
         help="cql-sac: learn CQL's Lagrange multiplier (d3rlpy's default) or keep it at 1.")
@@ -143,10 +151,12 @@ class TrainConfig:
     precision: str = option(
         "auto", help="auto | fp32 | bf16: cql-sac's conservative term's sampled actions, discrete-cql's "
                      "image encoders (auto: bf16 on CPUs with AVX512-BF16/AMX, else fp32).")
-    eval_every: int = option(5000, help="Steps between online evaluations (0: start and end only).", minimum=0)
-    eval_episodes: int = option(20, positive=True)
-    checkpoint_every: int = option(5000, positive=True)
-    log_every: int = option(500, help="Steps per metrics line.", positive=True)
+    eval_every: int = option(5000, help="Steps between online evaluations (0: start and end only).", minimum=0,
+                             maximum=MAX_STEPS)
+    eval_episodes: int = option(20, help="Episodes of each online evaluation (one env copy each).", positive=True,
+                                maximum=MAX_EVAL_EPISODES)
+    checkpoint_every: int = option(5000, positive=True, maximum=MAX_STEPS)
+    log_every: int = option(500, help="Steps per metrics line.", positive=True, maximum=MAX_STEPS)
     loggers: list[str] = option(
         factory=list, flag="--logger", cli_type=list[str], parse=_logger_names,
         help="Live logs beside metrics.jsonl: tensorboard | wandb (offline unless WANDB_MODE says otherwise) | "
@@ -159,7 +169,14 @@ class TrainConfig:
     force: bool = option(False, help="Discard an existing run of the same name and start again.")
 
     def validate(self) -> None:
-        """Raise UsageError on bad values (the one check for the CLI, recipes and config files)."""
+        """Raise UsageError on bad values (the one check for the CLI, recipes and config files).
+
+        Every option's value is checked whatever the sampler and the UGES rule: an option
+        they do not read must still hold a value it could (``--threshold-scale -1`` is
+        refused with the default rule too).
+        """
+        check_bounds(self)  # first: every number in its declared range, whatever the other options
+        self._check_sizes()
         if self.algo not in ALGOS:
             raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
         from uges_cli.sampling import SAMPLERS, parse_expert_ratio
@@ -174,9 +191,6 @@ class TrainConfig:
         if self.sampler == "uges" and self.n_critics < 2:
             raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {self.n_critics} "
                              f"critic sigma is 0 on every batch")
-        check_bounds(self)
-        if not math.isfinite(self.alpha_threshold):
-            raise UsageError(f"--alpha-threshold must be a number, got {self.alpha_threshold}")
         if self.actor_reduction not in ("min", "mean"):
             raise UsageError(f"--actor-reduction must be min or mean, got {self.actor_reduction!r}")
         from uges_cli.algos.cql_sac import PRECISIONS
@@ -188,6 +202,24 @@ class TrainConfig:
                              f"(it names a folder of RUN/train), got {self.name!r}")
         check_device(self.device)
         self.loggers = _logger_names(self.loggers)  # a recipe's list is checked here
+
+    def _check_sizes(self) -> None:
+        """Refuse networks and batches that each fit their bounds but together could not be held.
+
+        Counted without the input and output layers (the dataset decides them): the critics'
+        hidden weights, and the QR-DQN loss's pairwise quantile terms per batch.
+        """
+        widths = list(self.hidden)
+        params = self.n_critics * (sum(a * b for a, b in zip(widths, widths[1:])) + widths[-1] * self.n_quantiles)
+        if params > MAX_PARAMETERS:
+            raise UsageError(f"--critics {self.n_critics} x --hidden {','.join(map(str, widths))} x --quantiles "
+                             f"{self.n_quantiles} is {params:,} critic weights; at most {MAX_PARAMETERS:,} fit "
+                             f"in memory")
+        batch = self.batch_size or 32  # the QR-DQN loss is discrete-cql's, whose default batch is 32
+        elements = batch * self.n_critics * self.n_quantiles ** 2
+        if elements > MAX_LOSS_ELEMENTS:
+            raise UsageError(f"--batch-size {batch} x --critics {self.n_critics} x --quantiles {self.n_quantiles}^2 is "
+                             f"{elements:,} loss terms per step; at most {MAX_LOSS_ELEMENTS:,} fit in memory")
 
     def resolved_for(self, action_space) -> "TrainConfig":
         """A copy for the dataset's ``action_space``: ``algo`` decided, Nones filled.

@@ -37,7 +37,8 @@ from typing import Any
 
 from uges_cli.config import CollectConfig, MixConfig, ReportOptions, TrainConfig
 from uges_cli.config.collect import MONOLITH_ID
-from uges_cli.config.schema import apply_overrides, check_table, parse_value
+from uges_cli.config.schema import (MAX_CELLS, MAX_EVAL_EPISODES, MAX_LIST, MAX_SEED, apply_overrides, check_bounds,
+                                    check_table, option, parse_value)
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.names import check_name
 
@@ -83,8 +84,9 @@ class EvalSection:
         video: also write one episode of each as ``RUN/eval/<name>.gif``.
     """
 
-    episodes: int = 20
-    video: bool = False
+    episodes: int = option(20, flag="eval.episodes", help="Online episodes of each final evaluation.", positive=True,
+                           maximum=MAX_EVAL_EPISODES)
+    video: bool = option(False, help="Also write one episode of each as a GIF.")
 
 
 @dataclass
@@ -97,9 +99,9 @@ class TrainMatrix:
         datasets: datasets to train on; default every ``[mix]`` output.
     """
 
-    samplers: list[str] = field(default_factory=list)
-    seeds: list[int] = field(default_factory=list)
-    datasets: list[str] = field(default_factory=list)
+    samplers: list[str] = option(factory=list, flag="train.samplers", max_items=MAX_LIST)
+    seeds: list[int] = option(factory=list, flag="train.seeds", minimum=0, maximum=MAX_SEED, max_items=MAX_LIST)
+    datasets: list[str] = option(factory=list, flag="train.datasets", max_items=MAX_LIST)
 
 
 #: Keys a recipe may not set: the table key names the dataset, and ``uges run`` decides the rest.
@@ -251,6 +253,7 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
     matrix_hints = {"samplers": list[str], "seeds": list[int], "datasets": list[str]}
     kw = check_table(data.get("train", {}), TrainConfig, "train", source, exclude=TRAIN_MANAGED, extra=matrix_hints)
     matrix = TrainMatrix(**{k: kw.pop(k) for k in list(kw) if k in matrix_hints})
+    _prefixed(source, "train", lambda: check_bounds(matrix))
     for key in ("samplers", "seeds"):
         if not getattr(matrix, key):
             raise UsageError(f"{source}: train.{key} is missing or empty (the train matrix is samplers x seeds)")
@@ -269,6 +272,10 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
             raise UsageError(f"{source}: train.datasets: {ds!r} is not made by the recipe (it makes: {', '.join(made)})")
     if not recipe.dataset_names():
         raise UsageError(f"{source}: nothing to train on: add a [mix] section or train.datasets")
+    cells = len(recipe.dataset_names()) * len(matrix.samplers) * len(matrix.seeds)
+    if cells > MAX_CELLS:
+        raise UsageError(f"{source}: the train matrix has {cells:,} cells (datasets x samplers x seeds); at most "
+                         f"{MAX_CELLS:,} fit in one run directory")
     for cfg in recipe.train_configs():
         _prefixed(source, "train", cfg.validate)
     from uges_cli.run.graph import waves
@@ -278,6 +285,7 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
     recipe.eval = EvalSection(**check_table(data.get("eval", {}), EvalSection, "eval", source))
     if recipe.eval.episodes <= 0:
         raise UsageError(f"{source}: eval.episodes must be a positive number, got {recipe.eval.episodes}")
+    _prefixed(source, "eval", lambda: check_bounds(recipe.eval))
     recipe.report = ReportOptions(**check_table(data.get("report", {}), ReportOptions, "report", source))
     _prefixed(source, "report", recipe.report.validate)
     return recipe

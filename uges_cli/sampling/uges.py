@@ -126,12 +126,13 @@ class Threshold:
             raise UsageError(f"--uges-window must be a whole number >= 2, got {window}")
         if budget is not None and not (0.0 < budget <= 1.0):
             raise UsageError(f"--expert-budget must be in (0, 1], got {budget}")
+        # Checked with every rule, also those that do not read it (one policy: every value is checked).
+        if not (scale > 0 and math.isfinite(scale)):
+            raise UsageError(f"--threshold-scale must be a positive number, got {scale}")
         extra = dict(quantile=float(quantile), window=int(window), budget=budget)
         word = text.strip().lower() if isinstance(text, str) else None
         if word in THRESHOLD_WORDS:
             rule = THRESHOLD_WORDS[word]
-            if rule == "running-mean" and not (scale > 0 and math.isfinite(scale)):
-                raise UsageError(f"--threshold-scale must be a positive number, got {scale}")
             return cls(None, scale, halflife, rule=rule, **extra)
         try:
             v = float(text)
