@@ -112,7 +112,7 @@ def collect(
             budget, or no snapshot in the band.
     """
     cfg.validate()
-    _check_success_defined(cfg)
+    cfg.check_env()  # the env exists, takes the options and has the policy; --successful can count
     name = cfg.name or cfg.policy
     dest = run.dataset_path(name)
     run.prepare_to_write()  # a damaged manifest is refused before anything is collected
@@ -213,25 +213,6 @@ def collect(
         **facts,
     )
     return CollectResult(dest, digest, stats, seconds, notes)
-
-
-def _check_success_defined(cfg: CollectConfig) -> None:
-    """``--successful N`` without ``--success-return`` on an env not known to report success: probe it.
-
-    A copy of the env is reset and stepped once (seeded, so nothing else changes)
-    and counts as reporting success when ``is_success`` is in either info; the
-    known envs were checked by ``cfg.validate()`` without making one.
-    """
-    if cfg.successful is None or cfg.success_return is not None or cfg.env in KNOWN_REPORTS_SUCCESS:
-        return
-    probe = make_env(cfg.env, **cfg.env_options)
-    try:
-        _, info = probe.reset(seed=0)
-        probe.action_space.seed(0)
-        step_info = {} if "is_success" in info else probe.step(probe.action_space.sample())[4]
-        cfg.check_success_defined(reports_success="is_success" in info or "is_success" in step_info)
-    finally:
-        probe.close()
 
 
 def _with_greedy(policy: Any, cfg: CollectConfig, prepared: Any, description: str, notes: list[str]) -> str:

@@ -101,7 +101,8 @@ class CollectConfig:
                                      interval=(0, 4, "(]"))
     target: float | None = for_policy(
         "soa", "train the agent to this fraction of optimal, in (0, 1]; accepted: target..target+0.15 (MuJoCo: of "
-        "the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].", interval=(0, 1, "(]"))
+        "the share (R - R_random)/(R_ref - R_random)) \\[default: 0.6].", interval=(0, 1, "(]"),
+        domain="a fraction of optimal")
     agent: str | None = for_policy(
         "soa|expert", "collect with this trained agent (QR-DQN: agent.pt or its folder; SAC: its folder); nothing "
         "is trained.")
@@ -189,6 +190,40 @@ class CollectConfig:
             raise UsageError(f"--agent-name must be a word of letters, digits, '-' or '_', got {self.agent_name!r}")
         if self.lockstep_envs < 1:
             raise UsageError(f"lockstep_envs must be >= 1, got {self.lockstep_envs}")
+
+    def check_env(self) -> None:
+        """The checks that need the env itself, made once and closed again (nothing is written).
+
+        The env exists and takes ``env_options``, the policy exists for it, the agent kind
+        fits its actions (:meth:`check_agent_kind`), ``--successful`` can count (an env not
+        known to report success is reset and stepped once, seeded, to see), and ``--agent``
+        names something that exists. A recipe runs these for every ``[collect]`` table
+        before its run directory is touched; ``uges collect`` before it writes.
+
+        Raises:
+            UsageError: the first of these that fails. UgesError: ``--agent`` names nothing.
+        """
+        from pathlib import Path
+
+        import gymnasium as gym
+
+        from uges_cli.envs.make import make_env
+        from uges_cli.rollout.policies import check_policy_env
+
+        env = make_env(self.env, **self.env_options)
+        try:
+            check_policy_env(self.policy, env)
+            continuous = isinstance(env.action_space, gym.spaces.Box)
+            self.check_agent_kind(continuous)
+            if self.agent is not None and not Path(self.agent).exists():
+                raise UgesError(f"no {'SAC ' if continuous else ''}agent at {self.agent} (no such file or folder)")
+            if self.successful is not None and self.success_return is None and self.env not in KNOWN_REPORTS_SUCCESS:
+                _, info = env.reset(seed=0)
+                env.action_space.seed(0)
+                step_info = {} if "is_success" in info else env.step(env.action_space.sample())[4]
+                self.check_success_defined(reports_success="is_success" in info or "is_success" in step_info)
+        finally:
+            env.close()
 
     def check_success_defined(self, reports_success: bool) -> None:
         """Refuse ``--successful N`` where no episode could count: a dense task without ``--success-return``.

@@ -52,6 +52,7 @@ class OptionMeta:
             upper bound a real machine can hold (the limits below), checked at the door.
         interval: ``(low, high, brackets)``, e.g. ``(0, 1, "(]")``.
         max_items: a list value holds at most this many items (its items have the bounds above).
+        domain: what the interval is, for its message (``a fraction of optimal``).
 
     Every number is checked whatever other options say (a sampler or rule that does not
     read it included), and a float must be finite.
@@ -72,6 +73,7 @@ class OptionMeta:
     maximum: float | None = None
     interval: tuple[float, float, str] | None = None
     max_items: int | None = None
+    domain: str | None = None
 
 
 def option(default: Any = MISSING, *, factory: Callable[[], Any] | Any = MISSING, **meta: Any) -> Any:
@@ -138,8 +140,6 @@ def _number_name(v: Any) -> str:
 
 def check_number(flag: str, m: OptionMeta, v: Any) -> None:
     """Raise UsageError unless the number ``v`` of option ``flag`` is finite and within ``m``'s bounds."""
-    if isinstance(v, float) and not math.isfinite(v):
-        raise UsageError(f"{flag} must be a finite number, got {v}")
     if m.positive and not v > 0:
         raise UsageError(f"{flag} must be a positive number, got {v}")
     if m.minimum is not None and not v >= m.minimum:
@@ -150,7 +150,10 @@ def check_number(flag: str, m: OptionMeta, v: Any) -> None:
         lo, hi, br = m.interval
         ok = (lo < v if br[0] == "(" else lo <= v) and (v < hi if br[1] == ")" else v <= hi)
         if not ok:
-            raise UsageError(f"{flag} must be in {br[0]}{lo:g}, {hi:g}{br[1]}, got {_number_name(v)}")
+            what = f"{m.domain} " if m.domain else ""
+            raise UsageError(f"{flag} must be {what}in {br[0]}{lo:g}, {hi:g}{br[1]}, got {_number_name(v)}")
+    if isinstance(v, float) and not math.isfinite(v):  # NaN fails every bound above; inf where none is declared
+        raise UsageError(f"{flag} must be a finite number, got {v}")
 
 
 def check_bounds(cfg: Any) -> None:

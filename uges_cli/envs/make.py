@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import gymnasium as gym
@@ -31,8 +32,12 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             raise UsageError(f"unknown env {env_id!r} (uges supports: {', '.join(SUPPORTED_ENVS)})") from None
         raise UsageError(f"cannot make {env_id}: {exc}") from None
     except TypeError as exc:
+        found = re.search(r"keyword argument '(\w+)'", str(exc))
+        if found and found.group(1) in kwargs:  # the one option it does not take
+            key = found.group(1)
+            raise UsageError(f"{env_id} has no option {key} (given {key}={kwargs[key]!r})") from None
         opts = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
-        raise UsageError(f"{env_id} does not take the option(s) {opts} ({exc})") from None
+        raise UsageError(f"{env_id} does not take the option(s) {opts}") from None
     except ValueError as exc:
         raise UsageError(f"bad option for {env_id}: {exc}") from None
 

@@ -232,6 +232,9 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         kw = check_table(table, CollectConfig, where, source, exclude=COLLECT_MANAGED)
         cfg = CollectConfig(**{**kw, "env": env.id, "env_options": dict(env.options), "name": name})
         _prefixed(source, where, cfg.validate)
+        # The env is made (and closed): an id that does not exist, options it does not take, a
+        # policy it has not are refused here, before `uges run` writes anything (recipe.json included).
+        _prefixed(source, where, cfg.check_env)
         collect[name] = cfg
 
     mix = None
