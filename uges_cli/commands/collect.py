@@ -288,7 +288,9 @@ def import_dataset(
         raise UgesError(f"{src.path} holds no episodes; nothing to import")
     env, env_from = importing.env_for_check(reader, cfg.env, cfg.env_options)
     try:
-        importing.check_fits_env(reader, env)
+        # The copy's spaces: the env's where the dataset fits it through a lossless cast.
+        obs_space, act_space = importing.check_fits_env(reader, env)
+        cast = importing.casts(reader, obs_space, act_space)
         # The env the user named (or configured) is the one the copy is for; else the source's own.
         user_env = cfg.env is not None or bool(cfg.env_options)
         env_spec = env.spec if user_env and env is not None else importing.recorded_env_spec(reader)
@@ -304,7 +306,8 @@ def import_dataset(
         ref_min, ref_max = (refs.min_score, refs.max_score) if refs else (None, None)
         ref_from = refs.describe() if refs else None
     origin = {**src.describe(), **importing.source_fingerprint(src), "source_env_id": reader.env_id,
-              "env_checked_against": f"{env_id} ({env_from})" if env_from != "none" else "none"}
+              "env_checked_against": f"{env_id} ({env_from})" if env_from != "none" else "none",
+              **({"cast": cast} if cast else {})}
     origin = relativize(origin, run.path)  # a source inside the run: relative to it (storage.run_paths)
     if on_start is not None:
         on_start(reader.total_episodes)
@@ -320,10 +323,12 @@ def import_dataset(
     digest, stats = write_dataset(
         dest,
         # Checked at the door: every episode, before it is written (the copy appears only if all pass).
-        checked(importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
-                reader.observation_space, reader.action_space, f"dataset {cfg.source}"),
-        observation_space=reader.observation_space,
-        action_space=reader.action_space,
+        checked(importing.cast_episodes(
+                    importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
+                    obs_space, act_space, cast),
+                obs_space, act_space, f"dataset {cfg.source}"),
+        observation_space=obs_space,
+        action_space=act_space,
         env_spec=env_spec,
         algorithm_name=str(meta.get("algorithm_name") or cfg.label),
         description=description,

@@ -39,6 +39,7 @@ from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, stored_infos  # succe
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_ids import is_dataset_dir, minari_local_path
 from uges_cli.data.minari_read import DatasetReader, episodes_with_infos, open_dataset
+from uges_cli.data.space_cast import cast_reason, cast_to, needs_cast
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.core import SuccessRule
@@ -52,6 +53,8 @@ __all__ = [
     "env_for_check",
     "recorded_env_spec",
     "check_fits_env",
+    "casts",
+    "cast_episodes",
     "relabelled_episodes",
     "describe_success",
     "space_str",
@@ -174,11 +177,21 @@ def recorded_env_spec(reader: DatasetReader) -> gym.envs.registration.EnvSpec | 
         return None
 
 
-def check_fits_env(reader: DatasetReader, env: gym.Env | None) -> None:
-    """Check the dataset's spaces: arrays uges can hold, equal to ``env``'s when given.
+def check_fits_env(reader: DatasetReader, env: gym.Env | None) -> tuple[gym.Space, gym.Space]:
+    """Check the dataset's spaces: arrays uges can hold, that fit ``env``'s when given.
+
+    A space fits when it is the env's, or differs only by a dtype that widens without
+    losing a value (float32 data for a float64 env, uint8 for int16 or float32:
+    :mod:`uges_cli.data.space_cast`); then the copy is written in the env's space.
+
+    Returns:
+        The observation and action spaces of the copy: the env's where a cast makes the
+        dataset fit, else the dataset's own.
 
     Raises:
-        UgesError: a space uges cannot hold, or a mismatch (the message names both spaces).
+        UgesError: a space uges cannot hold, or a mismatch a lossless cast does not
+            mend (the message names both spaces and why: float64 -> float32 would lose
+            information...).
     """
     for what, space in (("observation", reader.observation_space), ("action", reader.action_space)):
         if not isinstance(space, _SUPPORTED_SPACES):
@@ -187,19 +200,37 @@ def check_fits_env(reader: DatasetReader, env: gym.Env | None) -> None:
                 f"uges imports Box, Discrete, MultiDiscrete and MultiBinary spaces"
             )
     if env is None:
-        return
+        return reader.observation_space, reader.action_space
     name = env.spec.id if env.spec is not None else "the env"
+    pairs = (("observation", reader.observation_space, env.observation_space),
+             ("action", reader.action_space, env.action_space))
     # Every mismatch in one line, so one run shows all that is wrong.
-    mismatches = [
-        f"its {what} space is {space_str(mine)}, the env's is {space_str(theirs)}"
-        for what, mine, theirs in (
-            ("observation", reader.observation_space, env.observation_space),
-            ("action", reader.action_space, env.action_space),
-        )
-        if mine != theirs
-    ]
+    mismatches = [f"its {what} space is {space_str(mine)}, the env's is {space_str(theirs)} ({why})"
+                  for what, mine, theirs in pairs if (why := cast_reason(mine, theirs)) is not None]
     if mismatches:
         raise UgesError(f"{reader.path} does not fit {name}: " + "; ".join(mismatches))
+    return env.observation_space, env.action_space
+
+
+def casts(reader: DatasetReader, obs_space: gym.Space, act_space: gym.Space) -> dict[str, str]:
+    """The lossless casts the copy makes (``{"observation": "float32 -> float64"}``), for its metadata."""
+    out = {}
+    for what, mine, theirs in (("observation", reader.observation_space, obs_space),
+                               ("action", reader.action_space, act_space)):
+        if needs_cast(mine, theirs):
+            out[what] = f"{np.dtype(mine.dtype)} -> {np.dtype(theirs.dtype)}"
+    return out
+
+
+def cast_episodes(episodes: Iterator[Episode], obs_space: gym.Space, act_space: gym.Space,
+                  cast: dict[str, str]) -> Iterator[Episode]:
+    """``episodes`` with observations and actions in the copy's dtypes (where ``cast`` says so)."""
+    for ep in episodes:
+        if "observation" in cast:
+            ep.observations = cast_to(ep.observations, obs_space)
+        if "action" in cast:
+            ep.actions = cast_to(ep.actions, act_space)
+        yield ep
 
 
 @dataclass
