@@ -106,12 +106,12 @@ def xvfb_env():
 
     ``DISPLAY`` names the server, MuJoCo renders with EGL, and SDL's dummy driver
     and framebuffer settings of this process are left out, so the child takes the
-    real X11 path. Skips when Xvfb is not installed (CI installs it).
+    real X11 path. Skips when Xvfb is not installed, and fails in CI (``CI=true``), which
+    must install it (:mod:`system_tools`).
     """
-    import shutil
+    from system_tools import require_tool
 
-    if shutil.which("Xvfb") is None:
-        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
+    require_tool("Xvfb", "xvfb")
     proc, display = _start_xvfb()
     env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
     env.update(DISPLAY=display, MUJOCO_GL="egl")

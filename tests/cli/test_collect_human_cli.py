@@ -124,7 +124,6 @@ XDOTOOL_KEYS = {LEFT: "Left", RIGHT: "Right", FORWARD: "Up", BACKWARD: "Down"}
 
 
 def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
-    import shutil
     import subprocess
     import sys
     import time
@@ -133,8 +132,9 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
 
     from uges_cli.rollout.core import episode_seed
 
-    if shutil.which("xdotool") is None:
-        pytest.skip("xdotool is not installed (Debian: apt-get install xdotool); CI installs it")
+    from system_tools import require_tool
+
+    require_tool("xdotool", "xdotool")  # skipped without it here, failed in CI
     # The keys: the scripted expert's actions from the first start pose of --seed 4.
     env = gym.make("uges/Monolith-v0")
     env.reset(seed=episode_seed(4, 0))
