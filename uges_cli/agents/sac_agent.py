@@ -368,6 +368,10 @@ def load_sac_agent(path: Path | str) -> SACAgent:
     check_fields(meta, file, "SAC agent file", version=int, env_id=str, env_options=dict, seed=int, agent_steps=int,
                  obs_dim=int, act_dim=int, action_low=list, action_high=list, snapshots=list, expert=dict,
                  random=dict, training_config=dict, selections=list)
+    for i, snap in enumerate(meta.get("snapshots") or []):
+        if not isinstance(snap, dict):
+            raise UgesError(f"SAC agent file {file}: snapshot {i + 1} is not a JSON object (the file is damaged)")
+        check_fields(snap, file, f"SAC agent file (snapshot {i + 1})", step=int, file=str)
     if meta.get("format") != AGENT_FORMAT:
         raise UgesError(f"{file} is not a uges SAC agent file")
     if int(meta.get("version", 0)) > AGENT_VERSION:
