@@ -14,7 +14,7 @@ from typing import Optional
 import typer
 
 from uges_cli.cli import views
-from uges_cli.cli.support import handle_errors, set_torch_threads, state
+from uges_cli.cli.support import check_jobs, handle_errors, set_torch_threads, state
 from uges_cli.cli.typer_app import RUN_DIR_HELP, address_option, app, executor_option, jobs_option, threads_option
 
 
@@ -34,6 +34,7 @@ def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[
     from uges_cli.cli.grid_progress import GridProgress, print_recipe_outcome, print_recipe_plan
     from uges_cli.run.run_dir import RunDir
 
+    check_jobs(jobs)  # bounded at the door, like --threads (set_torch_threads)
     set_torch_threads(threads)
     cells = make_executor(executor, jobs, torch.get_num_threads(), address)  # threads 0: torch's default, made explicit
     run = RunDir(run_dir or Path("runs") / recipe.name)

@@ -14,7 +14,7 @@ from typing import Optional
 import typer
 
 from uges_cli.cli import views
-from uges_cli.cli.support import echo_paths, handle_errors, say, set_torch_threads, state
+from uges_cli.cli.support import check_threads, echo_paths, handle_errors, say, set_torch_threads, state
 from uges_cli.cli.typer_app import app, run_dir_param, threads_param
 from uges_cli.config import CollectCommand, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportCommand, TrainConfig
 from uges_cli.config.cli_params import config_command, param, was_given
@@ -115,6 +115,7 @@ def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: in
     from uges_cli.config.train import resume_hint, train_config
     from uges_cli.run.run_dir import RunDir
 
+    check_threads(threads)  # at the door, before a resumed run's config is read
     cfg, run, saved_threads = train_config(given, train_run, RunDir(run_dir))
     if saved_threads is not None and not was_given(ctx, "threads"):
         threads = saved_threads  # results depend on the thread count: resume with the run's own

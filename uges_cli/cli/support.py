@@ -138,12 +138,25 @@ THREADS_HELP = ("Torch CPU threads for training and evaluation (0 = torch's defa
                 "Results depend on it: resume with the same value.")
 
 
-def set_torch_threads(threads: int) -> None:
-    """Apply --threads (0 keeps torch's default)."""
+def check_threads(threads: int) -> None:
+    """Refuse a --threads no machine has (0 = torch's default), before anything runs."""
     from uges_cli.config.schema import MAX_THREADS
 
     if not 0 <= threads <= MAX_THREADS:
-        raise UsageError(f"--threads must be in [0, {MAX_THREADS}], got {threads}")
+        raise UsageError(f"--threads must be in [0, {MAX_THREADS:,}], got {threads:,}")
+
+
+def check_jobs(jobs: int) -> None:
+    """Refuse a --jobs above what a machine can hold (the lower bound: the executor's own check)."""
+    from uges_cli.config.schema import MAX_JOBS
+
+    if jobs > MAX_JOBS:
+        raise UsageError(f"--jobs must be at most {MAX_JOBS:,} (cells at a time), got {jobs:,}")
+
+
+def set_torch_threads(threads: int) -> None:
+    """Apply --threads (0 keeps torch's default)."""
+    check_threads(threads)
     if threads:
         import torch
 

@@ -15,7 +15,6 @@ import typer
 from uges_cli import __version__
 from uges_cli.cli.support import THREADS_HELP, OneLineErrors, state
 from uges_cli.config.cli_params import param
-from uges_cli.config.schema import MAX_JOBS, MAX_THREADS
 
 app = typer.Typer(
     name="uges",
@@ -41,8 +40,8 @@ def run_dir_param(default: Optional[str] = "runs/default", help: str = RUN_DIR_H
 
 
 def threads_option():
-    """``--threads``: torch's CPU threads, bounded at the door (click: one ``error:`` line, exit 2)."""
-    return typer.Option(1, "--threads", help=THREADS_HELP, min=0, max=MAX_THREADS)
+    """``--threads``: torch's CPU threads (bounded by :func:`uges_cli.cli.support.set_torch_threads`)."""
+    return typer.Option(1, "--threads", help=THREADS_HELP)
 
 
 def threads_param():
@@ -53,7 +52,7 @@ def threads_param():
 # Where the cells of a recipe run: the same options on ``uges run`` and ``uges demo``.
 def jobs_option():
     """``--jobs`` / ``-j``: cells at a time."""
-    return typer.Option(0, "--jobs", "-j", min=0, max=MAX_JOBS, help="Cells (a training run with its evaluation) at a time, in worker processes or Ray tasks (0 = as many as the cores hold at --threads each). Results are the same bit for bit whatever the count.")
+    return typer.Option(0, "--jobs", "-j", help="Cells (a training run with its evaluation) at a time, in worker processes or Ray tasks (0 = as many as the cores hold at --threads each). Results are the same bit for bit whatever the count.")
 
 
 def executor_option():
