@@ -106,12 +106,12 @@ def xvfb_env():
 
     ``DISPLAY`` names the server, MuJoCo renders with EGL, and SDL's dummy driver
     and framebuffer settings of this process are left out, so the child takes the
-    real X11 path. Skips when Xvfb is not installed (CI installs it).
+    real X11 path. Skips when Xvfb is not installed, and fails in CI (``CI=true``), which
+    must install it (:mod:`system_tools`).
     """
-    import shutil
+    from system_tools import require_tool
 
-    if shutil.which("Xvfb") is None:
-        pytest.skip("Xvfb is not installed (Debian: apt-get install xvfb); CI installs it")
+    require_tool("Xvfb", "xvfb")
     proc, display = _start_xvfb()
     env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "SDL_FRAMEBUFFER_ACCELERATION")}
     env.update(DISPLAY=display, MUJOCO_GL="egl")
@@ -120,3 +120,26 @@ def xvfb_env():
     finally:
         proc.kill()
         proc.wait()
+
+
+SMOKE_RECIPE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "recipes", "smoke.toml")
+
+
+@pytest.fixture(scope="session")
+def smoke_run_dir(tmp_path_factory):
+    """``uges run recipes/smoke.toml`` once for the session (about 20 s), in a fresh process.
+
+    It runs from a temporary folder with ``--run-dir run`` (relative), so the absolute
+    path of the run directory appears nowhere on its command line: a file that holds it
+    got it from uges. Returns the run directory. Read-only for the tests: a test that
+    changes it copies it first (``shutil.copytree``).
+    """
+    import subprocess
+    import sys
+
+    where = tmp_path_factory.mktemp("smoke-run")
+    code = "import sys; from uges_cli.cli import main; sys.argv[0] = 'uges'; sys.exit(main())"
+    r = subprocess.run([sys.executable, "-c", code, "run", SMOKE_RECIPE, "--run-dir", "run"], cwd=where,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return where / "run"

@@ -30,6 +30,7 @@ import torch
 
 from uges_cli.agents.online import first_confirmed
 from uges_cli.storage.checkpoints import torch_load
+from uges_cli.storage.textfiles import check_fields, read_json_object
 from uges_cli.algos.cql_sac import policy_from_state
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
@@ -363,11 +364,15 @@ def load_sac_agent(path: Path | str) -> SACAgent:
     if not file.is_file():
         raise UgesError(f"no SAC agent at {path} (expected an agent folder holding {AGENT_JSON}, made by "
                         f"`uges collect --policy expert|soa` on a MuJoCo env)")
-    try:
-        meta = json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UgesError(f"{file} is not readable JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != AGENT_FORMAT:
+    meta = read_json_object(file, "SAC agent file")
+    check_fields(meta, file, "SAC agent file", version=int, env_id=str, env_options=dict, seed=int, agent_steps=int,
+                 obs_dim=int, act_dim=int, action_low=list, action_high=list, snapshots=list, expert=dict,
+                 random=dict, training_config=dict, selections=list)
+    for i, snap in enumerate(meta.get("snapshots") or []):
+        if not isinstance(snap, dict):
+            raise UgesError(f"SAC agent file {file}: snapshot {i + 1} is not a JSON object (the file is damaged)")
+        check_fields(snap, file, f"SAC agent file (snapshot {i + 1})", step=int, file=str)
+    if meta.get("format") != AGENT_FORMAT:
         raise UgesError(f"{file} is not a uges SAC agent file")
     if int(meta.get("version", 0)) > AGENT_VERSION:
         raise UgesError(f"{file} is SAC agent format {meta.get('version')}; this uges reads up to {AGENT_VERSION}")

@@ -14,7 +14,7 @@ from typing import Optional
 import typer
 
 from uges_cli.cli import views
-from uges_cli.cli.support import echo_paths, handle_errors, say, set_torch_threads, state
+from uges_cli.cli.support import check_threads, echo_paths, handle_errors, say, set_torch_threads, state
 from uges_cli.cli.typer_app import app, run_dir_param, threads_param
 from uges_cli.config import CollectCommand, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportCommand, TrainConfig
 from uges_cli.config.cli_params import config_command, param, was_given
@@ -36,7 +36,8 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     resumed after an interruption), then collects with it. On MuJoCo envs one SAC training
     (RUN/agents/sac) gives --policy expert (its final snapshot) and --policy soa (the earliest
     snapshot in the band of the share (R - R_random)/(R_ref - R_random), R_ref = --optimal or the
-    expert's return). Prints the dataset's path on stdout.
+    expert's return). Prints the dataset's path on stdout. Every option's value is
+    checked, whatever the policy.
     """
     from uges_cli.commands.collect import collect as run_collect, import_dataset
     from uges_cli.config.collect import ImportConfig, collect_config
@@ -105,12 +106,16 @@ def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: in
     Discrete actions: CQL on QR-DQN critics. Continuous (Box) actions: CQL-SAC.
     `uges train --resume RUN/train/NAME` continues a run with nothing else to retype.
 
+    Every option's value is checked, also one the chosen sampler or UGES rule
+    does not read (--threshold-scale -1 is refused with every rule).
+
     Prints the training run's folder on stdout.
     """
     from uges_cli.commands.train import train as run_train
     from uges_cli.config.train import resume_hint, train_config
     from uges_cli.run.run_dir import RunDir
 
+    check_threads(threads)  # at the door, before a resumed run's config is read
     cfg, run, saved_threads = train_config(given, train_run, RunDir(run_dir))
     if saved_threads is not None and not was_given(ctx, "threads"):
         threads = saved_threads  # results depend on the thread count: resume with the run's own
@@ -175,6 +180,7 @@ def export_command(ctx: typer.Context, given: dict) -> None:
     from uges_cli.commands.export import export_policy
 
     cfg = ExportConfig(**given)
+    cfg.validate()
     path = export_policy(Path(cfg.target), cfg.format, out=cfg.out, step=cfg.checkpoint, force=cfg.force)
     say(f"exported {cfg.target} as {cfg.format}")
     typer.echo(str(path))

@@ -40,7 +40,7 @@ def run_dir_param(default: Optional[str] = "runs/default", help: str = RUN_DIR_H
 
 
 def threads_option():
-    """``--threads``: torch's CPU threads."""
+    """``--threads``: torch's CPU threads (bounded by :func:`uges_cli.cli.support.set_torch_threads`)."""
     return typer.Option(1, "--threads", help=THREADS_HELP)
 
 

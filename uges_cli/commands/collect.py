@@ -39,6 +39,7 @@ from uges_cli.errors import UgesError
 from uges_cli.rollout.policies import COLLECT_POLICIES, check_policy_env, make_policy
 from uges_cli.rollout.core import SuccessRule, collect_episodes
 from uges_cli.run.run_dir import RunDir, default_author
+from uges_cli.storage.run_paths import relativize
 
 from uges_cli.config.collect import (  # noqa: E402  (the options live in uges_cli.config)
     KNOWN_REPORTS_SUCCESS, CollectConfig, ImportConfig)
@@ -111,7 +112,7 @@ def collect(
             budget, or no snapshot in the band.
     """
     cfg.validate()
-    _check_success_defined(cfg)
+    cfg.check_env()  # the env exists, takes the options and has the policy; --successful can count
     name = cfg.name or cfg.policy
     dest = run.dataset_path(name)
     run.prepare_to_write()  # a damaged manifest is refused before anything is collected
@@ -214,25 +215,6 @@ def collect(
     return CollectResult(dest, digest, stats, seconds, notes)
 
 
-def _check_success_defined(cfg: CollectConfig) -> None:
-    """``--successful N`` without ``--success-return`` on an env not known to report success: probe it.
-
-    A copy of the env is reset and stepped once (seeded, so nothing else changes)
-    and counts as reporting success when ``is_success`` is in either info; the
-    known envs were checked by ``cfg.validate()`` without making one.
-    """
-    if cfg.successful is None or cfg.success_return is not None or cfg.env in KNOWN_REPORTS_SUCCESS:
-        return
-    probe = make_env(cfg.env, **cfg.env_options)
-    try:
-        _, info = probe.reset(seed=0)
-        probe.action_space.seed(0)
-        step_info = {} if "is_success" in info else probe.step(probe.action_space.sample())[4]
-        cfg.check_success_defined(reports_success="is_success" in info or "is_success" in step_info)
-    finally:
-        probe.close()
-
-
 def _with_greedy(policy: Any, cfg: CollectConfig, prepared: Any, description: str, notes: list[str]) -> str:
     """Measure the Monolith SOA greedily, record it next to its epsilon-greedy score, and say so."""
     from uges_cli.rollout.policies import soa_greedy_scores
@@ -306,7 +288,9 @@ def import_dataset(
         raise UgesError(f"{src.path} holds no episodes; nothing to import")
     env, env_from = importing.env_for_check(reader, cfg.env, cfg.env_options)
     try:
-        importing.check_fits_env(reader, env)
+        # The copy's spaces: the env's where the dataset fits it through a lossless cast.
+        obs_space, act_space = importing.check_fits_env(reader, env)
+        cast = importing.casts(reader, obs_space, act_space)
         # The env the user named (or configured) is the one the copy is for; else the source's own.
         user_env = cfg.env is not None or bool(cfg.env_options)
         env_spec = env.spec if user_env and env is not None else importing.recorded_env_spec(reader)
@@ -322,7 +306,9 @@ def import_dataset(
         ref_min, ref_max = (refs.min_score, refs.max_score) if refs else (None, None)
         ref_from = refs.describe() if refs else None
     origin = {**src.describe(), **importing.source_fingerprint(src), "source_env_id": reader.env_id,
-              "env_checked_against": f"{env_id} ({env_from})" if env_from != "none" else "none"}
+              "env_checked_against": f"{env_id} ({env_from})" if env_from != "none" else "none",
+              **({"cast": cast} if cast else {})}
+    origin = relativize(origin, run.path)  # a source inside the run: relative to it (storage.run_paths)
     if on_start is not None:
         on_start(reader.total_episodes)
 
@@ -337,10 +323,12 @@ def import_dataset(
     digest, stats = write_dataset(
         dest,
         # Checked at the door: every episode, before it is written (the copy appears only if all pass).
-        checked(importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
-                reader.observation_space, reader.action_space, f"dataset {cfg.source}"),
-        observation_space=reader.observation_space,
-        action_space=reader.action_space,
+        checked(importing.cast_episodes(
+                    importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
+                    obs_space, act_space, cast),
+                obs_space, act_space, f"dataset {cfg.source}"),
+        observation_space=obs_space,
+        action_space=act_space,
         env_spec=env_spec,
         algorithm_name=str(meta.get("algorithm_name") or cfg.label),
         description=description,

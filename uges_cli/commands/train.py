@@ -47,8 +47,9 @@ from uges_cli.algos.probe import make_probe
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
-from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults
+from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults, checkpoint_config
 from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.storage.run_paths import run_relative
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.envs.make import make_env
@@ -81,6 +82,27 @@ class TrainResult:
 
 
 ProgressFn = Callable[[dict[str, Any]], None]
+
+
+def _check_resume_state(checkpoint: dict[str, Any], path: Path, hint: str) -> None:
+    """What a resume reads from a checkpoint besides its config, checked before anything is written.
+
+    Raises:
+        CheckpointError: the sampler state or the metrics in progress are not JSON objects,
+            or the random state is not a tensor; the checkpoint was not loaded.
+    """
+    for key in ("sampler", "metrics_pending"):
+        if key not in checkpoint and key == "metrics_pending":
+            continue
+        try:
+            ok = isinstance(json.loads(checkpoint[key]), dict)
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise CheckpointError(f"checkpoint {path} has an unreadable {key.replace('_', ' ')}; it was not "
+                                  f"loaded ({hint})")
+    if not isinstance(checkpoint.get("torch_rng"), torch.Tensor):
+        raise CheckpointError(f"checkpoint {path} has no random state; it was not loaded ({hint})")
 
 
 def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) -> TrainResult:
@@ -133,7 +155,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     out = run.train_dir(name)
     attempt["out"] = out
     resolved = asdict(cfg)
-    resolved["dataset_path"] = str(ds_path)
+    resolved["dataset_path"] = run_relative(ds_path, run.path)  # relative inside the run (storage.run_paths)
     resolved["dataset_hash"] = reader.content_hash
     resolved["env_id"] = env_spec.id
     resolved["env_options"] = dict(env_spec.kwargs)
@@ -163,10 +185,8 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
             raise UgesError(f"nothing to resume: {out} does not exist")
         hint = f"use --force to start training run {name} again"
         checkpoint = load_checkpoint(ckpt_path, map_location=cfg.device, hint=hint)
-        try:
-            saved = json.loads(checkpoint["config"])
-        except (TypeError, ValueError):
-            raise CheckpointError(f"checkpoint {ckpt_path} has an unreadable config; it was not loaded ({hint})") from None
+        saved = checkpoint_config(checkpoint, ckpt_path, hint)  # a JSON object of the right types
+        _check_resume_state(checkpoint, ckpt_path, hint)
         diff = changed(saved, resolved, training_run_ignores(saved.get("sampler")))
         if diff:
             raise UgesError(f"cannot resume {out}: the config differs in {', '.join(diff)}")

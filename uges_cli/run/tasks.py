@@ -29,8 +29,10 @@ from typing import Any, Callable
 
 from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
 from uges_cli.commands.train import TrainConfig, train
+from uges_cli.config.train import read_training_config
 from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.report.metrics_log import read_metrics
 from uges_cli.rollout.evaluation import success_text
 from uges_cli.run.current import DATASET_IGNORES, changed, describe, json_round_trip, training_run_ignores
 from uges_cli.run.run_dir import RunDir
@@ -147,10 +149,9 @@ def train_status(run: RunDir, cfg: TrainConfig) -> tuple[str, int]:
     cfg_path = out / "config.json"
     if cfg_path.exists():
         try:
-            saved = json.loads(cfg_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise UgesError(f"{cfg_path} is not readable JSON ({type(exc).__name__}); "
-                            f"remove {out} to train that cell again") from None
+            saved = read_training_config(cfg_path)  # a JSON object of the right types (storage.textfiles)
+        except UgesError as exc:
+            raise UgesError(f"{exc}; remove {out} to train that cell again") from None
         # Options left to the learner's default (None, algo "auto") are resolved in config.json,
         # which also records what the run derived (the dataset's hash, the env): only what is wanted counts.
         want = {k: v for k, v in json_round_trip(asdict(cfg)).items()
@@ -195,16 +196,11 @@ def _check_matched_target(run: RunDir, cfg: TrainConfig, saved: dict[str, Any], 
 
 
 def _has_eval_at(path: Path, step: int) -> bool:
+    """Whether the metrics log has the evaluation at ``step``; a damaged log is an error naming it
+    (a cut last line is not damage: :func:`uges_cli.report.metrics_log.read_metrics`)."""
     if not path.exists():
         return False
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(r, dict) and r.get("kind") == "eval" and r.get("step") == step:
-            return True
-    return False
+    return any(r["kind"] == "eval" and r["step"] == step for r in read_metrics(path, required=True))
 
 
 # --------------------------------------------------------------------------- running a cell

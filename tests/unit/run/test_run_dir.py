@@ -55,7 +55,7 @@ def test_run_places_refuse_escaping_names(tmp_path):
 @pytest.mark.parametrize("content", [b"{not json", b"\x89PNG\r\n\x1a\n\x00", b"[1, 2]", b'{"entries": 3}'])
 def test_prepare_to_write_refuses_a_damaged_manifest_before_writing(tmp_path, content):
     (tmp_path / "manifest.json").write_bytes(content)
-    with pytest.raises(UgesError, match="manifest.json is not") as info:
+    with pytest.raises(UgesError, match=r"manifest \S*manifest\.json( is | holds |: )") as info:
         RunDir(tmp_path).prepare_to_write()
     assert "\n" not in str(info.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]
