@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
-import pytest
 from typer.testing import CliRunner
 
 from uges_cli.cli import app

@@ -97,12 +97,12 @@ from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION,
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
 from uges_cli.storage.checkpoints import atomic_torch_save, torch_load
-from uges_cli.storage.textfiles import check_fields, read_jsonl
+from uges_cli.storage.textfiles import check_fields, keep_jsonl_records
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
-from uges_cli.storage.atomic import atomic_write_json, atomic_write_text, to_json
+from uges_cli.storage.atomic import atomic_write_json, to_json
 from uges_cli.rollout.core import episode_seed
 
 TRAINING_FORMAT = "uges-soa-training"
@@ -466,23 +466,13 @@ def train_soa(cfg: SOAConfig, agent_dir: Path | str,
 
 def _trim_metrics(path: Path, step: int) -> None:
     """Keep the metrics lines up to ``step`` (those the resumed state has seen); none for a fresh start."""
-    if not path.exists():
-        return
-    keep = []
-    if step > 0:
-        # Checked whole first (binary, not UTF-8, a damaged line: one error naming it, nothing
-        # rewritten); a last line cut by the interruption is dropped.
-        records = iter(read_jsonl(path, "SOA metrics log"))
-        for line in path.read_bytes().decode("utf-8").splitlines():
-            if not line.strip():
-                continue
-            rec = next(records, None)
-            if rec is None:
-                break
-            at = rec.get("at_step", rec.get("step", 0))
-            if isinstance(at, (int, float)) and not isinstance(at, bool) and at <= step:
-                keep.append(line)
-    atomic_write_text(path, "".join(line + "\n" for line in keep))
+    if path.exists():
+        keep_jsonl_records(path, lambda rec: step > 0 and _number(rec.get("at_step", rec.get("step", 0))) <= step,
+                           "SOA metrics log")
+
+
+def _number(x: Any) -> float:
+    return x if isinstance(x, (int, float)) and not isinstance(x, bool) else math.inf
 
 
 def _budget_message(trainer: _SOATrainer, cfg: SOAConfig, resumed_over: bool = False) -> str:

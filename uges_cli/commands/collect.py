@@ -42,7 +42,7 @@ from uges_cli.run.run_dir import RunDir, default_author
 from uges_cli.storage.run_paths import relativize
 
 from uges_cli.config.collect import (  # noqa: E402  (the options live in uges_cli.config)
-    KNOWN_REPORTS_SUCCESS, CollectConfig, ImportConfig)
+    CollectConfig, ImportConfig)
 
 
 @dataclass

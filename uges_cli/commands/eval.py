@@ -36,7 +36,7 @@ from uges_cli.storage.run_paths import relativize, resolve_in_run
 from uges_cli.rollout.video import check_writable, record_episode, video_path
 from uges_cli.run.run_dir import EVAL, TRAIN, RunDir
 
-from uges_cli.config.eval import VIDEO_SUFFIXES, EvalConfig  # noqa: E402
+from uges_cli.config.eval import EvalConfig  # noqa: E402
 
 
 @dataclass

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -34,7 +34,6 @@ import numpy as np
 from uges_cli.data.episodes import Episode
 from uges_cli.data.validate import check_episode
 from uges_cli.data.dataset_stats import DatasetStats
-from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.data.minari_read import DatasetReader, open_dataset
 from uges_cli.data.minari_write import write_dataset
 from uges_cli.storage.run_paths import resolve_in_run, run_relative
@@ -46,7 +45,6 @@ from uges_cli.data.mixing import (
     mix_size,
     parse_ratio,
     select_episodes,
-    sweep_name,
 )
 from uges_cli.config.mix import MixConfig
 from uges_cli.errors import UgesError, UsageError

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 from typing import Any
 
 from uges_cli.config.schema import (MAX_ACTION_SAMPLES, MAX_BATCH, MAX_CRITICS, MAX_EVAL_EPISODES, MAX_LAYERS,
                                     MAX_LOSS_ELEMENTS, MAX_PARAMETERS, MAX_QUANTILES, MAX_SEED, MAX_STEPS,
                                     MAX_WIDTH, MAX_WINDOW, check_bounds, flag_of, option)
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.storage.checkpoints import CheckpointError
+from uges_cli.storage.textfiles import check_fields, read_json_object
 
 ALGOS = ("auto", "discrete-cql", "cql-sac")
 #: Options that only one learner reads (a non-default value for the other is an error).
@@ -364,8 +368,6 @@ def read_training_config(path: Path) -> dict[str, Any]:
     Raises:
         UgesError: one line naming the file and what is wrong; the file was not used.
     """
-    from uges_cli.storage.textfiles import read_json_object
-
     return check_training_config(read_json_object(path, "training config"), path, "training config")
 
 
@@ -375,8 +377,6 @@ def check_training_config(saved: dict[str, Any], path: Path, what: str) -> dict[
     Raises:
         UgesError: one line naming ``path``, the key and what it holds instead.
     """
-    from uges_cli.storage.textfiles import check_fields
-
     types = {f.name: _json_types(f.type) for f in fields(TrainConfig)}
     return check_fields(saved, path, what, **{k: t for k, t in types.items() if t is not None},
                         env_id=str, env_options=dict, dataset_hash=str, dataset_path=str, torch_threads=int)
@@ -389,10 +389,6 @@ def checkpoint_config(state: dict[str, Any], path: Path, hint: str = "") -> dict
         CheckpointError: the config is not a JSON object of the right types, or the step is
             not a whole number; the checkpoint was not loaded.
     """
-    import json
-
-    from uges_cli.storage.checkpoints import CheckpointError
-
     tail = f"; it was not loaded ({hint})" if hint else "; it was not loaded"
     raw = state.get("config")
     try:

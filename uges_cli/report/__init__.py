@@ -12,6 +12,7 @@
 Nothing here imports typer or the commands; only ``figures`` and ``verdicts`` need matplotlib.
 """
 
-from uges_cli.report.groups import METRICS, Report, ReportOptions, RunRecord, build_report, parse_formats
+from uges_cli.config.report import METRICS, ReportOptions, parse_formats
+from uges_cli.report.groups import Report, RunRecord, build_report
 
 __all__ = ["METRICS", "Report", "ReportOptions", "RunRecord", "build_report", "parse_formats"]

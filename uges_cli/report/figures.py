@@ -29,7 +29,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-from uges_cli.report.groups import METRIC_LABELS, GroupSummary, Report, data_label
+from uges_cli.config.report import METRIC_LABELS
+from uges_cli.report.groups import GroupSummary, Report, data_label
 
 #: Pixels per inch of the PNGs (a 8 x 4.8 in figure is 1000 x 600 pixels).
 DPI = 125

@@ -33,14 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from uges_cli.config.report import (  # declared with the other commands' options
-    FIGURE_FORMATS,
-    MATCH_SCORES,
-    METRIC_LABELS,
-    METRICS,
-    ReportOptions,
-    parse_formats,
-)
+from uges_cli.config.report import METRICS, ReportOptions  # declared with the other commands' options
 from uges_cli.errors import UsageError
 from uges_cli.report import stats
 from uges_cli.report.stats import Estimate, align_curves, area_under_curve, bootstrap_band, bootstrap_mean_ci

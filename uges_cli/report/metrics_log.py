@@ -8,8 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from uges_cli.storage.atomic import atomic_write_text
-from uges_cli.storage.textfiles import UnreadableFile, json_type, read_jsonl
+from uges_cli.storage.textfiles import UnreadableFile, json_type, keep_jsonl_records, read_jsonl
 
 
 class MetricsLog:
@@ -28,17 +27,8 @@ class MetricsLog:
         """
         if not self.path.exists():
             return
-        records = iter(read_metrics(self.path, required=True))  # checked whole before anything changes
-        keep = []
-        for line in self.path.read_bytes().decode("utf-8").splitlines():
-            if not line.strip():
-                continue
-            rec = next(records, None)
-            if rec is None:
-                break  # the last line, cut by the interruption
-            if rec["step"] <= step:
-                keep.append(line)  # as written: the resumed log is byte for byte the uninterrupted one
-        atomic_write_text(self.path, "".join(k + "\n" for k in keep))
+        read_metrics(self.path, required=True)  # every record checked (a step of the right type) before any change
+        keep_jsonl_records(self.path, lambda rec: rec["step"] <= step, "metrics log")
 
     def record_at(self, kind: str, step: int) -> dict[str, Any] | None:
         """The last ``kind`` record at ``step``, or None when there is none."""

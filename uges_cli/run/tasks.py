@@ -19,7 +19,6 @@ which process made it or when.
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import time

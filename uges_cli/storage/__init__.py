@@ -7,7 +7,9 @@
   read-only or forbidden destination.
 * ``temps``: temporary names that carry their writer, and the removal of those
   whose writer died.
-* ``textfiles``: reading JSON, JSONL and text files with one-line errors.
+* ``textfiles``: reading JSON, JSONL and text files, checked for type and
+  encoding, with one-line errors; rewriting a log up to a step.
+* ``run_paths``: paths a run records about itself, relative to the run directory.
 * ``checkpoints``: reading torch files safely (``weights_only``) with one-line
   errors, and writing them atomically.
 * ``names``: the rule for names that become paths, so none can lead outside its folder.
@@ -50,9 +52,19 @@ from uges_cli.storage.space import (
     reserve_space,
     write_failure,
 )
+from uges_cli.storage.run_paths import relativize, resolve_in_run, run_relative
 from uges_cli.storage.shared import check_token, storage_token
 from uges_cli.storage.temps import clean_stale_temps
-from uges_cli.storage.textfiles import UnreadableFile, read_json, read_jsonl, read_text
+from uges_cli.storage.textfiles import (
+    UnreadableFile,
+    check_fields,
+    json_type,
+    keep_jsonl_records,
+    read_json,
+    read_json_object,
+    read_jsonl,
+    read_text,
+)
 
 __all__ = [
     # atomic
@@ -90,6 +102,10 @@ __all__ = [
     "release_reserve",
     "reserve_space",
     "write_failure",
+    # run_paths
+    "relativize",
+    "resolve_in_run",
+    "run_relative",
     # shared
     "check_token",
     "storage_token",
@@ -97,7 +113,11 @@ __all__ = [
     "clean_stale_temps",
     # textfiles
     "UnreadableFile",
+    "check_fields",
+    "json_type",
+    "keep_jsonl_records",
     "read_json",
+    "read_json_object",
     "read_jsonl",
     "read_text",
 ]

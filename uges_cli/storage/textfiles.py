@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from uges_cli.errors import UgesError
+from uges_cli.storage.atomic import atomic_write_text
 
 
 class UnreadableFile(UgesError):
@@ -135,3 +136,25 @@ def read_jsonl(path: Path, what: str = "log", drop_cut_last_line: bool = True) -
             ) from None
         records.append(rec)
     return records
+
+
+def keep_jsonl_records(path: Path, keep: Callable[[dict[str, Any]], bool], what: str = "log") -> None:
+    """Rewrite ``path`` (atomically) with the records for which ``keep`` holds, each line as written.
+
+    A resumed writer drops what it logged past its checkpoint this way, so that
+    its log is byte for byte the log of a run that was never stopped. The file
+    is checked whole first (:func:`read_jsonl`: damage is an error naming it,
+    and nothing is rewritten); a last line cut by the interruption is dropped.
+    """
+    path = Path(path)
+    records = iter(read_jsonl(path, what))
+    kept = []
+    for line in path.read_bytes().decode("utf-8").splitlines():
+        if not line.strip():
+            continue
+        rec = next(records, None)
+        if rec is None:
+            break  # the last line, cut by the interruption
+        if keep(rec):
+            kept.append(line)
+    atomic_write_text(path, "".join(line + "\n" for line in kept))
