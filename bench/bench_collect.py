@@ -21,8 +21,8 @@ import numpy as np
 import uges_cli  # noqa: F401
 from uges_cli.data.minari_write import write_dataset
 from uges_cli.envs.make import make_env
-from uges_cli.rollout.policies import RandomPolicy
 from uges_cli.rollout.core import SuccessRule, collect_episodes, episode_seed
+from uges_cli.rollout.policies import RandomPolicy
 
 
 def bare(env, steps: int) -> float:

@@ -25,16 +25,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_collect import bare  # noqa: E402  (same folder: run as python bench/bench_collect_soa.py)
 
 import uges_cli  # noqa: F401
 from uges_cli.agents.qrdqn_agent import load_agent
 from uges_cli.agents.qrdqn_online import SOAConfig, train_soa
 from uges_cli.data.minari_write import write_dataset
 from uges_cli.envs.make import make_env
-from uges_cli.rollout.policies import make_policy
 from uges_cli.rollout.core import SuccessRule, collect_episodes
-
-from bench_collect import bare  # noqa: E402  (same folder: run as python bench/bench_collect_soa.py)
+from uges_cli.rollout.policies import make_policy
 
 
 def _take(gen, steps: int):

@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 import uges_cli
-
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.data.replay import ReplayData
 

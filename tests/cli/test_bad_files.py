@@ -206,6 +206,7 @@ def test_a_damaged_recipe_is_one_line_naming_it(tmp_path, damage, suffix):
 def test_a_json_recipe_is_read_as_json(tmp_path):
     """A recipe may be JSON (.json) as well as TOML: the same tables."""
     import json
+
     import tomllib
 
     data = tomllib.loads(SMOKE.read_text())

@@ -6,11 +6,11 @@ import pygame
 import pytest
 from typer.testing import CliRunner
 
-from uges_cli.rollout import teleop
 from uges_cli.cli import app
 from uges_cli.data.minari_read import open_dataset
 from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, RIGHT
 from uges_cli.envs.monolith_expert import expert_action
+from uges_cli.rollout import teleop
 
 runner = CliRunner()
 ACTION_KEYS = {LEFT: pygame.K_LEFT, RIGHT: pygame.K_RIGHT, FORWARD: pygame.K_UP, BACKWARD: pygame.K_DOWN}
@@ -129,10 +129,9 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
     import time
 
     import gymnasium as gym
+    from system_tools import require_tool
 
     from uges_cli.rollout.core import episode_seed
-
-    from system_tools import require_tool
 
     require_tool("xdotool", "xdotool")  # skipped without it here, failed in CI
     # The keys: the scripted expert's actions from the first start pose of --seed 4.

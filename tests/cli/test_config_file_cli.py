@@ -11,9 +11,9 @@ import pytest
 from typer.testing import CliRunner
 
 import uges_cli.commands.collect as collect_mod
+import uges_cli.commands.export as export_mod
 import uges_cli.commands.info as info_mod
 import uges_cli.commands.report as report_mod
-import uges_cli.commands.export as export_mod
 from uges_cli.cli import app
 from uges_cli.config import CollectConfig, ImportConfig, ReportOptions
 from uges_cli.errors import UgesError

@@ -13,13 +13,12 @@ from pathlib import Path
 
 import pytest
 import typer
+from option_cases import bounded, number_kind
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.config import CollectCommand, EvalConfig, ExportConfig, MixConfig, ReportCommand, TrainConfig
 from uges_cli.config.schema import flag_of, meta_of
-
-from option_cases import bounded, number_kind
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 HUGE = str(10**12)

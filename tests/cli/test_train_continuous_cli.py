@@ -10,9 +10,9 @@ from typer.testing import CliRunner
 
 from uges_cli.cli import app
 from uges_cli.commands.train import TrainConfig, train
-from uges_cli.report.metrics_log import read_metrics
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_write import write_dataset
+from uges_cli.report.metrics_log import read_metrics
 from uges_cli.run.run_dir import RunDir
 
 runner = CliRunner()

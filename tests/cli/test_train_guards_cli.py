@@ -6,8 +6,8 @@ import os
 import numpy as np
 import pytest
 import torch
-from run_compare import tensors
 from conftest import make_episode, write_synthetic
+from run_compare import tensors
 from typer.testing import CliRunner
 
 from uges_cli.cli import app

@@ -11,8 +11,8 @@ import numpy as np
 from uges_cli.commands.collect import CollectConfig, collect
 from uges_cli.commands.mix import MixConfig, mix
 from uges_cli.commands.train import TrainConfig, train
-from uges_cli.report.metrics_log import read_metrics
 from uges_cli.data.minari_write import write_dataset
+from uges_cli.report.metrics_log import read_metrics
 from uges_cli.rollout.core import SuccessRule, collect_episodes
 from uges_cli.run.run_dir import RunDir
 

@@ -24,9 +24,9 @@ from typer.testing import CliRunner
 from uges_cli.cli import app
 from uges_cli.commands.run import run_recipe
 from uges_cli.run.executors import ProcessExecutor, make_executor
-from uges_cli.run.tasks import worker_label
 from uges_cli.run.recipes import load_recipe
 from uges_cli.run.run_dir import RunDir
+from uges_cli.run.tasks import worker_label
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 #: A checkpoint at every log line, so that a cell killed mid-training has one to resume from.

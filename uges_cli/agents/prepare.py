@@ -19,9 +19,9 @@ from uges_cli.agents.qrdqn_agent import AGENT_FILE, agent_file, env_facts, load_
 from uges_cli.agents.sac_agent import AGENT_JSON, DEFAULT_TOLERANCE, Reference, load_sac_agent
 from uges_cli.config.collect import DEFAULT_TARGET, CollectConfig
 from uges_cli.errors import UgesError
+from uges_cli.run.run_dir import RunDir
 from uges_cli.storage.atomic import file_sha256
 from uges_cli.storage.run_paths import run_relative
-from uges_cli.run.run_dir import RunDir
 
 
 @dataclass

@@ -19,10 +19,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.storage.checkpoints import torch_load
-from uges_cli.storage.textfiles import check_fields, read_json_object
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.errors import UgesError
+from uges_cli.storage.checkpoints import torch_load
+from uges_cli.storage.textfiles import check_fields, read_json_object
 
 AGENT_FORMAT = "uges-soa-agent"
 AGENT_VERSION = 1

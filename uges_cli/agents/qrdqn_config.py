@@ -14,7 +14,6 @@ from uges_cli.algos.cql import DiscreteCQLConfig
 from uges_cli.envs.reference import reference_scores
 from uges_cli.errors import UgesError, UsageError
 
-
 # --------------------------------------------------------------------------- config
 
 

@@ -91,19 +91,19 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.nets.kernels.allocator import keep_freed_memory
 from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
-from uges_cli.storage.checkpoints import atomic_torch_save, torch_load
-from uges_cli.storage.textfiles import check_fields, keep_jsonl_records
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.nets.kernels.allocator import keep_freed_memory
+from uges_cli.rollout.core import episode_seed
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
 from uges_cli.storage.atomic import atomic_write_json, to_json
-from uges_cli.rollout.core import episode_seed
+from uges_cli.storage.checkpoints import atomic_torch_save, torch_load
+from uges_cli.storage.textfiles import check_fields, keep_jsonl_records
 
 TRAINING_FORMAT = "uges-soa-training"
 TRAINING_FILE = "training.pt"

@@ -29,12 +29,12 @@ import numpy as np
 import torch
 
 from uges_cli.agents.online import first_confirmed
-from uges_cli.storage.checkpoints import torch_load
-from uges_cli.storage.textfiles import check_fields, read_json_object
 from uges_cli.algos.cql_sac import policy_from_state
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
 from uges_cli.storage.atomic import atomic_write_json, to_json
+from uges_cli.storage.checkpoints import torch_load
+from uges_cli.storage.textfiles import check_fields, read_json_object
 
 AGENT_FORMAT = "uges-sac-agent"
 AGENT_VERSION = 1

@@ -57,14 +57,25 @@ import torch
 
 from uges_cli.agents.online import OnlineTrainer, torch_threads
 from uges_cli.agents.replay import ReplayBuffer
-from uges_cli.agents.sac_agent import (AGENT_FORMAT, AGENT_JSON, AGENT_VERSION, CONFIRM_SEED, SNAPSHOT_FORMAT,
-                                       SACAgent, env_id_of, load_sac_agent, plain, resolve_reference, space_facts)
-from uges_cli.storage.checkpoints import atomic_torch_save
+from uges_cli.agents.sac_agent import (
+    AGENT_FORMAT,
+    AGENT_JSON,
+    AGENT_VERSION,
+    CONFIRM_SEED,
+    SNAPSHOT_FORMAT,
+    SACAgent,
+    env_id_of,
+    load_sac_agent,
+    plain,
+    resolve_reference,
+    space_facts,
+)
 from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
 from uges_cli.storage.atomic import atomic_dir, atomic_write_json
+from uges_cli.storage.checkpoints import atomic_torch_save
 
 SNAPSHOTS_DIR = "snapshots"
 #: Base seed of training episodes (apart from collection seeds, which start at 0).

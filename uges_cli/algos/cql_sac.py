@@ -52,8 +52,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uges_cli.nets.kernels.chunked import chunked_ensemble_mlp, default_chunk_rows
 from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor
+from uges_cli.nets.kernels.chunked import chunked_ensemble_mlp, default_chunk_rows
 from uges_cli.nets.kernels.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
 from uges_cli.nets.sigma import ensemble_sigma
 

@@ -28,10 +28,10 @@ def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[
     """
     import torch
 
+    from uges_cli.cli.grid_progress import GridProgress, print_recipe_outcome, print_recipe_plan
     from uges_cli.commands.run import run_recipe
     from uges_cli.errors import UgesError
     from uges_cli.run.executors import make_executor
-    from uges_cli.cli.grid_progress import GridProgress, print_recipe_outcome, print_recipe_plan
     from uges_cli.run.run_dir import RunDir
 
     check_jobs(jobs)  # bounded at the door, like --threads (set_torch_threads)

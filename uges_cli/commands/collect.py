@@ -30,19 +30,17 @@ import gymnasium as gym
 
 from uges_cli.agents.online import torch_threads
 from uges_cli.agents.prepare import prepare_agent
+from uges_cli.config.collect import CollectConfig, ImportConfig  # noqa: E402  (the options live in uges_cli.config)
 from uges_cli.data.dataset_stats import DatasetStats
 from uges_cli.data.minari_write import write_dataset
 from uges_cli.data.validate import checked
 from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import reference_scores
 from uges_cli.errors import UgesError
-from uges_cli.rollout.policies import COLLECT_POLICIES, check_policy_env, make_policy
 from uges_cli.rollout.core import SuccessRule, collect_episodes
+from uges_cli.rollout.policies import COLLECT_POLICIES, check_policy_env, make_policy
 from uges_cli.run.run_dir import RunDir, default_author
 from uges_cli.storage.run_paths import relativize
-
-from uges_cli.config.collect import (  # noqa: E402  (the options live in uges_cli.config)
-    CollectConfig, ImportConfig)
 
 
 @dataclass

@@ -28,15 +28,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint  # noqa: F401  (re-exported)
+from uges_cli.config.eval import EvalConfig  # noqa: E402
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_STARTS, EvalResult, evaluate, read_eval_result
-from uges_cli.storage.atomic import atomic_write_json, refuse_existing
-from uges_cli.storage.run_paths import relativize, resolve_in_run
 from uges_cli.rollout.video import check_writable, record_episode, video_path
 from uges_cli.run.run_dir import EVAL, TRAIN, RunDir
-
-from uges_cli.config.eval import EvalConfig  # noqa: E402
+from uges_cli.storage.atomic import atomic_write_json, refuse_existing
+from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint  # noqa: F401  (re-exported)
+from uges_cli.storage.run_paths import relativize, resolve_in_run
 
 
 @dataclass
@@ -168,9 +167,9 @@ def _training_refs(ck: Checkpoint, saved: dict[str, Any], env_id: str):
     A dataset that is gone leaves the env's own references; one that is there but
     unreadable is an error rather than a silent change of scale.
     """
-    from uges_cli.report.scoring import dataset_reference_scores
     from uges_cli.data.minari_read import open_dataset
     from uges_cli.envs.reference import reference_scores
+    from uges_cli.report.scoring import dataset_reference_scores
 
     stored = str(saved.get("dataset_path", ""))
     recorded = resolve_in_run(stored, ck.run_dir) if stored else Path("")  # relative: inside the run

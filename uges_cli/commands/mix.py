@@ -31,12 +31,11 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from uges_cli.data.episodes import Episode
-from uges_cli.data.validate import check_episode
+from uges_cli.config.mix import MixConfig
 from uges_cli.data.dataset_stats import DatasetStats
+from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_read import DatasetReader, open_dataset
 from uges_cli.data.minari_write import write_dataset
-from uges_cli.storage.run_paths import resolve_in_run, run_relative
 from uges_cli.data.mixing import (
     DEFAULT_RATIO,
     MixSize,
@@ -46,10 +45,11 @@ from uges_cli.data.mixing import (
     parse_ratio,
     select_episodes,
 )
-from uges_cli.config.mix import MixConfig
+from uges_cli.data.validate import check_episode
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.storage.atomic import to_json
 from uges_cli.run.run_dir import RunDir, default_author, resolve_dataset
+from uges_cli.storage.atomic import to_json
+from uges_cli.storage.run_paths import resolve_in_run, run_relative
 
 
 @dataclass

@@ -34,14 +34,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-from uges_cli.storage.atomic import atomic_dir, to_json
-from uges_cli.storage.run_paths import run_relative
-from uges_cli.report.figures import report_figures, save_figure
 from uges_cli.config.report import METRICS, ReportOptions, parse_formats
+from uges_cli.report.figures import report_figures, save_figure
 from uges_cli.report.groups import Report, build_report, finite_json
 from uges_cli.report.runs import REPORT_DIR, default_out, load_runs
 from uges_cli.report.text import csv_text, headline, regenerate_command, score_rows, summary_md
 from uges_cli.report.verdicts import build_section, profiles_figure, timing_figure
+from uges_cli.storage.atomic import atomic_dir, to_json
+from uges_cli.storage.run_paths import run_relative
 
 
 @dataclass

@@ -51,8 +51,16 @@ from uges_cli.run.executors import Executor, InProcessExecutor
 from uges_cli.run.graph import TaskGraph, matched_run, waves
 from uges_cli.run.recipes import Recipe
 from uges_cli.run.run_dir import RunDir
-from uges_cli.run.tasks import (CellMessage, CellOutcome, CellTask, DatasetTask, complete_outcome, dataset_status,
-                                run_task, train_status)
+from uges_cli.run.tasks import (
+    CellMessage,
+    CellOutcome,
+    CellTask,
+    DatasetTask,
+    complete_outcome,
+    dataset_status,
+    run_task,
+    train_status,
+)
 from uges_cli.storage.atomic import atomic_write_json
 from uges_cli.storage.shared import storage_token
 

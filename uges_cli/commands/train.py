@@ -41,29 +41,28 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from uges_cli.nets.kernels.allocator import keep_freed_memory
 from uges_cli.algos.factory import make_learner
 from uges_cli.algos.probe import make_probe
+from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults, checkpoint_config
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData
-from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults, checkpoint_config
-from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
-from uges_cli.storage.run_paths import run_relative
-from uges_cli.errors import DiskError, UgesError, UsageError
-from uges_cli.rollout.evaluation import evaluate
 from uges_cli.envs.make import make_env
-from uges_cli.storage.atomic import atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree
-from uges_cli.storage.space import write_failure
+from uges_cli.errors import DiskError, UgesError, UsageError
+from uges_cli.nets.kernels.allocator import keep_freed_memory
 from uges_cli.report.loggers import check_available as check_loggers, open_loggers
-from uges_cli.report.metrics_log import MetricsLog, median_steps_per_s, read_metrics
-from uges_cli.report.metrics_log import first_eval as first_eval_in
+from uges_cli.report.metrics_log import MetricsLog, first_eval as first_eval_in, median_steps_per_s, read_metrics
 from uges_cli.report.scoring import dataset_reference_scores
+from uges_cli.rollout.evaluation import evaluate
 from uges_cli.run.current import changed, training_run_ignores
 from uges_cli.run.run_dir import TRAIN, RunDir, resolve_dataset
 from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED
 from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
 from uges_cli.sampling.setup import build_sampler, matched_values, threshold_of
+from uges_cli.storage.atomic import atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree
+from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
+from uges_cli.storage.run_paths import run_relative
+from uges_cli.storage.space import write_failure
 
 CHECKPOINT_FORMAT = 1
 #: Per-learner values of the options left at None (the learners' own defaults).

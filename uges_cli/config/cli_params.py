@@ -18,8 +18,8 @@ from typing import Any, Callable, Optional, Union, get_args, get_origin, get_typ
 
 import typer
 
-from uges_cli.errors import UsageError
 from uges_cli.config.schema import UNSET, check_table, default_of, flag_of, meta_of, read_table_file
+from uges_cli.errors import UsageError
 
 CONFIG_HELP = ("Read options from this JSON or TOML file (keys: the option names with _ for -, e.g. "
                "n_critics); options given on the command line override it.")

@@ -9,7 +9,6 @@ from typing import Sequence
 from uges_cli.config.schema import MAX_BOOT, MAX_EPISODES, MAX_SEED, check_bounds, option
 from uges_cli.errors import UsageError
 
-
 #: Metrics a report can plot: name -> the field of an eval record.
 METRICS = {"return": "return_mean", "success": "success_rate", "normalized": "normalized_score"}
 #: How each metric is named on axes and in the summary.

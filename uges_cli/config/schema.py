@@ -14,16 +14,15 @@ from __future__ import annotations
 import copy
 import json
 import math
-import tomllib
 import types
 from dataclasses import MISSING, Field, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Union, get_args, get_origin, get_type_hints
 
+import tomllib
 from pydantic import TypeAdapter, ValidationError
 
 from uges_cli.errors import UgesError, UsageError
-
 
 #: ``OptionMeta.cli_default`` when the command line takes the field's own default.
 UNSET: Any = type("Unset", (), {"__repr__": lambda self: "UNSET"})()

@@ -8,9 +8,23 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from uges_cli.config.schema import (MAX_ACTION_SAMPLES, MAX_BATCH, MAX_CRITICS, MAX_EVAL_EPISODES, MAX_LAYERS,
-                                    MAX_LOSS_ELEMENTS, MAX_PARAMETERS, MAX_QUANTILES, MAX_SEED, MAX_STEPS,
-                                    MAX_WIDTH, MAX_WINDOW, check_bounds, flag_of, option)
+from uges_cli.config.schema import (
+    MAX_ACTION_SAMPLES,
+    MAX_BATCH,
+    MAX_CRITICS,
+    MAX_EVAL_EPISODES,
+    MAX_LAYERS,
+    MAX_LOSS_ELEMENTS,
+    MAX_PARAMETERS,
+    MAX_QUANTILES,
+    MAX_SEED,
+    MAX_STEPS,
+    MAX_WIDTH,
+    MAX_WINDOW,
+    check_bounds,
+    flag_of,
+    option,
+)
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.checkpoints import CheckpointError
 from uges_cli.storage.textfiles import check_fields, read_json_object

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uges_cli.data.validate import check_all, check_transitions
 from uges_cli.data.minari_read import open_dataset
 from uges_cli.data.transitions import Transitions, flatten, read_flat_of
+from uges_cli.data.validate import check_all, check_transitions
 
 EXPERT_SOURCES = ("human", "scripted", "expert")
 SOA_SOURCES = ("soa",)

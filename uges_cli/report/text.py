@@ -10,10 +10,9 @@ from dataclasses import fields
 from pathlib import Path, PurePath
 from typing import Any, Sequence
 
-from uges_cli.config.report import ReportOptions, parse_formats
+from uges_cli.config.report import METRIC_LABELS, ReportOptions, parse_formats
 from uges_cli.config.schema import default_of, flag_of, meta_of
 from uges_cli.report import stats
-from uges_cli.config.report import METRIC_LABELS
 from uges_cli.report.groups import Report
 
 #: Figure formats a markdown viewer shows inline, in order of preference.

@@ -15,8 +15,8 @@ not started: it fails with a line naming that input (a rerun makes both).
 
 from __future__ import annotations
 
-from dataclasses import replace
 import heapq
+from dataclasses import replace
 from typing import Any, Callable, Sequence
 
 from uges_cli.errors import UsageError

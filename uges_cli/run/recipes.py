@@ -29,16 +29,26 @@ value is read as a TOML value, and as a plain string when it is not one.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import tomllib
+
 from uges_cli.config import CollectConfig, MixConfig, ReportOptions, TrainConfig
 from uges_cli.config.collect import MONOLITH_ID
-from uges_cli.config.schema import (MAX_CELLS, MAX_EVAL_EPISODES, MAX_LIST, MAX_SEED, apply_overrides, check_bounds,
-                                    check_table, option, parse_value)
+from uges_cli.config.schema import (
+    MAX_CELLS,
+    MAX_EVAL_EPISODES,
+    MAX_LIST,
+    MAX_SEED,
+    apply_overrides,
+    check_bounds,
+    check_table,
+    option,
+    parse_value,
+)
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.names import check_name
 

@@ -34,8 +34,14 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Iterator
 
-from uges_cli.data.minari_ids import (base_name, dataset_id_for, find_in_minari_root, is_dataset_dir,
-                                      minari_local_path, version_of)
+from uges_cli.data.minari_ids import (
+    base_name,
+    dataset_id_for,
+    find_in_minari_root,
+    is_dataset_dir,
+    minari_local_path,
+    version_of,
+)
 from uges_cli.errors import UgesError
 from uges_cli.storage.atomic import atomic_write_json
 from uges_cli.storage.names import check_name, safe_child

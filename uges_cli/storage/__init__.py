@@ -42,6 +42,8 @@ from uges_cli.storage.checkpoints import (
     torch_load,
 )
 from uges_cli.storage.names import MAX_NAME, NAME_RULE, check_name, name_problem, safe_child
+from uges_cli.storage.run_paths import relativize, resolve_in_run, run_relative
+from uges_cli.storage.shared import check_token, storage_token
 from uges_cli.storage.space import (
     WRITE_FAILURES,
     disk_error,
@@ -52,8 +54,6 @@ from uges_cli.storage.space import (
     reserve_space,
     write_failure,
 )
-from uges_cli.storage.run_paths import relativize, resolve_in_run, run_relative
-from uges_cli.storage.shared import check_token, storage_token
 from uges_cli.storage.temps import clean_stale_temps
 from uges_cli.storage.textfiles import (
     UnreadableFile,

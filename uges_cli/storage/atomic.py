@@ -31,7 +31,6 @@ from uges_cli.errors import DiskError, UgesError
 from uges_cli.storage.space import WRITE_FAILURES, disk_error, free_bytes
 from uges_cli.storage.temps import WRITER_LOCK, hold_lock, is_locked, temp_prefix
 
-
 # --------------------------------------------------------------------------- atomic writes
 
 

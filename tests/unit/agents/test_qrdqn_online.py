@@ -13,9 +13,9 @@ from uges_cli.agents.qrdqn_online import CONFIG_FILE, TRAINING_FILE, LinearEpsil
 from uges_cli.agents.replay import ReplayBuffer
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.rollout.core import SuccessRule, collect_episodes
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.rollout.policies import RandomPolicy, SOAPolicy, make_policy
-from uges_cli.rollout.core import SuccessRule, collect_episodes
 
 ENV = "uges/Monolith-v0"
 #: Fixed test evaluation set, apart from the training's own evaluation seeds.
@@ -266,8 +266,8 @@ def test_same_seed_gives_a_byte_identical_agent_file(tmp_path):
 def test_an_older_agent_file_with_its_timings_inside_still_loads(tmp_path):
     from uges_cli.agents.prepare import prepare_soa_agent
     from uges_cli.config.collect import CollectConfig
-    from uges_cli.storage.atomic import file_sha256
     from uges_cli.run.run_dir import RunDir
+    from uges_cli.storage.atomic import file_sha256
 
     new = tmp_path / "new"
     train_soa(_quick_config(), new)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from uges_cli.commands import export
 from uges_cli.algos.factory import make_learner
+from uges_cli.commands import export
 from uges_cli.config.train import TrainConfig
 from uges_cli.errors import UgesError, UsageError
 

@@ -9,8 +9,8 @@ from typer.testing import CliRunner
 import uges_cli.commands.train as train_mod
 from uges_cli.cli import app
 from uges_cli.config import CollectConfig, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportOptions, TrainConfig
-from uges_cli.config.collect import CollectCommand
 from uges_cli.config.cli_params import config_params
+from uges_cli.config.collect import CollectCommand
 from uges_cli.config.schema import meta_of
 from uges_cli.errors import UgesError
 

@@ -15,10 +15,18 @@ from pathlib import Path
 import pytest
 from option_cases import bounded, counts, number_kind
 
-from uges_cli.config import CollectCommand, CollectConfig, EvalConfig, ExportConfig, MixConfig, ReportOptions, TrainConfig
+from uges_cli.config import (
+    CollectCommand,
+    CollectConfig,
+    EvalConfig,
+    ExportConfig,
+    MixConfig,
+    ReportOptions,
+    TrainConfig,
+)
 from uges_cli.config.schema import flag_of, meta_of
 from uges_cli.errors import UsageError
-from uges_cli.run.recipes import (COLLECT_MANAGED, MIX_MANAGED, TRAIN_MANAGED, EvalSection, TrainMatrix, load_recipe)
+from uges_cli.run.recipes import COLLECT_MANAGED, MIX_MANAGED, TRAIN_MANAGED, EvalSection, TrainMatrix, load_recipe
 
 SMOKE = Path(__file__).resolve().parents[3] / "recipes" / "smoke.toml"
 CLASSES = [CollectConfig, CollectCommand, MixConfig, TrainConfig, EvalConfig, ReportOptions, ExportConfig,

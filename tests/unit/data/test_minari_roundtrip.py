@@ -5,11 +5,10 @@ import os
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import make_episode, write_synthetic  # noqa: E402  (tests/ is on sys.path via its conftest)
 
 from uges_cli.data.minari_read import open_dataset
 from uges_cli.errors import UgesError
-
-from conftest import make_episode, write_synthetic  # noqa: E402  (tests/ is on sys.path via its conftest)
 
 
 @pytest.fixture
@@ -130,12 +129,11 @@ def test_arrow_without_pyarrow_is_one_line(minari_root, monkeypatch):
 
 
 def test_info_mix_and_train_find_datasets_in_the_minari_root(minari_root, rng, tmp_path):
+    import minari
     from typer.testing import CliRunner
 
     from uges_cli.cli import app
     from uges_cli.run.run_dir import RunDir, resolve_dataset
-
-    import minari
 
     two_uges_datasets(minari_root, rng)
     minari.combine_datasets([minari.load_dataset("random-v0"), minari.load_dataset("scripted-v0")],

@@ -5,8 +5,8 @@ import pytest
 from uges_cli.envs import MONOLITH_ID
 from uges_cli.envs.make import make_env
 from uges_cli.envs.reference import REFERENCE_SCORES, reference_scores
-from uges_cli.rollout.policies import make_policy
 from uges_cli.rollout.core import SuccessRule, collect_episodes
+from uges_cli.rollout.policies import make_policy
 
 
 @pytest.mark.parametrize("env_id", sorted(REFERENCE_SCORES))

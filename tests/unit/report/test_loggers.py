@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from uges_cli.report import loggers
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.report import loggers
 
 TRAIN = {"kind": "train", "step": 10, "loss": 1.5, "td_loss": 1.0, "cql_loss": 0.5, "q_mean": 0.2, "sigma": 0.03,
          "expert_share": 0.25, "eps": float("nan"), "steps_per_s": 40.0}

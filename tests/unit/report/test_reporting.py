@@ -11,8 +11,7 @@ import pytest
 
 from uges_cli.commands.report import report
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.report import ReportOptions, RunRecord, build_report, parse_formats
-from uges_cli.report import stats
+from uges_cli.report import ReportOptions, RunRecord, build_report, parse_formats, stats
 from uges_cli.report.runs import load_runs, read_jsonl
 from uges_cli.report.stats import align_curves, area_under_curve, bootstrap_band, common_grid
 from uges_cli.report.text import headline

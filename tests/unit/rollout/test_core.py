@@ -5,9 +5,9 @@ import pytest
 
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError
+from uges_cli.rollout.core import SuccessRule, TooFewSuccesses, collect_episodes, episode_seed
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.rollout.policies import RandomPolicy
-from uges_cli.rollout.core import SuccessRule, TooFewSuccesses, collect_episodes, episode_seed
 
 ENV = "uges/Monolith-v0"
 

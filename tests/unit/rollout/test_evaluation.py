@@ -6,9 +6,9 @@ from types import SimpleNamespace
 
 from uges_cli.cli.support import err
 from uges_cli.cli.views import TrainProgress, print_evaluated, print_trained
+from uges_cli.rollout.core import SuccessRule
 from uges_cli.rollout.evaluation import evaluate, success_rate_of, success_text
 from uges_cli.storage.atomic import to_json
-from uges_cli.rollout.core import SuccessRule
 
 DENSE = ("HalfCheetah-v5", {"max_episode_steps": 5})
 

@@ -10,10 +10,10 @@ import numpy as np
 import pygame
 import pytest
 
-from uges_cli.rollout import teleop
 from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, RIGHT
 from uges_cli.envs.monolith_expert import expert_action
 from uges_cli.errors import UgesError
+from uges_cli.rollout import teleop
 from uges_cli.rollout.core import episode_seed
 
 ACTION_KEYS = {LEFT: pygame.K_LEFT, RIGHT: pygame.K_RIGHT, FORWARD: pygame.K_UP, BACKWARD: pygame.K_DOWN}

@@ -6,9 +6,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from uges_cli.rollout import video
 from uges_cli.envs.monolith import FORWARD, LEFT
 from uges_cli.errors import UgesError, UsageError
+from uges_cli.rollout import video
 from uges_cli.rollout.core import BatchFunction, run_episodes
 
 needs_mp4 = pytest.mark.skipif(importlib.util.find_spec("imageio_ffmpeg") is None,

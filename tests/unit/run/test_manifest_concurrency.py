@@ -4,8 +4,8 @@ import json
 import multiprocessing
 import threading
 
-from uges_cli.storage.shared import check_token, storage_token
 from uges_cli.run.run_dir import RunDir
+from uges_cli.storage.shared import check_token, storage_token
 
 PER_WRITER = 8
 

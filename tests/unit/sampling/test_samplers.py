@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from uges_cli.errors import UsageError
-from uges_cli.sampling import SAMPLERS, Threshold, Uncertainty, UgesSampler, make_sampler, return_weights
+from uges_cli.sampling import SAMPLERS, Threshold, UgesSampler, Uncertainty, make_sampler, return_weights
 
 SOA = np.arange(0, 100)
 EXPERT = np.arange(100, 120)

@@ -10,7 +10,7 @@ the longest run of expert batches.
 import numpy as np
 import pytest
 
-from uges_cli.sampling import Threshold, Uncertainty, UgesSampler
+from uges_cli.sampling import Threshold, UgesSampler, Uncertainty
 from uges_cli.sampling.decisions import timing_stats
 
 SOA = np.arange(0, 1000)

@@ -6,8 +6,8 @@ import torch
 
 import uges_cli.nets.kernels.chunked as chunked
 from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
-from uges_cli.nets.kernels.chunked import chunked_ensemble_mlp, default_chunk_rows
 from uges_cli.nets.ensemble import VectorizedMLP
+from uges_cli.nets.kernels.chunked import chunked_ensemble_mlp, default_chunk_rows
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

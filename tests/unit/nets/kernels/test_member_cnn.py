@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from uges_cli.nets.kernels import member_cnn as member_cnn_module
 from uges_cli.nets.encoders import ConvEncoder, make_encoder
+from uges_cli.nets.kernels import member_cnn as member_cnn_module
 from uges_cli.nets.kernels.member_cnn import member_cnn, member_cnn_available
 
 # 48x48: space-to-depth and a 1x1 last layer; 2x100x100: space-to-depth only;
