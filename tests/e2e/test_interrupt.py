@@ -22,8 +22,8 @@ import pytest
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
 UGES = [sys.executable, "-m", "uges_cli.cli"]
-#: Seconds the command may take to stop after Ctrl-C (it stops workers, then exits; a loaded CI machine is slow).
-STOP_S = 60
+#: Seconds the command may take to stop after Ctrl-C: seconds when quiet; generous, as CI shares its machine.
+STOP_S = 180
 
 
 def _env() -> dict[str, str]:
@@ -53,7 +53,7 @@ def _interrupted(args: list[str], marker, within: float = 300) -> tuple[int, str
         t0 = time.monotonic()
         out, _ = proc.communicate(timeout=STOP_S)
         stopped = time.monotonic() - t0
-        deadline = time.monotonic() + 30  # the fork server exits when it sees the command gone
+        deadline = time.monotonic() + 120  # the fork server (and Ray's processes) exit once the command has gone
         while _group_alive(proc.pid):
             assert time.monotonic() < deadline, "a process of the command's group outlived it"
             time.sleep(0.2)

@@ -41,7 +41,7 @@ def test_a_folder_has_one_writer_and_a_dead_one_does_not_block(tmp_path):
     """)
     proc = subprocess.Popen([sys.executable, "-c", script])
     try:
-        for _ in range(300):
+        for _ in range(6000):  # up to 5 min: a loaded machine starts Python (and imports uges) slowly
             if ready.exists():
                 break
             time.sleep(0.05)

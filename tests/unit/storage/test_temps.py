@@ -82,7 +82,7 @@ def test_live_writer_is_never_touched(tmp_path):
     """)
     proc = subprocess.Popen([sys.executable, "-c", script])
     try:
-        for _ in range(300):
+        for _ in range(6000):  # up to 5 min: a loaded machine starts Python (and imports uges) slowly
             if ready.exists():
                 break
             time.sleep(0.05)
