@@ -18,14 +18,15 @@ import torch
 
 
 def clean(x, root, volatile, drop_rates: bool = False):
-    """``x`` without the keys in ``volatile`` (and ``*_per_s`` rates if asked), ``root`` written as <RUN>."""
+    """``x`` without the keys in ``volatile`` (and ``*_per_s`` rates if asked), paths in ``root`` relative to it."""
     if isinstance(x, dict):
         return {k: clean(v, root, volatile, drop_rates) for k, v in x.items()
                 if k not in volatile and not (drop_rates and k.endswith("_per_s"))}
     if isinstance(x, list):
         return [clean(v, root, volatile, drop_rates) for v in x]
     if isinstance(x, str):
-        return x.replace(str(root), "<RUN>")
+        # A path inside the run, absolute (as older releases wrote it) or relative to the run: the same path.
+        return x.replace(str(root), "<RUN>").removeprefix("<RUN>/")
     return x
 
 
