@@ -1,11 +1,8 @@
 """Atomic writes: a folder has one writer at a time, and --force removes only inside the run directory."""
 
-import subprocess
-import sys
-import textwrap
-import time
 
 import pytest
+from child_process import holding
 
 from uges_cli.errors import UgesError
 from uges_cli.storage.atomic import exclusive_folder, folder_in_use, safe_rmtree
@@ -31,27 +28,19 @@ def test_safe_rmtree_refuses_outside_root(tmp_path):
 
 def test_a_folder_has_one_writer_and_a_dead_one_does_not_block(tmp_path):
     ready = tmp_path / "ready"
-    script = textwrap.dedent(f"""
+    script = f"""
         import time
         from pathlib import Path
         from uges_cli.storage.atomic import exclusive_folder
         with exclusive_folder(Path({str(tmp_path)!r}), "training run"):
             Path({str(ready)!r}).write_text("1")
-            time.sleep(60)
-    """)
-    proc = subprocess.Popen([sys.executable, "-c", script])
-    try:
-        for _ in range(6000):  # up to 5 min: a loaded machine starts Python (and imports uges) slowly
-            if ready.exists():
-                break
-            time.sleep(0.05)
+            time.sleep(600)
+    """
+    with holding(script, ready):
         assert folder_in_use(tmp_path)
         with pytest.raises(UgesError, match="is being written by another uges process"):
             with exclusive_folder(tmp_path, "training run"):
                 pass
-    finally:
-        proc.kill()
-        proc.wait()
     assert not folder_in_use(tmp_path)
     with exclusive_folder(tmp_path, "training run"):
         assert folder_in_use(tmp_path)  # flock is per open file: even our own second look sees it held

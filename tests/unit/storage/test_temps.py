@@ -5,9 +5,9 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import pytest
+from child_process import holding
 
 from uges_cli.storage import temps
 from uges_cli.storage.atomic import atomic_dir, atomic_write_text
@@ -71,28 +71,19 @@ def test_ten_kills_leave_nothing_after_one_clean(tmp_path):
 
 def test_live_writer_is_never_touched(tmp_path):
     ready = tmp_path / "ready"
-    script = textwrap.dedent(f"""
+    script = f"""
         import time
         from pathlib import Path
         from uges_cli.storage.atomic import atomic_dir
         with atomic_dir(Path({str(tmp_path / 'datasets' / 'live-v0')!r}), what="dataset") as tmp:
             (tmp / "part").write_text("being written")
             Path({str(ready)!r}).write_text("1")
-            time.sleep(60)
-    """)
-    proc = subprocess.Popen([sys.executable, "-c", script])
-    try:
-        for _ in range(6000):  # up to 5 min: a loaded machine starts Python (and imports uges) slowly
-            if ready.exists():
-                break
-            time.sleep(0.05)
-        assert ready.exists()
+            time.sleep(600)
+    """
+    with holding(script, ready):
         assert clean_stale_temps(tmp_path) == []
         (temp,) = list((tmp_path / "datasets").iterdir())
         assert (temp / "part").read_text() == "being written"
-    finally:
-        proc.kill()
-        proc.wait()
     assert len(clean_stale_temps(tmp_path)) == 1
     assert list((tmp_path / "datasets").iterdir()) == []
 
