@@ -62,7 +62,8 @@ def differences(a: Path, b: Path, drop_rates: bool = False) -> list[str]:
     """What differs between run directories ``a`` and ``b`` (empty: identical up to timings and paths).
 
     Compares every dataset array and attribute, every checkpoint tensor (exactly),
-    every metrics line, every JSON file but the manifest, and the report's CSV files;
+    every metrics line, every NumPy archive (the decisions), every JSON file but the manifest, and the
+    report's CSV files;
     ``drop_rates`` leaves out every ``*_per_s`` field (rates measured by another process).
     """
     problems = []
@@ -100,6 +101,12 @@ def differences(a: Path, b: Path, drop_rates: bool = False) -> list[str]:
             if clean(json.loads(fa.read_text()), a, VOLATILE, drop_rates) != clean(json.loads(fb.read_text()), b,
                                                                          VOLATILE, drop_rates):
                 problems.append(f"{rel}: differs")
+        elif fa.suffix == ".npz":
+            with np.load(fa) as za, np.load(fb) as zb:
+                if set(za.files) != set(zb.files) or any(
+                        za[k].dtype != zb[k].dtype or not np.array_equal(za[k], zb[k], equal_nan=za[k].dtype.kind == "f")
+                        for k in za.files):
+                    problems.append(f"{rel}: arrays differ")
         elif fa.suffix == ".csv" and fa.read_text() != fb.read_text():
             problems.append(f"{rel}: differs")
     extra = sorted(str(p.relative_to(b)) for p in b.rglob("*")

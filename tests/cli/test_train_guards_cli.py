@@ -46,12 +46,12 @@ def test_names_that_would_escape_are_refused_before_anything_is_written(run, nam
 
 
 def test_full_disk_at_a_checkpoint_leaves_nothing(run, monkeypatch):
-    import uges_cli.commands.train as train_mod
+    import uges_cli.commands.train_loop as loop_mod
 
     def full(path, write, what=None):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(train_mod, "atomic_save", full)
+    monkeypatch.setattr(loop_mod, "atomic_save", full)
     r = _train(run, "--name", "t")
     assert r.exit_code == 1
     assert _error(r) == "error: no space left on device while writing training run t; nothing was kept"

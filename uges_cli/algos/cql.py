@@ -42,7 +42,7 @@ from uges_cli.nets.ensemble import EnsembleQuantileCritic
 from uges_cli.nets.kernels.precision import PRECISIONS, resolve_compute_dtype
 from uges_cli.nets.sigma import ensemble_sigma
 
-__all__ = ["discrete_cql_penalty", "ensemble_sigma", "DiscreteCQLConfig", "DiscreteCQLLearner"]
+__all__ = ["discrete_cql_penalty", "member_losses", "ensemble_sigma", "DiscreteCQLConfig", "DiscreteCQLLearner"]
 
 
 def discrete_cql_penalty(q_all: Tensor, actions: Tensor, *, reduction: str = "mean") -> Tensor:
@@ -64,6 +64,24 @@ def discrete_cql_penalty(q_all: Tensor, actions: Tensor, *, reduction: str = "me
     if reduction == "none":
         return per_sample
     raise ValueError(f"reduction must be 'mean', 'member' or 'none', got {reduction!r}")
+
+
+def member_losses(z_all: Tensor, target_z: Tensor, actions: Tensor, tau_hat: Tensor,
+                  kappa: float) -> tuple[Tensor, Tensor]:
+    """Each member's TD loss and CQL penalty, both batch means (train members by summing them).
+
+    Args:
+        z_all: ``[..., B, A, N]`` quantiles of every action (leading dims: members, or cells x members).
+        target_z: ``[..., B, N]`` target quantiles.
+        actions: int64 dataset actions, ``[B]`` or broadcastable to ``[..., B]``.
+        tau_hat: ``[N]`` quantile fractions; kappa: the Huber threshold.
+
+    Returns:
+        ``td [...]`` (quantile Huber loss) and ``cql [...]`` (``logsumexp_a Q - Q(s, a_data)``).
+    """
+    z_data = gather_action_quantiles(z_all, actions)  # [..., B, N]
+    td = quantile_huber_loss(z_data, target_z, tau_hat, kappa, reduction="none").mean(dim=-1)
+    return td, discrete_cql_penalty(q_values(z_all), actions, reduction="member")
 
 
 @dataclass
@@ -197,17 +215,9 @@ class DiscreteCQLLearner:
         z_all = self._take_probed(obs)
         if z_all is None:
             z_all = self.critic(obs)  # [M, B, A, N]
-        z_data = gather_action_quantiles(z_all, actions)  # [M, B, N]
-        td = quantile_huber_loss(z_data, target_z, self.tau_hat, cfg.kappa,
-                                 reduction="none").mean(dim=-1)  # [M]
-        q_all = q_values(z_all)  # [M, B, A]
-        if cfg.alpha > 0:
-            cql = discrete_cql_penalty(q_all, actions, reduction="member")  # [M]
-            loss = (td + cfg.alpha * cql).sum()
-        else:
-            with torch.no_grad():  # still reported, not trained on
-                cql = discrete_cql_penalty(q_all, actions, reduction="member")
-            loss = td.sum()
+        td, cql = member_losses(z_all, target_z, actions, self.tau_hat, cfg.kappa)  # [M] each
+        # (with alpha = 0 the penalty is still reported, not trained on)
+        loss = (td + cfg.alpha * cql).sum() if cfg.alpha > 0 else td.sum()
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -219,7 +229,7 @@ class DiscreteCQLLearner:
             self.sync_target()
 
         with torch.no_grad():
-            q_data = z_data.detach().mean(dim=-1)  # [M, B]
+            q_data = gather_action_quantiles(z_all.detach(), actions).mean(dim=-1)  # [M, B]
             td_m, cql_m = td.detach().mean(), cql.detach().mean()
             stats = torch.stack([td_m + cfg.alpha * cql_m, td_m, cql_m, q_data.mean(),
                                  ensemble_sigma(q_data).mean()]).tolist()  # one sync

@@ -29,6 +29,15 @@ def make_learner(cfg: Any, obs_shape: tuple[int, ...], action_space):
         obs_shape: shape of one observation.
         action_space: the dataset's action space.
     """
+    if cfg.algo == "bc":
+        from uges_cli.algos.bc import BCConfig, BehaviourCloning
+
+        if len(obs_shape) != 1:
+            raise UsageError(f"bc trains on state vectors; these observations have shape {obs_shape}")
+        bc = BCConfig(hidden_sizes=tuple(cfg.hidden), lr=cfg.lr, seed=cfg.seed, device=cfg.device)
+        if hasattr(action_space, "n"):
+            return BehaviourCloning(obs_shape[0], n_actions=int(action_space.n), config=bc)
+        return BehaviourCloning(obs_shape[0], low=action_space.low, high=action_space.high, config=bc)
     if cfg.algo == "discrete-cql":
         from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 

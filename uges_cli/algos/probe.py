@@ -20,13 +20,16 @@ from uges_cli.algos.qrdqn import gather_actions
 from uges_cli.sampling import Probe, Uncertainty
 
 
-def make_probe(learner, data) -> Probe:
+def make_probe(learner, data, keep_pass: bool = True) -> Probe:
     """A probe over ``data`` (:class:`~uges_cli.data.replay.ReplayData`) for a discrete-CQL or CQL-SAC learner.
 
     The probe returns the batch means of sigma (population std over the M members
-    of Q(s, a)) and of |ensemble-mean Q(s, a)|, as one host sync.
+    of Q(s, a)) and of |ensemble-mean Q(s, a)|, as one host sync. ``keep_pass=False``:
+    a discrete learner's forward pass is not kept for its next update (a learner
+    trained in a group, :mod:`uges_cli.algos.cql_group`, never reads it).
     """
     discrete = not torch.is_floating_point(data.actions)
+    q_of = getattr(learner, "probe_q_values", learner.q_values) if keep_pass else learner.q_values
 
     @torch.no_grad()
     def probe(idx: np.ndarray) -> Uncertainty:
@@ -34,7 +37,7 @@ def make_probe(learner, data) -> Probe:
         obs = data.observations[data.obs_index[i]]
         actions = data.actions[i]
         if discrete:
-            q_all = getattr(learner, "probe_q_values", learner.q_values)(obs)  # [M, B, A]
+            q_all = q_of(obs)  # [M, B, A]
             q = gather_actions(q_all, actions.long())  # [M, B]
         else:
             q = learner.q_values(obs, actions)  # [M, B]

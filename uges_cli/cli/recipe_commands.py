@@ -14,27 +14,48 @@ from typing import Optional
 import typer
 
 from uges_cli.cli import views
-from uges_cli.cli.support import check_jobs, handle_errors, set_torch_threads, state
-from uges_cli.cli.typer_app import RUN_DIR_HELP, address_option, app, executor_option, jobs_option, threads_option
+from uges_cli.cli.support import (
+    check_fuse,
+    check_jobs,
+    handle_errors,
+    set_torch_threads,
+    state,
+)
+from uges_cli.cli.typer_app import (
+    DEFAULT_FUSE,
+    RUN_DIR_HELP,
+    address_option,
+    app,
+    executor_option,
+    fuse_option,
+    jobs_option,
+    threads_option,
+)
 
 
 def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[str], jobs: int = 0,
-                     executor: str = "local", address: Optional[str] = None) -> None:
+                     executor: str = "local", address: Optional[str] = None, fuse: int = DEFAULT_FUSE) -> None:
     """Run a recipe with a line per step above one live view of the grid, then print the report.
 
     ``again``: the command line that continues the run after Ctrl-C, less ``--run-dir``.
-    ``jobs``, ``executor``, ``address``: where the cells run (:func:`uges_cli.run.executors.make_executor`).
+    ``jobs``, ``executor``, ``address``: where the cells run (:func:`uges_cli.run.executors.make_executor`);
+    ``fuse``: cells per batched ensemble.
     A failed cell is listed with its error after the others finish, and the command exits 1.
     """
     import torch
 
-    from uges_cli.cli.grid_progress import GridProgress, print_recipe_outcome, print_recipe_plan
+    from uges_cli.cli.grid_progress import (
+        GridProgress,
+        print_recipe_outcome,
+        print_recipe_plan,
+    )
     from uges_cli.commands.run import run_recipe
     from uges_cli.errors import UgesError
     from uges_cli.run.executors import make_executor
     from uges_cli.run.run_dir import RunDir
 
     check_jobs(jobs)  # bounded at the door, like --threads (set_torch_threads)
+    check_fuse(fuse)
     set_torch_threads(threads)
     cells = make_executor(executor, jobs, torch.get_num_threads(), address)  # threads 0: torch's default, made explicit
     run = RunDir(run_dir or Path("runs") / recipe.name)
@@ -42,7 +63,7 @@ def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[
     state["resume"] = shlex.join([*again, "--run-dir", str(run.path)] + (["--threads", str(threads)] if threads != 1 else []))
     with GridProgress(recipe.train_configs()) as progress:
         outcome = run_recipe(recipe, run, on_event=progress.on_event, on_train_progress=progress.on_train,
-                             executor=cells)
+                             executor=cells, fuse=fuse)
     print_recipe_outcome(outcome)
     if outcome.failures:
         raise UgesError(f"{len(outcome.failures)} of {outcome.cells} cells failed (listed above); the others "
@@ -66,6 +87,7 @@ def run_command(
     jobs: int = jobs_option(),
     executor: str = executor_option(),
     address: Optional[str] = address_option(),
+    fuse: int = fuse_option(),
 ) -> None:
     """Run a recipe end to end (collect, mix, train each sampler x seed, eval, report) into one run directory.
 
@@ -77,7 +99,7 @@ def run_command(
     from uges_cli.run.recipes import load_recipe
 
     _run_recipe_live(load_recipe(recipe, set_ or []), run_dir, threads, ["uges", "run", str(recipe), *_sets(set_)],
-                     jobs, executor, address)
+                     jobs, executor, address, fuse)
 
 
 @app.command()
@@ -89,6 +111,7 @@ def demo(
     jobs: int = jobs_option(),
     executor: str = executor_option(),
     address: Optional[str] = address_option(),
+    fuse: int = fuse_option(),
 ) -> None:
     """The smallest meaningful comparison, UGES against naive on Monolith, on the embedded recipe.
 
@@ -97,6 +120,7 @@ def demo(
     """
     from uges_cli.run.recipes import demo_recipe
 
-    _run_recipe_live(demo_recipe(set_ or []), run_dir, threads, ["uges", "demo", *_sets(set_)], jobs, executor, address)
+    _run_recipe_live(demo_recipe(set_ or []), run_dir, threads, ["uges", "demo", *_sets(set_)], jobs, executor, address,
+                     fuse)
 
 

@@ -161,6 +161,14 @@ def check_jobs(jobs: int) -> None:
         raise UsageError(f"--jobs must be at most {MAX_JOBS:,} (cells at a time), got {jobs:,}")
 
 
+def check_fuse(fuse: int) -> None:
+    """Refuse a --fuse below 1 or above what a process can hold."""
+    from uges_cli.config.schema import MAX_FUSE
+
+    if not 1 <= fuse <= MAX_FUSE:
+        raise UsageError(f"--fuse must be in [1, {MAX_FUSE:,}] (cells per batched ensemble), got {fuse:,}")
+
+
 def set_torch_threads(threads: int) -> None:
     """Apply --threads (0 keeps torch's default)."""
     check_threads(threads)

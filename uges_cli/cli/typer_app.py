@@ -50,9 +50,17 @@ def threads_param():
 
 
 # Where the cells of a recipe run: the same options on ``uges run`` and ``uges demo``.
+#: --fuse's default (bench/bench_fused.py measures the throughput by group size).
+DEFAULT_FUSE = 8
+
 def jobs_option():
     """``--jobs`` / ``-j``: cells at a time."""
     return typer.Option(0, "--jobs", "-j", help="Cells (a training run with its evaluation) at a time, in worker processes or Ray tasks (0 = as many as the cores hold at --threads each). Results are the same bit for bit whatever the count.")
+
+
+def fuse_option():
+    """``--fuse``: cells trained as one batched ensemble per process."""
+    return typer.Option(DEFAULT_FUSE, "--fuse", help="At most this many ready cells with the same network shapes train in one process as one batched ensemble (1 = each cell alone). A cell's files are the same bit for bit whatever the grouping.")
 
 
 def executor_option():

@@ -144,7 +144,7 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
         env.close()
     # Checkpoints from before continuous control record no algo: they are discrete.
     cfg.algo = saved.get("algo") or "discrete-cql"
-    if cfg.algo == "auto" or cfg.algo != algo_for(space):
+    if cfg.algo == "auto" or cfg.algo not in ("bc", algo_for(space)):  # behaviour cloning fits either space
         raise UgesError(f"{path} is a {cfg.algo} checkpoint, which cannot act in {env_id} ({space} actions)")
     learner = make_learner(cfg, obs_shape, space)
     try:

@@ -174,6 +174,8 @@ def load_policy_module(path: Path) -> LoadedPolicy:
     finally:
         env.close()
     cfg.algo = saved.get("algo") or "discrete-cql"  # checkpoints from before continuous control
+    if cfg.algo == "bc":
+        raise UgesError(f"{path} is a behaviour-cloning checkpoint; export writes CQL critics and actors only")
     if cfg.algo != algo_for(act_space):
         raise UgesError(f"{path} is a {cfg.algo} checkpoint, which cannot act in {env_id} ({act_space} actions)")
     # The exported graph computes in float32: bfloat16 convolutions are a training speed-up

@@ -48,16 +48,18 @@ from uges_cli.commands.report import ReportResult, report
 from uges_cli.commands.train import TrainConfig
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.run.executors import Executor, InProcessExecutor
-from uges_cli.run.graph import TaskGraph, matched_run, waves
+from uges_cli.run.graph import Grouping, TaskGraph, matched_run, waves
 from uges_cli.run.recipes import Recipe
 from uges_cli.run.run_dir import RunDir
 from uges_cli.run.tasks import (
+    CellGroup,
     CellMessage,
     CellOutcome,
     CellTask,
     DatasetTask,
     complete_outcome,
     dataset_status,
+    fuse_key,
     run_task,
     train_status,
 )
@@ -142,6 +144,7 @@ def run_recipe(
     on_event: EventFn | None = None,
     on_train_progress: TrainProgressFn | None = None,
     executor: Executor | None = None,
+    fuse: int = 1,
 ) -> RunOutcome:
     """Execute ``recipe`` into ``run``, skipping what is already complete (see the module docstring).
 
@@ -152,6 +155,9 @@ def run_recipe(
         on_train_progress: called with each training run's metrics records, in this thread.
         executor: runs the datasets and cells; default one after another in this
             process, at this process's torch thread count.
+        fuse: at most this many ready cells of the same network shapes train in one
+            process as one batched ensemble (``uges run --fuse``); 1: each cell alone.
+            A cell's files are the same either way.
 
     Returns:
         What was done; ``failures`` lists the cells that failed (then the report
@@ -193,7 +199,8 @@ def run_recipe(
                 on_message = _messages(plan, total, emit, on_train_progress)
                 graph = TaskGraph(plan.tasks, plan.deps, plan.cost,
                                   lambda task, failed: _blocked(plan, task, failed, total, emit),
-                                  in_order=executor.jobs == 1, fatal=[t.index for t in plan.datasets])
+                                  in_order=executor.jobs == 1, fatal=[t.index for t in plan.datasets],
+                                  grouping=Grouping(fuse_key, CellGroup, fuse, executor.jobs))
                 _finish_without_workers(plan, graph, on_message)
                 if not graph.done:
                     executor.run(graph, on_message)

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -43,6 +42,13 @@ import torch
 
 from uges_cli.algos.factory import make_learner
 from uges_cli.algos.probe import make_probe
+from uges_cli.commands.train_loop import (
+    CHECKPOINT_FORMAT,
+    TrainingRun,
+    partition,
+    train_runs,
+    trains_in_group,
+)
 from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults, checkpoint_config
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
@@ -50,21 +56,27 @@ from uges_cli.data.replay import ReplayData
 from uges_cli.envs.make import make_env
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.nets.kernels.allocator import keep_freed_memory
-from uges_cli.report.loggers import check_available as check_loggers, open_loggers
-from uges_cli.report.metrics_log import MetricsLog, first_eval as first_eval_in, median_steps_per_s, read_metrics
+from uges_cli.report.loggers import check_available as check_loggers
+from uges_cli.report.loggers import open_loggers
+from uges_cli.report.metrics_log import MetricsLog, median_steps_per_s, read_metrics
+from uges_cli.report.metrics_log import first_eval as first_eval_in
 from uges_cli.report.scoring import dataset_reference_scores
-from uges_cli.rollout.evaluation import evaluate
 from uges_cli.run.current import changed, training_run_ignores
 from uges_cli.run.run_dir import TRAIN, RunDir, resolve_dataset
 from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED
-from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
+from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE
+from uges_cli.sampling.decisions import DecisionLog
 from uges_cli.sampling.setup import build_sampler, matched_values, threshold_of
-from uges_cli.storage.atomic import atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree
+from uges_cli.storage.atomic import (
+    atomic_write_json,
+    exclusive_folder,
+    folder_in_use,
+    safe_rmtree,
+)
 from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.storage.run_paths import run_relative
 from uges_cli.storage.space import write_failure
 
-CHECKPOINT_FORMAT = 1
 #: Per-learner values of the options left at None (the learners' own defaults).
 ALGO_DEFAULTS: dict[str, dict[str, Any]] = {a: algo_defaults(a) for a in ALGOS if a != "auto"}
 
@@ -118,28 +130,73 @@ def train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None = None) 
             writes it, the resume does not match, or its checkpoint is unusable.
         DiskError: no room or no permission to write.
     """
-    attempt: dict[str, Any] = {}
-    try:
-        with contextlib.ExitStack() as stack:
-            attempt["stack"] = stack
-            return _train(cfg, run, on_progress, attempt)
-    except (OSError, RuntimeError, DiskError) as exc:
-        reason = write_failure(exc) or getattr(exc, "reason", None)
-        if reason is None:
-            raise
-        out, fresh = attempt.get("out"), attempt.get("fresh")
-        what = f"training run {out.name}" if out is not None else "training run"
-        if fresh is not None:
-            safe_rmtree(fresh, run.path / TRAIN)
-            raise DiskError(f"{reason} while writing {what}; nothing was kept") from None
-        if out is not None and (out / "last.pt").exists():  # resumed: what earlier runs made stays
-            raise DiskError(f"{reason} while writing {what}; it stays resumable from its last "
-                            f"complete checkpoint") from None
-        raise DiskError(f"{reason} while writing {what}; nothing was kept") from None
+    result = train_group([cfg], run, [on_progress])[0]
+    if isinstance(result, BaseException):
+        raise result
+    return result
 
 
-def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attempt: dict[str, Any]) -> TrainResult:
-    """The body of :func:`train`; records in ``attempt`` what a failed write must clean up."""
+def train_group(cfgs: list[TrainConfig], run: RunDir,
+                on_progress: list[ProgressFn | None] | None = None) -> list[TrainResult | Exception]:
+    """Train several runs of ``run`` at once, as one stacked ensemble where they are fusable.
+
+    Each run is prepared, checked and written exactly as :func:`train` does it alone,
+    and its files are the same as alone (:mod:`uges_cli.commands.train_loop`). A run
+    whose preparation fails fails by itself; a failure while training (a full disk)
+    ends every run of the group, each as :func:`train` would end it.
+
+    Returns:
+        Per config, its :class:`TrainResult` or the exception that ended it (raise it
+        to report it; unexpected exceptions keep their traceback).
+    """
+    progress = on_progress or [None] * len(cfgs)
+    attempts: list[dict[str, Any]] = [{} for _ in cfgs]
+    results: list[TrainResult | Exception | None] = [None] * len(cfgs)
+    prepared: list[tuple[int, TrainingRun]] = []
+    failure: Exception | None = None
+    with contextlib.ExitStack() as outer:
+        for i, cfg in enumerate(cfgs):
+            stack = outer.enter_context(contextlib.ExitStack())
+            attempts[i]["stack"] = stack
+            try:
+                prepared.append((i, _train(cfg, run, progress[i], attempts[i])))
+            except Exception as exc:
+                stack.close()  # its lock and envs go now, before its folder may be removed
+                results[i] = _ended_by(exc, run, attempts[i])
+        try:
+            for together in partition([r for _, r in prepared]):
+                train_runs(together)
+            for i, r in prepared:
+                results[i] = _result(r)
+        except Exception as exc:
+            failure = exc
+    if failure is not None:  # after every lock is released, so that a fresh run's folder can go
+        for i, _ in prepared:
+            results[i] = _ended_by(failure, run, attempts[i])
+    return results  # type: ignore[return-value]
+
+
+def _ended_by(exc: Exception, run: RunDir, attempt: dict[str, Any]) -> Exception:
+    """The error a run ends with: a write failure becomes a one-line DiskError (a run started
+    by this call is removed, a resumed one stays resumable); anything else is returned as it is."""
+    if not isinstance(exc, (OSError, RuntimeError, DiskError)):
+        return exc
+    reason = write_failure(exc) or getattr(exc, "reason", None)
+    if reason is None:
+        return exc
+    out, fresh = attempt.get("out"), attempt.get("fresh")
+    what = f"training run {out.name}" if out is not None else "training run"
+    if fresh is not None:
+        safe_rmtree(fresh, run.path / TRAIN)
+        return DiskError(f"{reason} while writing {what}; nothing was kept")
+    if out is not None and (out / "last.pt").exists():  # resumed: what earlier runs made stays
+        return DiskError(f"{reason} while writing {what}; it stays resumable from its last complete checkpoint")
+    return DiskError(f"{reason} while writing {what}; nothing was kept")
+
+
+def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attempt: dict[str, Any]) -> TrainingRun:
+    """A training run checked, created or loaded, ready to train; records in ``attempt`` what a failed write
+    must clean up and in ``attempt["stack"]`` what to release after training."""
     cfg.validate()
     check_loggers(cfg.loggers)  # a missing extra fails before anything is written
     ds_path = resolve_dataset(cfg.dataset, run)
@@ -216,7 +273,13 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         keep_freed_memory()
     torch.manual_seed(cfg.seed)
     learner = make_learner(cfg, tuple(data.observations.shape[1:]), reader.action_space)
-    probe = make_probe(learner, data) if sampler.needs_probe else None
+    grouped = trains_in_group(learner, cfg)
+    # A run that may train in a group draws from a torch generator of its own (its update
+    # draws nothing today; its checkpoints record that generator as a run alone records torch's).
+    torch_rng = torch.Generator().manual_seed(cfg.seed) if grouped else None
+    # (a grouped run's UGES sampler is probed by the group's own pass, train_loop._group_step;
+    # this probe serves probing samplers that draw no candidate ahead)
+    probe = make_probe(learner, data, keep_pass=not grouped) if sampler.needs_probe else None
     decisions = DecisionLog(out / DECISIONS_FILE, cfg.sampler, threshold_of(cfg).describe())
     log = MetricsLog(out / "metrics.jsonl")
     start = 0
@@ -224,7 +287,7 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     if checkpoint is not None:
         learner.load_state_dict(checkpoint["learner"])
         sampler.load_state_dict(json.loads(checkpoint["sampler"]))
-        torch.set_rng_state(checkpoint["torch_rng"])
+        (torch_rng.set_state if grouped else torch.set_rng_state)(checkpoint["torch_rng"])
         start = int(checkpoint["step"])
         log.truncate_after(start)
         decisions.resume_from(start)
@@ -241,90 +304,25 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         run.record("train", config=resolved, inputs={"dataset": str(ds_path), "content_hash": reader.content_hash},
                    outputs={"train_dir": str(out.relative_to(run.path))})
 
-    attempt["stack"].enter_context(exclusive_folder(out, "training run"))  # one writer per training run
+    stack = attempt["stack"]
+    stack.enter_context(exclusive_folder(out, "training run"))  # one writer per training run
     env_id, env_options = env_spec.id, dict(env_spec.kwargs)
     eval_envs = [make_env(env_id, **env_options) for _ in range(cfg.eval_episodes)]
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        return learner.act(torch.as_tensor(obs, device=cfg.device)).cpu().numpy()
-
-    refs = dataset_reference_scores(reader.metadata, env_id)
-
-    def run_eval(step: int) -> dict[str, Any]:
-        res = evaluate(act, env_id, env_options, cfg.eval_episodes, envs=eval_envs, refs=refs).to_dict()
-        rec = {"kind": "eval", "step": step, **res}
-        log.write(rec)
-        live.log(rec)
-        if on_progress:
-            on_progress(rec)
-        return rec
-
-    def save(step: int, pending: dict[str, Any]) -> None:
-        state = {
-            "format": CHECKPOINT_FORMAT,
-            "step": step,
-            "config": json.dumps(resolved),
-            "learner": learner.state_dict(),
-            "sampler": json.dumps(sampler.state_dict()),
-            "torch_rng": torch.get_rng_state(),
-            # The running sums of the metrics line in progress: a resume between two
-            # log steps writes the same averages as an uninterrupted run.
-            "metrics_pending": json.dumps(pending),
-        }
-        decisions.save()  # before last.pt, so that a resumable checkpoint always has its decisions
-        # The periodic checkpoint first, then last.pt: both complete or absent.
-        atomic_save(out / "checkpoints" / f"{step:07d}.pt", lambda tmp: torch.save(state, tmp))
-        atomic_save(ckpt_path, lambda tmp: torch.save(state, tmp))
-
-    first_eval = None
-    last_eval = final_eval_kept
+    stack.callback(lambda: [e.close() for e in eval_envs])
     live = open_loggers(cfg.loggers, out, run_name=name, config=resolved,
                         resume_step=start if checkpoint is not None else None)
-    try:
-        if start == 0:
-            first_eval = run_eval(0)
-        pending = json.loads(checkpoint.get("metrics_pending", "{}")) if checkpoint is not None else {}
-        acc: dict[str, float] = dict(pending.get("acc", {}))
-        acc_n = int(pending.get("n", 0))
-        share_sum = float(pending.get("share_sum", 0.0))
-        t_last = time.perf_counter()
-        steps_done_since = 0
-        for step in range(start + 1, cfg.steps + 1):
-            idx = sampler.next_batch(probe=probe)
-            share_sum += sampler.last_expert_share
-            decisions.append(step, sampler.last_expert_share, sampler.last_signal, sampler.last_eps)
-            metrics = learner.update(data.batch(idx))
-            sampler.observe(metrics["sigma"])
-            for k, v in metrics.items():
-                acc[k] = acc.get(k, 0.0) + float(v)
-            acc_n += 1
-            steps_done_since += 1
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                now = time.perf_counter()
-                dt = now - t_last
-                rec = {"kind": "train", "step": step, **{k: v / acc_n for k, v in acc.items()},
-                       "expert_share": share_sum / acc_n, **{k: v for k, v in sampler.metrics().items() if k != "expert_share"},
-                       "steps_per_s": steps_done_since / dt if dt > 0 else float("nan"),}
-                log.write(rec)
-                live.log(rec)
-                if on_progress:
-                    on_progress(rec)
-                acc, acc_n, share_sum, steps_done_since, t_last = {}, 0, 0.0, 0, time.perf_counter()
-            if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
-                last_eval = run_eval(step)
-                t_last = time.perf_counter()
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save(step, {"acc": acc, "n": acc_n, "share_sum": share_sum})
-                t_last = time.perf_counter()
-        last_eval = run_eval(cfg.steps) if start < cfg.steps or last_eval is None else last_eval
-    finally:
-        live.close()
-        for e in eval_envs:
-            e.close()
-    if first_eval is None:
-        first_eval = first_eval_in(out / "metrics.jsonl")
-    sps = median_steps_per_s(out / "metrics.jsonl")
-    return TrainResult(out, cfg.steps, last_eval, first_eval, sps)
+    stack.callback(live.close)
+    pending = json.loads(checkpoint.get("metrics_pending", "{}")) if checkpoint is not None else {}
+    return TrainingRun(cfg=cfg, name=name, out=out, resolved=resolved, data=data, sampler=sampler, learner=learner,
+                       probe=probe, decisions=decisions, log=log, live=live, eval_envs=eval_envs, env_id=env_id,
+                       env_options=env_options, refs=dataset_reference_scores(reader.metadata, env_id), start=start,
+                       on_progress=on_progress, pending=pending, final_eval_kept=final_eval_kept,
+                       torch_rng=torch_rng)
 
 
-__all__ = ["TrainConfig", "TrainResult", "train", "read_metrics", "ALGOS", "ALGO_DEFAULTS"]
+def _result(r: TrainingRun) -> TrainResult:
+    first = r.first_eval if r.first_eval is not None else first_eval_in(r.out / "metrics.jsonl")
+    return TrainResult(r.out, r.cfg.steps, r.last_eval, first, median_steps_per_s(r.out / "metrics.jsonl"))
+
+
+__all__ = ["TrainConfig", "TrainResult", "train", "train_group", "CHECKPOINT_FORMAT", "read_metrics", "ALGOS", "ALGO_DEFAULTS"]

@@ -126,6 +126,7 @@ MAX_ENVS = 1_024  # env copies stepped side by side
 MAX_LIST = 1_000  # values of a sweep or a train matrix's seeds
 MAX_THREADS = 1_024  # torch CPU threads
 MAX_JOBS = 256  # worker processes (cells at a time)
+MAX_FUSE = 1_024  # cells trained as one batched ensemble
 MAX_CELLS = 100_000  # training runs of one recipe (datasets x samplers x seeds)
 #: The most critic weights a training run may hold (``n_critics`` x the hidden layers), and
 #: elements of the QR-DQN loss per batch (batch x critics x quantiles^2): float32 in a few GB.

@@ -29,7 +29,23 @@ from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.checkpoints import CheckpointError
 from uges_cli.storage.textfiles import check_fields, read_json_object
 
-ALGOS = ("auto", "discrete-cql", "cql-sac")
+ALGOS = ("auto", "discrete-cql", "cql-sac", "bc")
+#: Learners without a Q-ensemble (nothing a UGES rule could read, no CQL options).
+NO_ENSEMBLE = ("bc",)
+
+
+def learner_label(algo: str | None, sampler: str) -> str:
+    """How runs are named and grouped: the sampler, or ``bc-<sampler>`` for behaviour cloning."""
+    return f"{algo}-{sampler}" if algo in NO_ENSEMBLE else sampler
+
+
+def split_learner_label(label: str) -> tuple[str | None, str]:
+    """A recipe's ``train.samplers`` entry -> ``(algo or None, sampler)``: ``bc-soa-only`` is behaviour
+    cloning of D_SOA; any other entry is a sampler of the recipe's learner."""
+    for algo in NO_ENSEMBLE:
+        if label.startswith(algo + "-"):
+            return algo, label[len(algo) + 1:]
+    return None, label
 #: Options that only one learner reads (a non-default value for the other is an error).
 DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
 CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction")
@@ -90,6 +106,10 @@ def algo_defaults(algo: str) -> dict[str, Any]:
         from uges_cli.algos.cql import DiscreteCQLConfig as D
 
         return {"batch_size": 32, "lr": D.lr, "alpha": D.alpha}
+    if algo == "bc":
+        from uges_cli.algos.bc import BCConfig
+
+        return {"batch_size": 32, "lr": BCConfig.lr, "alpha": 0.0}
     from uges_cli.algos.cql_sac import CQLSACConfig as C
 
     return {"batch_size": 256, "lr": C.critic_lr, "actor_lr": C.actor_lr, "alpha": C.conservative_weight}
@@ -104,7 +124,8 @@ class TrainConfig:
     """
 
     dataset: str = option("mix", help="Dataset: its name in --run-dir, its id, or a path.")
-    algo: str = option("auto", help="auto (from the dataset's actions) | discrete-cql (Discrete) | cql-sac (Box).")
+    algo: str = option("auto", help="auto (from the dataset's actions) | discrete-cql (Discrete) | cql-sac (Box) | "
+                                    "bc (behaviour cloning of what the sampler draws, either action space).")
     sampler: str = option(
         "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
                      "steps) | return-weighted (Hong et al. 2023, label-free).")
@@ -206,6 +227,9 @@ class TrainConfig:
         parse_expert_ratio(self.expert_ratio)
         if self.match not in SAMPLERS or self.match in ("shuffled",):
             raise UsageError(f"--match must name the sampler whose run is matched (e.g. uges), got {self.match!r}")
+        if self.algo in NO_ENSEMBLE and self.sampler in ("uges", "shuffled"):
+            raise UsageError(f"--algo {self.algo} has no Q-ensemble, so no uncertainty for --sampler {self.sampler}; "
+                             f"use naive, soa-only, expert-only or ratio")
         if self.sampler == "uges" and self.n_critics < 2:
             raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {self.n_critics} "
                              f"critic sigma is 0 on every batch")
@@ -248,6 +272,9 @@ class TrainConfig:
         """
         from uges_cli.algos.factory import algo_for
 
+        if self.algo in NO_ENSEMBLE:  # fits either action space; reads none of the critics' options
+            filled = {k: v for k, v in algo_defaults(self.algo).items() if getattr(self, k) is None}
+            return replace(self, **filled)
         algo = algo_for(action_space)
         if self.algo not in ("auto", algo):
             kind = "Discrete" if algo == "discrete-cql" else "continuous (Box)"
@@ -264,11 +291,14 @@ class TrainConfig:
 
     def run_name(self, dataset_name: str) -> str:
         # A namespaced dataset (monolith/expert) names a flat folder: monolith-expert-uges-s0.
-        return self.name or f"{dataset_name.replace('/', '-')}-{self.sampler}-s{self.seed}"
+        # Behaviour cloning's runs carry the learner in their name: bc-naive, bc-soa-only, ...
+        return self.name or f"{dataset_name.replace('/', '-')}-{learner_label(self.algo, self.sampler)}-s{self.seed}"
 
     def sibling_run_name(self, sampler: str, dataset_name: str) -> str:
-        """The run name of ``sampler``'s run on the same dataset and seed (what matched controls read)."""
-        return replace(self, sampler=sampler, name=None).run_name(dataset_name)
+        """The run name of ``sampler``'s run on the same dataset and seed (what matched controls read; a
+        behaviour-cloning control matches the CQL run, the only one with decisions)."""
+        algo = "auto" if self.algo in NO_ENSEMBLE else self.algo
+        return replace(self, sampler=sampler, name=None, algo=algo).run_name(dataset_name)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":

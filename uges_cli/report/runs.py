@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
+from uges_cli.config.train import learner_label
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
@@ -96,7 +97,7 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
         final_eval = read_eval_result(root / EVAL / f"{train_dir.name}.json")
     ref = meta.get("ref_max_score")
     record = RunRecord(
-        name=train_dir.name, path=str(train_dir), sampler=str(cfg.get("sampler", "?")),
+        name=train_dir.name, path=str(train_dir), sampler=learner_label(cfg.get("algo"), str(cfg.get("sampler", "?"))),
         seed=int(cfg.get("seed", 0)), dataset=ds_name, env_id=str(cfg["env_id"]),
         expert_trajectories=count("expert") if sources else None,
         soa_trajectories=count("soa") if sources else None,

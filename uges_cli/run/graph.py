@@ -11,13 +11,21 @@ to end), and among the ready ones the task with the longest chain of work
 behind it first (the critical path: a UGES run before the naive run of the
 same seed, because its controls wait for it). A task whose input failed is
 not started: it fails with a line naming that input (a rerun makes both).
+
+With a ``grouping`` (``uges run --fuse N``), a ready task with a group key comes
+out together with other ready tasks of the same key, as one group (cells trained
+as one batched ensemble, :mod:`uges_cli.algos.cql_group`): the highest-priority
+ones, at most N, and no more than the ready ones split evenly over the executor's
+slots, so that two workers get two halves rather than one a full group and the
+other the rest. The graph records each member's outcome as if it had run alone.
 """
 
 from __future__ import annotations
 
 import heapq
-from dataclasses import replace
-from typing import Any, Callable, Sequence
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Hashable, Sequence
 
 from uges_cli.errors import UsageError
 from uges_cli.sampling import parse_expert_ratio
@@ -71,6 +79,24 @@ def waves(configs: Sequence[Any]) -> list[list[int]]:
     return [[i for i in range(len(configs)) if depth[i] == d] for d in range(max(depth.values(), default=-1) + 1)]
 
 
+@dataclass(frozen=True)
+class Grouping:
+    """How ready tasks are handed out together.
+
+    Attributes:
+        key: a task's group key (tasks of one key may run as a group), None for a task that runs alone.
+        make: builds the group task from its members (highest priority first); the group's
+            ``.index`` is its first member's.
+        size: the most tasks in a group (1: no groups).
+        slots: tasks the executor runs at a time (the ready ones are split over them).
+    """
+
+    key: Callable[[Any], Hashable | None]
+    make: Callable[[list[Any]], Any]
+    size: int
+    slots: int = 1
+
+
 class TaskGraph:
     """The tasks of one run, with what each reads, handed out in priority order as they become ready.
 
@@ -85,10 +111,12 @@ class TaskGraph:
             the recipe's order).
         fatal: tasks whose failure stops the run (the datasets): then nothing more
             is handed out and nothing is blocked.
+        grouping: hand out ready tasks of one key together (see the module docstring).
     """
 
     def __init__(self, tasks: Sequence[Any], deps: dict[int, list[int]], cost: dict[int, float],
-                 blocked: Callable[[Any, str], Any], in_order: bool = False, fatal: Sequence[int] = ()):
+                 blocked: Callable[[Any, str], Any], in_order: bool = False, fatal: Sequence[int] = (),
+                 grouping: Grouping | None = None):
         self.tasks = {t.index: t for t in tasks}
         self.deps = {i: sorted(set(deps.get(i, ()))) for i in self.tasks}
         self.readers: dict[int, list[int]] = {i: [] for i in self.tasks}
@@ -107,6 +135,8 @@ class TaskGraph:
         self._key = {i: (i,) if in_order else (-prio[i], i) for i in self.tasks}
         self._ready = [self._key[i] for i, n in self._waiting_on.items() if n == 0]
         heapq.heapify(self._ready)
+        self._grouping = grouping if grouping is not None and grouping.size > 1 else None
+        self._groups: dict[int, list[Any]] = {}  # a group's index -> its members, while it runs
 
     def _reverse_topological(self) -> list[int]:
         order, seen = [], set()
@@ -140,17 +170,48 @@ class TaskGraph:
         return None
 
     def next_ready(self) -> Any | None:
-        """The ready task of highest priority (now counted as running), or None when none is ready."""
+        """The ready task of highest priority (now counted as running), or None when none is ready.
+
+        With a grouping, a group of ready tasks of that task's key instead (see the module docstring).
+        """
         while self._ready and not self.stopped:
             i = heapq.heappop(self._ready)[-1]
             if i in self.outcomes:  # finished without a worker (complete on disk) after it became ready
                 continue
             self.running.add(i)
-            return self.tasks[i]
+            key = self._grouping.key(self.tasks[i]) if self._grouping is not None else None
+            return self.tasks[i] if key is None else self._group_with(i, key)
         return None
 
+    def _group_with(self, first: int, key: Hashable) -> Any:
+        g = self._grouping
+        same = sorted(k for k in self._ready if k[-1] not in self.outcomes and g.key(self.tasks[k[-1]]) == key)
+        size = min(g.size, math.ceil((len(same) + 1) / max(1, g.slots)))
+        if size <= 1:
+            return self.tasks[first]
+        taken = {k[-1] for k in same[:size - 1]}
+        self._ready = [k for k in self._ready if k[-1] not in taken]
+        heapq.heapify(self._ready)
+        members = [self.tasks[first]] + [self.tasks[k[-1]] for k in same[:size - 1]]
+        self.running.update(taken)
+        self._groups[first] = members
+        return g.make(members)
+
     def finish(self, index: int, outcome: Any) -> None:
-        """Record a handed-out task's outcome (``.ok``); readers become ready, or blocked when it failed."""
+        """Record a handed-out task's outcome (``.ok``); readers become ready, or blocked when it failed.
+
+        For a group (``index`` its first member's): a list of its members' outcomes, or one
+        outcome that every member shares (its worker died).
+        """
+        members = self._groups.pop(index, None)
+        if members is None:
+            self._finish_one(index, outcome)
+            return
+        outcomes = outcome if isinstance(outcome, list) else [replace(outcome, cell=m.index) for m in members]
+        for member, out in zip(members, outcomes):
+            self._finish_one(member.index, out)
+
+    def _finish_one(self, index: int, outcome: Any) -> None:
         self.running.discard(index)
         self.outcomes[index] = outcome
         if not outcome.ok and index in self._fatal:

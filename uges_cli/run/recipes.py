@@ -49,6 +49,7 @@ from uges_cli.config.schema import (
     option,
     parse_value,
 )
+from uges_cli.config.train import split_learner_label
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.names import check_name
 
@@ -104,7 +105,8 @@ class TrainMatrix:
     """The train matrix inside ``[train]``: one training run per dataset x sampler x seed.
 
     Attributes:
-        samplers: ``naive``, ``uges``, ``soa-only``, ``expert-only``, ``ratio``.
+        samplers: ``naive``, ``uges``, ``soa-only``, ``expert-only``, ``ratio``, ...; ``bc-<sampler>``
+            (e.g. ``bc-soa-only``) trains behaviour cloning on what that sampler draws.
         seeds: training seeds.
         datasets: datasets to train on; default every ``[mix]`` output.
     """
@@ -193,9 +195,12 @@ class Recipe:
             pairs = [[(ds, s) for s in self.matrix.seeds] for ds in self.dataset_names()]
         out = []
         for group in pairs:
-            for sampler in self.matrix.samplers:
+            for entry in self.matrix.samplers:
+                algo, sampler = split_learner_label(entry)  # bc-<sampler>: behaviour cloning
+                learner = {"algo": algo} if algo is not None else {}
                 for ds, seed in group:
-                    out.append(TrainConfig(**{**self.train, "dataset": ds, "sampler": sampler, "seed": seed}))
+                    out.append(TrainConfig(**{**self.train, **learner, "dataset": ds, "sampler": sampler,
+                                              "seed": seed}))
         return out
 
     def resolved(self) -> dict[str, Any]:

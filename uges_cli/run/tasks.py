@@ -26,14 +26,26 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from uges_cli.commands.eval import Checkpoint, EvalConfig, evaluate_checkpoint, is_current, result_path
-from uges_cli.commands.train import TrainConfig, train
+from uges_cli.commands.eval import (
+    Checkpoint,
+    EvalConfig,
+    evaluate_checkpoint,
+    is_current,
+    result_path,
+)
+from uges_cli.commands.train import TrainConfig, train_group
 from uges_cli.config.train import read_training_config
 from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.report.metrics_log import read_metrics
 from uges_cli.rollout.evaluation import success_text
-from uges_cli.run.current import DATASET_IGNORES, changed, describe, json_round_trip, training_run_ignores
+from uges_cli.run.current import (
+    DATASET_IGNORES,
+    changed,
+    describe,
+    json_round_trip,
+    training_run_ignores,
+)
 from uges_cli.run.run_dir import RunDir
 from uges_cli.sampling.setup import matched_target, matched_values
 from uges_cli.storage.shared import check_token
@@ -220,52 +232,120 @@ def set_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
+@dataclass
+class CellGroup:
+    """Cells trained in one process as one batched ensemble (``uges run --fuse``), then each evaluated.
+
+    The members share a run directory, thread count and storage token; which of them
+    really train together is decided where they run (:func:`uges_cli.commands.train.train_group`
+    groups the fusable ones), so any cells may be handed out together.
+    """
+
+    cells: list[CellTask]
+
+    @property
+    def index(self) -> int:
+        return self.cells[0].index
+
+    @property
+    def name(self) -> str:
+        return f"{self.cells[0].name} and {len(self.cells) - 1} more cell(s)"
+
+    @property
+    def threads(self) -> int:
+        return self.cells[0].threads
+
+    @property
+    def gpus(self) -> int:
+        return max(c.gpus for c in self.cells)
+
+    @property
+    def indices(self) -> list[int]:
+        return [c.index for c in self.cells]
+
+
+def fuse_key(task: Any) -> tuple | None:
+    """Cells that may train as one group have equal keys (the shapes their networks will have, as far as
+    the recipe says; the worker checks the learners themselves); None for a task that runs alone."""
+    if not isinstance(task, CellTask):
+        return None
+    c = task.config
+    conservative = c.alpha is None or c.alpha > 0  # None: the learner's default weight, never 0
+    return (c.algo, c.n_critics, c.n_quantiles, tuple(c.hidden or ()), c.batch_size, conservative, str(c.device),
+            task.threads, task.token, task.run_path)
+
+
 def run_cell(task: CellTask, emit: Emit) -> CellOutcome:
-    """Train (or resume, or skip) one cell and evaluate it; never raises for the cell's own errors.
+    """Train (or resume, or skip) one cell and evaluate it; never raises for the cell's own errors."""
+    return run_group(CellGroup([task]), emit)[0]
+
+
+def run_group(group: CellGroup, emit: Emit) -> list[CellOutcome]:
+    """Train (or resume, or skip) a group's cells together, then evaluate each; never raises for a cell's own errors.
 
     Returns:
-        The outcome; a failure carries the one-line error of the step that failed.
-        Interruptions (KeyboardInterrupt, SystemExit) propagate.
+        Each cell's outcome, in the group's order; a failure carries the one-line error of
+        the step that failed. Interruptions (KeyboardInterrupt, SystemExit) propagate.
     """
-    outcome = CellOutcome(task.index)
+    outcomes = [CellOutcome(t.index) for t in group.cells]
     where = worker_label()
-    current = "train"
+    t0 = time.perf_counter()
 
-    def end(step: str, status: str, detail: str, t0: float) -> None:
-        msg = CellMessage(task.index, "step", step, status, detail, time.perf_counter() - t0)
-        outcome.steps.append(msg)
+    def end(i: int, step: str, status: str, detail: str, since: float) -> None:
+        msg = CellMessage(group.cells[i].index, "step", step, status, detail, time.perf_counter() - since)
+        outcomes[i].steps.append(msg)
         emit(msg)
 
-    t0 = time.perf_counter()
+    def fail(i: int, step: str, exc: BaseException, since: float) -> None:
+        outcomes[i].error, outcomes[i].failed_step = one_line(exc), step
+        end(i, step, "failed", outcomes[i].error, since)
+
     try:
-        _check_shared(task.token)
-        set_threads(task.threads)
-        run = RunDir(task.run_path)
-        cfg = task.config
-        state, at = train_status(run, cfg)
+        _check_shared(group.cells[0].token)
+        set_threads(group.threads)
+        run = RunDir(group.cells[0].run_path)
+    except Exception as exc:
+        for i in range(len(group.cells)):
+            fail(i, "train", exc, t0)
+        return outcomes
+    to_train: list[tuple[int, TrainConfig, str, int]] = []
+    for i, task in enumerate(group.cells):
+        try:
+            state, at = train_status(run, task.config)
+        except Exception as exc:
+            fail(i, "train", exc, t0)
+            continue
         if state == "resume":
             emit(CellMessage(task.index, "step", "train", "resumed", f"from step {at}", worker=where))
         else:
             emit(CellMessage(task.index, "step", "train", "start", worker=where))
         if state == "done":
-            end("train", "skipped", f"complete at step {at}", t0)
+            end(i, "train", "skipped", f"complete at step {at}", t0)
         else:
-            tcfg = replace(cfg, resume=state == "resume", force=state == "restart")
-            res = train(tcfg, run, on_progress=lambda rec: emit(CellMessage(task.index, "progress", record=rec)))
+            to_train.append((i, replace(task.config, resume=state == "resume", force=state == "restart"), state, at))
+    if to_train:
+        results = train_group([cfg for _, cfg, _, _ in to_train], run, on_progress=[
+            (lambda rec, cell=group.cells[i].index: emit(CellMessage(cell, "progress", record=rec)))
+            for i, _, _, _ in to_train])
+        for (i, _, state, at), res in zip(to_train, results):
+            if isinstance(res, Exception):
+                fail(i, "train", res, t0)
+                continue
             f = res.final_eval or {}
             how = f"resumed from step {at}; " if state == "resume" else ""
             nan = float("nan")
-            end("train", "done", f"{how}final return {f.get('return_mean', nan):.3f}, "
-                                 f"success {success_text(f.get('success_rate'))}, {res.steps_per_s:.0f} steps/s", t0)
-
-        current = "eval"
-        t0 = time.perf_counter()
+            end(i, "train", "done", f"{how}final return {f.get('return_mean', nan):.3f}, "
+                                    f"success {success_text(f.get('success_rate'))}, {res.steps_per_s:.0f} steps/s", t0)
+    for i, task in enumerate(group.cells):
+        if outcomes[i].error is not None:
+            continue
+        t1 = time.perf_counter()
         emit(CellMessage(task.index, "step", "eval", "start", worker=where))
-        end("eval", *_evaluate(run, task), t0)
-    except Exception as exc:
-        outcome.error, outcome.failed_step = one_line(exc), current
-        end(current, "failed", outcome.error, t0)
-    return outcome
+        try:
+            end(i, "eval", *_evaluate(run, task), t1)
+        except Exception as exc:
+            fail(i, "eval", exc, t1)
+    return outcomes
 
 
 def _eval_paths(run: RunDir, task: CellTask) -> tuple[Checkpoint, Path, Path | None]:
@@ -407,10 +487,12 @@ def run_dataset(task: DatasetTask, emit: Emit) -> CellOutcome:
     return outcome
 
 
-def run_task(task: CellTask | DatasetTask, emit: Emit) -> CellOutcome:
-    """Run a cell or a dataset task (what every worker calls)."""
+def run_task(task: CellTask | CellGroup | DatasetTask, emit: Emit) -> CellOutcome | list[CellOutcome]:
+    """Run a cell, a group of cells or a dataset task (what every worker calls); a group gives a list."""
     if isinstance(task, DatasetTask):
         return run_dataset(task, emit)
+    if isinstance(task, CellGroup):
+        return run_group(task, emit)
     return run_cell(task, emit)
 
 
@@ -422,6 +504,6 @@ WARM_MODULES = ("uges_cli.run.tasks", "uges_cli.commands.collect", "uges_cli.com
                 "uges_cli.commands.train", "uges_cli.commands.eval", "torch.optim", "torch._dynamo", "minari")
 
 
-__all__ = ["CellTask", "CellMessage", "CellOutcome", "DatasetTask", "Emit", "one_line", "worker_label", "set_threads",
+__all__ = ["CellTask", "CellGroup", "fuse_key", "run_group", "CellMessage", "CellOutcome", "DatasetTask", "Emit", "one_line", "worker_label", "set_threads",
            "train_status", "complete_outcome", "run_cell", "dataset_status", "make_dataset", "run_dataset", "run_task",
            "WARM_MODULES"]

@@ -88,6 +88,16 @@ class Sampler:
     def _choose(self, probe: Probe | None) -> tuple[np.ndarray, float]:
         raise NotImplementedError
 
+    def propose(self) -> np.ndarray | None:
+        """The candidate transitions the next decision will probe, drawn now; None for a sampler that probes none.
+
+        A trainer that measures the uncertainty of several runs in one pass
+        (:mod:`uges_cli.algos.cql_group`) calls this first, then :meth:`next_batch`
+        with a probe that returns what it measured on them. The draw is the one
+        :meth:`next_batch` would make itself, so the decisions are the same either way.
+        """
+        return None
+
     def next_batch(self, probe: Probe | None = None) -> np.ndarray:
         """Indices of the next batch (with replacement, as is usual for offline RL).
 

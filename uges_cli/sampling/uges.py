@@ -201,6 +201,7 @@ class UgesSampler(Sampler):
         self._level_weight = 0.0
         self._recent: deque[int] = deque(maxlen=w)  # 1 = expert batch, for the budget
         self.budget_refusals = 0  # expert wishes the budget turned into D_SOA batches
+        self._candidate: np.ndarray | None = None  # drawn by propose(), probed by the next decision
 
     # ------------------------------------------------------- the literal rules
     @property
@@ -245,9 +246,17 @@ class UgesSampler(Sampler):
                                                    self.threshold.level_halflife)
         return d
 
+    def propose(self) -> np.ndarray | None:
+        if self.threshold.rule not in PROBING_RULES:
+            return None
+        if self._candidate is None:
+            self._candidate = self._draw(self.soa, self.batch_size)
+        return self._candidate
+
     def _choose(self, probe: Probe | None):
         if self.threshold.rule in PROBING_RULES:
-            candidate = self._draw(self.soa, self.batch_size)
+            candidate = self.propose()
+            self._candidate = None
             u = probe(candidate)
             signal = relative_sigma(float(u.sigma), float(u.q_abs))
             if self.threshold.rule == "detrended":

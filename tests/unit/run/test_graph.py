@@ -119,3 +119,53 @@ def test_a_task_finished_without_a_worker_is_not_handed_out_again():
     graph.finish(0, SimpleNamespace(ok=True))  # complete on disk: the driver skips it
     graph.finish(1, SimpleNamespace(ok=True))
     assert graph.next_ready() is None and graph.done
+
+
+def _outcome(index, ok=True):
+    return SimpleNamespace(cell=index, ok=ok)
+
+
+def _grouped_graph(keys, size, slots, deps=None):
+    from dataclasses import dataclass
+
+    from uges_cli.run.graph import Grouping
+
+    tasks = [SimpleNamespace(index=i, name=f"t{i}", key=k) for i, k in enumerate(keys)]
+
+    @dataclass
+    class Group:
+        members: list
+
+        @property
+        def index(self):
+            return self.members[0].index
+
+    grouping = Grouping(key=lambda t: t.key, make=Group, size=size, slots=slots)
+    return TaskGraph(tasks, deps or {}, {i: 10.0 - i for i in range(len(keys))}, lambda t, f: _outcome(t.index, False),
+                     grouping=grouping)
+
+
+def test_ready_tasks_of_one_key_come_out_together_split_over_the_slots():
+    g = _grouped_graph(["a"] * 7 + ["b", None], size=3, slots=2)
+    first = g.next_ready()
+    assert [m.index for m in first.members] == [0, 1, 2]  # highest priority first, at most `size`
+    second = g.next_ready()
+    assert [m.index for m in second.members] == [3, 4]  # 4 left of key a over 2 slots: 2 each
+    assert g.next_ready().index == 5  # 2 left over 2 slots: one each, alone
+    assert g.next_ready().index == 6
+    assert g.next_ready().index == 7  # the only ready task of key b: handed out alone
+    assert g.next_ready().index == 8  # no key: alone
+    assert g.next_ready() is None
+    g.finish(first.index, [_outcome(0), _outcome(1), _outcome(2, ok=False)])
+    assert {i: o.ok for i, o in g.outcomes.items()} == {0: True, 1: True, 2: False}
+    g.finish(second.index, _outcome(3, ok=False))  # one outcome for a whole group: its worker died
+    assert g.outcomes[4].cell == 4 and not g.outcomes[4].ok and not g.outcomes[3].ok
+
+
+def test_a_task_waits_for_what_it_reads_even_when_grouped():
+    g = _grouped_graph(["a", "a", "a"], size=8, slots=1, deps={2: [0]})
+    group = g.next_ready()
+    assert [m.index for m in group.members] == [0, 1]
+    assert g.next_ready() is None
+    g.finish(group.index, [_outcome(0), _outcome(1)])
+    assert g.next_ready().index == 2

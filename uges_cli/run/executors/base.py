@@ -95,11 +95,15 @@ class InProcessExecutor(Executor):
             raise stop.original from None
 
 
-def failed(task: Any, step: str, error: str, on_message: OnMessage) -> CellOutcome:
-    """The outcome of ``task`` failed at ``step`` with ``error``, reported to the driver as its step's end."""
-    msg = CellMessage(task.index, "step", step, "failed", error)
-    on_message(msg)
-    return CellOutcome(task.index, error, step, [msg])
+def failed(task: Any, step: str, error: str, on_message: OnMessage) -> CellOutcome | list[CellOutcome]:
+    """The outcome of ``task`` failed at ``step`` with ``error``, reported to the driver as its step's end
+    (for a group of cells, each member's, as a list)."""
+    outcomes = []
+    for index in getattr(task, "indices", [task.index]):
+        msg = CellMessage(index, "step", step, "failed", error)
+        on_message(msg)
+        outcomes.append(CellOutcome(index, error, step, [msg]))
+    return outcomes if hasattr(task, "indices") else outcomes[0]
 
 
 def again(step: str) -> str:
