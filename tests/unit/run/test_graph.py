@@ -122,7 +122,9 @@ def test_a_task_finished_without_a_worker_is_not_handed_out_again():
 
 
 def _outcome(index, ok=True):
-    return SimpleNamespace(cell=index, ok=ok)
+    from uges_cli.run.tasks import CellOutcome
+
+    return CellOutcome(index, None if ok else "failed")
 
 
 def _grouped_graph(keys, size, slots, deps=None):
