@@ -87,6 +87,10 @@ def _dataset_table(d) -> Table:
     if d.ref_scores:
         rows.append(("reference scores", f"min {d.ref_scores[0]:.3f}, max {d.ref_scores[1]:.3f}"))
     rows.extend(_composition_rows(d.composition))
+    if d.combined_from:
+        rows.append(("combined from", ", ".join(d.combined_from) + " (minari combine)"))
+    if d.labels_hint:
+        rows.append(("labels", d.labels_hint))
     for k, v in rows:
         t.add_row(k, v)
     return t

@@ -29,6 +29,8 @@ class DatasetSummary:
     stats: DatasetStats
     ref_scores: tuple[float, float] | None
     composition: dict[str, Any] = field(default_factory=dict)
+    combined_from: list[str] = field(default_factory=list)
+    labels_hint: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -44,6 +46,8 @@ class DatasetSummary:
             "stats": self.stats.to_dict(),
             "ref_scores": list(self.ref_scores) if self.ref_scores else None,
             "composition": self.composition,
+            "combined_from": self.combined_from,
+            "labels_hint": self.labels_hint,
         }
 
 
@@ -84,6 +88,8 @@ def summarize_dataset(path: Path) -> DatasetSummary:
         stats=ds.stats(),
         ref_scores=refs,
         composition=dict(ds.uges.get("composition", {})),
+        combined_from=ds.combined_from,
+        labels_hint=ds.lost_labels_hint(),
     )
 
 

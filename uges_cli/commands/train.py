@@ -50,16 +50,25 @@ from uges_cli.data.replay import ReplayData
 from uges_cli.envs.make import make_env
 from uges_cli.errors import DiskError, UgesError, UsageError
 from uges_cli.nets.kernels.allocator import keep_freed_memory
-from uges_cli.report.loggers import check_available as check_loggers, open_loggers
-from uges_cli.report.metrics_log import MetricsLog, first_eval as first_eval_in, median_steps_per_s, read_metrics
+from uges_cli.report.loggers import check_available as check_loggers
+from uges_cli.report.loggers import open_loggers
+from uges_cli.report.metrics_log import MetricsLog, median_steps_per_s, read_metrics
+from uges_cli.report.metrics_log import first_eval as first_eval_in
 from uges_cli.report.scoring import dataset_reference_scores
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.run.current import changed, training_run_ignores
 from uges_cli.run.run_dir import TRAIN, RunDir, resolve_dataset
 from uges_cli.sampling import LABEL_FREE, POOLS_NEEDED
-from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE, DecisionLog
+from uges_cli.sampling.decisions import FILENAME as DECISIONS_FILE
+from uges_cli.sampling.decisions import DecisionLog
 from uges_cli.sampling.setup import build_sampler, matched_values, threshold_of
-from uges_cli.storage.atomic import atomic_save, atomic_write_json, exclusive_folder, folder_in_use, safe_rmtree
+from uges_cli.storage.atomic import (
+    atomic_save,
+    atomic_write_json,
+    exclusive_folder,
+    folder_in_use,
+    safe_rmtree,
+)
 from uges_cli.storage.checkpoints import CheckpointError, load_checkpoint
 from uges_cli.storage.run_paths import run_relative
 from uges_cli.storage.space import write_failure
@@ -198,10 +207,12 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     pools = {"soa": ("D_SOA (role 'soa')", data.roles.soa), "expert": ("D_H (role 'expert')", data.roles.expert)}
     missing = [pools[k][0] for k in needs if len(pools[k][1]) == 0]
     if missing:
+        # A combined dataset whose parts predate the labels in infos: how to get them back.
+        why = data.reader.lost_labels_hint() or (f"{data.roles.unassigned} transitions have no role; "
+                                                 f"roles come from `uges mix --soa ... --expert ...`")
         raise UsageError(
             f"--sampler {cfg.sampler} needs {' and '.join(pools[k][0] for k in needs)} transitions, but "
-            f"{ds_path.name} has no {' and no '.join(missing)} ({data.roles.unassigned} transitions have no role; "
-            f"roles come from `uges mix --soa ... --expert ...`)"
+            f"{ds_path.name} has no {' and no '.join(missing)} ({why})"
         )
     soa_pool = data.roles.soa
     if cfg.sampler in LABEL_FREE and data.roles.unassigned:

@@ -2,7 +2,8 @@
 
 Reads what :mod:`uges_cli.data.minari_write` writes, and datasets made elsewhere:
 what a dataset does not carry as episode attributes (after ``minari combine``,
-say) is recovered from its arrays and per-step infos. Minari's arrow format
+say) is recovered from its arrays and per-step infos (the return, the success
+flag, and the labels uges writes there too). Minari's arrow format
 (``data_format: arrow``) is read too, with the ``[arrow]`` extra (pyarrow).
 """
 
@@ -17,7 +18,13 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-from uges_cli.data.dataset_facts import SUCCESS_INFO_KEYS, fill_derived, stored_infos
+from uges_cli.data.dataset_facts import (
+    LABEL_INFO_KEYS,
+    SUCCESS_INFO_KEYS,
+    fill_derived,
+    fill_labels,
+    stored_infos,
+)
 from uges_cli.data.dataset_stats import DatasetStats
 from uges_cli.data.episodes import Episode, InvalidEpisode
 from uges_cli.data.minari_ids import is_dataset_dir, minari_modules
@@ -104,21 +111,43 @@ class DatasetReader:
     def content_hash(self) -> str:
         return str(self.uges.get("content_hash", ""))
 
+    @property
+    def combined_from(self) -> list[str]:
+        """The ids ``minari combine`` made this dataset from (Minari's ``combined_datasets``); else empty."""
+        ids = self.metadata.get("combined_datasets")
+        return [str(i) for i in ids] if isinstance(ids, list) else []
+
+    def lost_labels_hint(self) -> str | None:
+        """One line on how to relabel a dataset that ``minari combine`` made from datasets
+        without uges' labels in their infos (an older uges's, or others'); None where no
+        episode lost them."""
+        if not self.combined_from:
+            return None
+        lost = sum("source" not in m for m in self.episode_metadata())
+        if not lost:
+            return None
+        return (f"{lost} of {self.total_episodes} episodes have no source or role: `minari combine` made "
+                f"{self.dataset_id} from {', '.join(self.combined_from)}, whose episodes carry no uges labels "
+                f"in their infos (an older uges wrote them, or another tool); make those again with this uges (`uges mix` for a mix, `uges collect --import ID "
+                f"--label soa|human` otherwise) and combine them again")
+
     def episode_metadata(self) -> list[dict[str, Any]]:
         """Per-episode attributes (``source``, ``success``, ``return``, ``total_steps``, ``seed``...).
 
         What a dataset does not carry as attributes (one that went through Minari's own
         tools, e.g. ``minari combine``, keeps only ``id`` and ``total_steps``) is
-        recovered from the episode's arrays: ``return`` is the sum of its rewards, and
-        ``success`` is ``is_success`` (or ``success``) of its last step's infos. Where
-        neither exists, ``success`` stays absent: not defined for that episode.
+        recovered from the episode's arrays: ``return`` is the sum of its rewards,
+        ``success`` is ``is_success`` (or ``success``) of its last step's infos, and
+        ``source``, ``role`` and ``operator`` are the ``uges_*`` infos uges writes
+        beside them. Where neither exists, ``success`` stays absent: not defined for
+        that episode.
         """
         try:
             if self.data_format == "hdf5":
                 return self._hdf5_episode_metadata()
             metas = [{k: _plain(v) for k, v in m.items()}
                      for m in self._storage.get_episode_metadata(range(self.total_episodes))]
-            missing = [i for i, m in enumerate(metas) if "return" not in m or "success" not in m]
+            missing = [i for i, m in enumerate(metas) if "return" not in m or "success" not in m or "source" not in m]
             for start in range(0, len(missing), 64):  # arrow: whole episodes are the unit of reading
                 part = missing[start : start + 64]
                 for i, ep in zip(part, self._storage.get_episodes(part)):
@@ -136,10 +165,13 @@ class DatasetReader:
             for i in range(self.total_episodes):
                 gid = h5py.h5g.open(f.id, f"episode_{i}".encode())
                 attrs = attrs_of.all(gid)
-                if "return" not in attrs or "success" not in attrs:  # read only the arrays needed
-                    group = h5py.Group(gid)
+                # uges writes a source attribute on every episode: without one, the episode
+                # went through Minari's own tools and its labels are in its infos.
+                if "return" not in attrs or "success" not in attrs or "source" not in attrs:
+                    group = h5py.Group(gid)  # read only the arrays needed
                     infos = group.get("infos")
-                    flags = {k: infos[k][()] for k in SUCCESS_INFO_KEYS
+                    wanted = (*SUCCESS_INFO_KEYS, *LABEL_INFO_KEYS.values())
+                    flags = {k: infos[k][()] for k in wanted
                              if isinstance(infos, h5py.Group) and isinstance(infos.get(k), h5py.Dataset)}
                     fill_derived(attrs, group["rewards"][()], flags)
                 out.append(attrs)
@@ -311,6 +343,19 @@ def _read_infos(gid) -> dict[str, Any]:
             out[_name(name)] = read_dataset(gid, name)
         else:
             raise ValueError("infos are in an unsupported format")
+    return out
+
+
+def info_labels(gid) -> dict[str, str]:
+    """The labels (``source``, ``role``, ``operator``) an episode group ``gid`` holds in its ``uges_*``
+    infos, each from its first entry: what is left of them after ``minari combine``."""
+    infos = h5py.Group(gid).get("infos")
+    found: dict[str, Any] = {}
+    if isinstance(infos, h5py.Group):
+        found = {key: infos[key][:1] for key in LABEL_INFO_KEYS.values()
+                 if isinstance(infos.get(key), h5py.Dataset) and infos[key].ndim == 1}
+    out: dict[str, Any] = {}
+    fill_labels(out, found)
     return out
 
 

@@ -8,13 +8,16 @@ streams and never needs jax (Minari's ``DataCollector`` does). Images are
 stored lossless (``jpeg_encoding=False``): Minari JPEG-encodes image spaces by
 default, which changes pixels.
 
-Per-episode facts that uges needs later (the source label, the success flag,
-the return) are HDF5 attributes of each ``episode_N`` group, which Minari
-exposes as episode metadata. Minari's own tools (``minari combine``) drop those
-attributes but keep the arrays and the per-step ``infos``, so every episode
-also carries ``infos/is_success`` (T+1 entries, True at the last step of a
-successful episode, as Gymnasium envs report it); :mod:`uges_cli.data.minari_read`
-recovers a missing return from the rewards and a missing success flag from the infos.
+Per-episode facts that uges needs later (the source label, a mix's role, the
+operator, the success flag, the return) are HDF5 attributes of each
+``episode_N`` group, which Minari exposes as episode metadata. Minari's own
+tools (``minari combine``) drop those attributes but keep the arrays and the
+per-step ``infos``, so every episode also carries ``infos/is_success`` (T+1
+entries, True at the last step of a successful episode, as Gymnasium envs
+report it) and its labels as ``infos/uges_source``, ``uges_role`` and
+``uges_operator`` (:data:`~uges_cli.data.dataset_facts.LABEL_INFO_KEYS`);
+:mod:`uges_cli.data.minari_read` recovers a missing return from the rewards and
+missing labels and success flag from the infos.
 Dataset-level facts go in ``metadata.json`` under the key ``uges``, beside
 Minari's provenance fields (``requirements``, ``code_permalink``,
 ``author_email``, ``eval_env_spec``).
@@ -68,9 +71,10 @@ class _ContentHash:
 
 
 def _fast_writable(ep: Episode) -> bool:
-    """Whether :class:`_DirectWriter` writes ``ep`` (numeric arrays, at least one step); else Minari does."""
+    """Whether :class:`_DirectWriter` writes ``ep`` (numeric arrays and the labels' bytes, at least
+    one step); else Minari does."""
     arrays = [ep.observations, ep.actions, *step_infos(ep).values()]
-    return ep.length > 0 and all(isinstance(a, np.ndarray) and a.dtype.kind in "biuf" for a in arrays)
+    return ep.length > 0 and all(isinstance(a, np.ndarray) and a.dtype.kind in "biufS" for a in arrays)
 
 
 def _buffers(EpisodeBuffer, first: int, chunk: list[Episode]) -> list:
@@ -102,7 +106,8 @@ class _DirectWriter:
     """
 
     def __init__(self) -> None:
-        from h5py._hl import filters  # h5py's own chunk guess, so chunks match create_dataset's
+        # h5py's own chunk guess, so chunks match create_dataset's
+        from h5py._hl import filters
 
         self._filters = filters
         self._dcpl: dict[tuple, tuple] = {}

@@ -152,7 +152,8 @@ def read_flat(h5_path: Path, n_episodes: int, total_steps: int, default_source: 
     metadata.json) and each episode's datasets are read by libhdf5 straight into their
     slices: loading holds the data once, with no per-episode arrays or dictionaries.
     The pass opens each episode group once and reads two attributes (``source``,
-    ``role``) and four datasets (an episode's steps are the length of its actions);
+    ``role``; from the ``uges_*`` infos where a tool such as ``minari combine``
+    dropped them) and four datasets (an episode's steps are the length of its actions);
     that per-group work is the floor of Minari's one-group-per-episode layout. Float64
     observations become float32 (what learners read), float64 rewards float32, both
     converted by libhdf5 as before. The index arrays are then built without a loop.
@@ -164,7 +165,7 @@ def read_flat(h5_path: Path, n_episodes: int, total_steps: int, default_source: 
     import h5py
     from h5py import h5d, h5g, h5s, h5t
 
-    from uges_cli.data.minari_read import AttributeReader, open_h5
+    from uges_cli.data.minari_read import AttributeReader, info_labels, open_h5
 
     n, rows = int(total_steps), int(total_steps) + int(n_episodes)
     fields = (b"observations", b"actions", b"rewards", b"terminations")
@@ -188,8 +189,14 @@ def read_flat(h5_path: Path, n_episodes: int, total_steps: int, default_source: 
         row = t = 0
         for i in range(n_episodes):
             gid = h5g.open(f.id, f"episode_{i}".encode())
-            sources.append(str(attrs.get(gid, b"source", default_source)))
-            roles.append(attrs.get(gid, b"role"))
+            source = attrs.get(gid, b"source")
+            if source is None:  # no uges attributes (minari combine): the labels kept in its infos
+                labels = info_labels(gid)
+                sources.append(labels.get("source", default_source))
+                roles.append(labels.get("role"))
+            else:
+                sources.append(str(source))
+                roles.append(attrs.get(gid, b"role"))
             datasets = [h5d.open(gid, key) for key in fields]
             T = datasets[1].shape[0] if datasets[1].shape else -1  # steps: the length of actions
             if T < 0 or row + T + 1 > rows or t + T > n:

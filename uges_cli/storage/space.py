@@ -176,11 +176,13 @@ def release_reserve(file: Path) -> None:
 def hdf5_room(raw_bytes: int, episodes: int) -> int:
     """Bytes to reserve before HDF5 writes ``episodes`` episodes of ``raw_bytes`` array data.
 
-    Minari's layout costs about 14 KiB of HDF5 headers per episode (groups,
-    five datasets, attributes), more with chunked image datasets; the margins
-    below keep a reservation above what HDF5 really appends.
+    Minari's layout costs about 20 KiB of HDF5 headers per episode (groups, five
+    datasets, attributes, the ``is_success`` and env infos) and about 2.6 KiB more
+    for each label uges keeps in infos (up to three: 31 KiB measured for a mix's
+    human episode of 60 steps), more with chunked image datasets; the margins below
+    keep a reservation above what HDF5 really appends.
     """
-    return int(raw_bytes * 1.25) + 24 * 2**10 * episodes + 2**20
+    return int(raw_bytes * 1.25) + 40 * 2**10 * episodes + 2**20
 
 
 def _mib(n: int) -> str:

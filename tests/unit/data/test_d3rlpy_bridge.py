@@ -1,0 +1,148 @@
+"""The d3rlpy bridge: each d3rlpy episode is the dataset's episode, observation for action.
+
+The tests that need d3rlpy run where it is installed (``pip install -e '.[d3rlpy]'``).
+d3rlpy 2.8 pins gymnasium 1.0.0, so it is not in the ``test`` extra: ``.ci/run`` runs
+this file a second time in a venv of its own with ``UGES_REQUIRE_D3RLPY=1``, where a
+missing d3rlpy fails instead of skipping.
+"""
+
+import os
+
+import gymnasium as gym
+import minari
+import numpy as np
+import pytest
+from conftest import make_episode, write_synthetic
+from typer.testing import CliRunner
+
+from uges_cli.cli import app
+from uges_cli.data.d3rlpy_bridge import d3rlpy_arrays, to_d3rlpy
+from uges_cli.data.episodes import Episode
+from uges_cli.data.minari_write import write_dataset
+from uges_cli.errors import UgesError
+
+
+def need_d3rlpy():
+    """d3rlpy, or a skip that says why (a failure where ``UGES_REQUIRE_D3RLPY`` is set, as in CI)."""
+    try:
+        import d3rlpy
+    except ImportError:
+        if os.environ.get("UGES_REQUIRE_D3RLPY"):
+            pytest.fail("UGES_REQUIRE_D3RLPY is set but d3rlpy is not installed (pip install -e '.[d3rlpy]')")
+        pytest.skip("d3rlpy is not installed here (pip install -e '.[d3rlpy]'); .ci/run runs these in its own venv")
+    return d3rlpy
+
+
+@pytest.fixture(scope="module")
+def mix_run(tmp_path_factory):
+    """A real ``uges mix`` (random SOA, scripted expert, unsuccessful kept): 9 episodes."""
+    run = tmp_path_factory.mktemp("d3rlpy") / "run"
+    for args in (["collect", "--policy", "random", "--successful", "3", "--seed", "1", "--name", "soa"],
+                 ["collect", "--policy", "scripted", "--successful", "2", "--seed", "2", "--name", "expert"],
+                 ["mix", "--soa", "soa", "--expert", "expert", "--ratio", "2:1", "--include-unsuccessful"]):
+        r = CliRunner().invoke(app, [*args, "--run-dir", str(run)])
+        assert r.exit_code == 0, r.output
+    return run
+
+
+def minari_episodes(path):
+    return list(minari.MinariDataset(path / "data").iterate_episodes())
+
+
+def test_each_row_pairs_an_observation_with_the_action_taken_in_it(mix_run):
+    path = mix_run / "datasets" / "mix-v0"
+    a = d3rlpy_arrays(path)
+    eps = minari_episodes(path)
+    assert len(eps) > 3 and len(a.actions) == sum(len(e.actions) for e in eps)
+    assert a.discrete and a.action_size == 4 and a.observations.dtype == np.float32
+    for k, ep in enumerate(eps):
+        rows = np.flatnonzero(a.episode == k)
+        np.testing.assert_array_equal(a.observations[rows], ep.observations[:-1])  # the T before each action
+        np.testing.assert_array_equal(a.actions[rows], ep.actions)
+        np.testing.assert_array_equal(a.rewards[rows, 0], ep.rewards.astype(np.float32))
+        ends = a.terminals[rows] + a.timeouts[rows]
+        assert ends[-1] == 1 and not ends[:-1].any()  # one boundary, at the episode's last step
+        assert a.terminals[rows][-1] == float(ep.terminations[-1])
+    assert int((a.terminals + a.timeouts).sum()) == len(eps)
+
+
+def test_an_episode_cut_without_a_flag_still_ends_at_its_last_step(tmp_path, rng):
+    cut = make_episode(rng, 4, terminated=False)
+    cut.truncations[:] = False  # a collector stopped it: neither flag, as Minari allows
+    eps = [make_episode(rng, 3), cut, make_episode(rng, 5, terminated=False)]
+    write_synthetic(tmp_path / "cut-v0", eps)
+    a = d3rlpy_arrays(tmp_path / "cut-v0")
+    np.testing.assert_array_equal(a.terminals, [0, 0, 1] + [0] * 4 + [0] * 5)
+    np.testing.assert_array_equal(a.timeouts, [0, 0, 0] + [0, 0, 0, 1] + [0, 0, 0, 0, 1])
+
+
+def test_continuous_actions_keep_their_dimension(tmp_path, rng):
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float64)
+    act_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def episode(t):
+        return Episode(rng.normal(size=(t + 1, 3)), rng.uniform(-1, 1, (t, 2)).astype(np.float32), np.ones(t),
+                       np.zeros(t, bool), np.r_[np.zeros(t - 1, bool), True], "expert", None)
+
+    write_dataset(tmp_path / "box-v0", [episode(4), episode(2)], observation_space=obs_space,
+                  action_space=act_space, env_spec=None, algorithm_name="expert", description="test")
+    a = d3rlpy_arrays(tmp_path / "box-v0")
+    assert not a.discrete and a.action_size == 2
+    assert a.actions.shape == (6, 2) and a.actions.dtype == np.float32 and a.observations.dtype == np.float32
+
+
+def test_a_missing_d3rlpy_or_dataset_is_one_line(mix_run, monkeypatch, tmp_path):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "d3rlpy", None)  # import d3rlpy now raises ImportError
+    with pytest.raises(UgesError, match=r"^the d3rlpy bridge needs d3rlpy: pip install 'uges\[d3rlpy\]'$"):
+        to_d3rlpy(mix_run / "datasets" / "mix-v0")
+    with pytest.raises(UgesError, match="no dataset at"):
+        d3rlpy_arrays(tmp_path / "nothing-v0")
+
+
+def test_nan_rewards_are_refused_as_training_refuses_them(tmp_path, rng):
+    bad = make_episode(rng, 4)
+    bad.rewards[2] = np.nan
+    write_synthetic(tmp_path / "nan-v0", [make_episode(rng, 3), bad])
+    with pytest.raises(UgesError, match="episode 1.*rewards"):
+        d3rlpy_arrays(tmp_path / "nan-v0")
+
+
+# ---- against d3rlpy itself
+
+
+def test_d3rlpy_episodes_are_the_datasets_episodes(mix_run):
+    need_d3rlpy()
+    path = mix_run / "datasets" / "mix-v0"
+    ds = to_d3rlpy(path)
+    eps = minari_episodes(path)
+    assert len(ds.episodes) == len(eps)
+    for k, (mine, ep) in enumerate(zip(ds.episodes, eps)):
+        np.testing.assert_array_equal(mine.observations, ep.observations[:-1], err_msg=f"episode {k}")
+        np.testing.assert_array_equal(mine.actions.reshape(-1), ep.actions, err_msg=f"episode {k}")
+        np.testing.assert_array_equal(mine.rewards.reshape(-1), ep.rewards.astype(np.float32))
+        assert mine.terminated == bool(ep.terminations[-1])
+
+
+def test_get_minari_pairs_later_episodes_with_the_wrong_actions(mix_run, monkeypatch):
+    """What README says of ``d3rlpy.datasets.get_minari``: T+1 observations against T actions."""
+    need_d3rlpy()
+    from d3rlpy.datasets import get_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(mix_run / "datasets"))
+    ds, env = get_minari("mix-v0")
+    env.close()
+    eps = minari_episodes(mix_run / "datasets" / "mix-v0")
+    aligned = [np.array_equal(d.observations, e.observations[:-1]) for d, e in zip(ds.episodes, eps)]
+    assert aligned == [True] + [False] * (len(eps) - 1)  # only the first: each episode shifts the next by a row
+
+
+def test_d3rlpy_trains_on_a_uges_mix_through_the_bridge(mix_run, tmp_path, monkeypatch):
+    d3rlpy = need_d3rlpy()
+    monkeypatch.chdir(tmp_path)  # whatever d3rlpy writes lands here
+    algo = d3rlpy.algos.DiscreteCQLConfig(batch_size=8).create(device="cpu:0")
+    out = algo.fit(to_d3rlpy(mix_run / "datasets" / "mix-v0"), n_steps=20, n_steps_per_epoch=20,
+                   show_progress=False, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    (epoch, metrics), = out
+    assert epoch == 1 and np.isfinite(metrics["loss"])
