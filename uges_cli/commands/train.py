@@ -255,10 +255,12 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     pools = {"soa": ("D_SOA (role 'soa')", data.roles.soa), "expert": ("D_H (role 'expert')", data.roles.expert)}
     missing = [pools[k][0] for k in needs if len(pools[k][1]) == 0]
     if missing:
+        # A combined dataset whose parts predate the labels in infos: how to get them back.
+        why = data.reader.lost_labels_hint() or (f"{data.roles.unassigned} transitions have no role; "
+                                                 f"roles come from `uges mix --soa ... --expert ...`")
         raise UsageError(
             f"--sampler {cfg.sampler} needs {' and '.join(pools[k][0] for k in needs)} transitions, but "
-            f"{ds_path.name} has no {' and no '.join(missing)} ({data.roles.unassigned} transitions have no role; "
-            f"roles come from `uges mix --soa ... --expert ...`)"
+            f"{ds_path.name} has no {' and no '.join(missing)} ({why})"
         )
     soa_pool = data.roles.soa
     if cfg.sampler in LABEL_FREE and data.roles.unassigned:
