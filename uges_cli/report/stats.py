@@ -26,7 +26,17 @@ exist (no interpolation, so a claim never rests on a value nobody measured):
 - **expert-data multiplier**: the smallest amount of expert data on a sweep at
   which the baseline's IQM score matches a reference's, over the reference amount;
 
-and verdict lines that claim an effect only where its interval excludes no effect.
+The tests behind verdicts, at ``alpha = 1 - level``, with bootstrap p-values dual
+to the percentile intervals (``p < alpha`` exactly when the interval decides so):
+
+- **a difference**: the ``level`` interval of ``agg(x) - agg(y)`` excludes 0;
+- **equivalence** (two one-sided tests, TOST): the ``1 - 2 alpha`` interval (90%
+  for 95%) lies inside ``+-margin``: the only ground for "no difference";
+- **Holm's correction** for a family of comparisons (:func:`holm`); neither test
+  passing is "not shown", never "no effect".
+
+Verdict lines claim an effect only where its interval excludes the value of no effect
+(:func:`verdict`), and say which of the three outcomes a difference has (:func:`difference_verdict`).
 
 The curve helpers put seeds' curves on one grid, draw the mean curve's bootstrap
 band (the figures) and give a curve's area (the AUC of ``scores.csv``).
@@ -40,7 +50,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -152,15 +162,8 @@ def aggregate(scores, how: str = "iqm", reps: int = DEFAULT_REPS, level: float =
     return Estimate(point, *_interval(boot, level), level)
 
 
-def aggregate_difference(x, y, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
-                         seed: int = 0, paired: bool = False) -> Estimate:
-    """``agg(x) - agg(y)`` with a stratified bootstrap interval.
-
-    Unpaired (the default), ``x`` and ``y`` are resampled independently. Paired,
-    row ``i`` of ``x`` and of ``y`` are runs that share what they were drawn
-    from (a seed, a data mix, evaluation starts): each replicate draws one set
-    of rows for both, so what the pair shares cancels out of the interval.
-    """
+def _difference_samples(x, y, how: str, reps: int, seed: int, paired: bool) -> tuple[float, np.ndarray]:
+    """``agg(x) - agg(y)`` and its ``[reps]`` bootstrap replicates (paired: one draw of rows for both)."""
     x, y = _as_matrix(x), _as_matrix(y)
     if paired and x.shape != y.shape:
         raise ValueError(f"a paired difference needs runs matched one to one, got shapes {x.shape} and {y.shape}")
@@ -171,7 +174,20 @@ def aggregate_difference(x, y, how: str = "iqm", reps: int = DEFAULT_REPS, level
         boot = f(xs) - f(ys)
     else:
         boot = f(_stratified_resample(x, reps, rng)) - f(_stratified_resample(y, reps, rng))
-    return Estimate(float(f(x[None])[0] - f(y[None])[0]), *_interval(boot, level), level)
+    return float(f(x[None])[0] - f(y[None])[0]), boot
+
+
+def aggregate_difference(x, y, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+                         seed: int = 0, paired: bool = False) -> Estimate:
+    """``agg(x) - agg(y)`` with a stratified bootstrap interval.
+
+    Unpaired (the default), ``x`` and ``y`` are resampled independently. Paired,
+    row ``i`` of ``x`` and of ``y`` are runs that share what they were drawn
+    from (a seed, a data mix, evaluation starts): each replicate draws one set
+    of rows for both, so what the pair shares cancels out of the interval.
+    """
+    point, boot = _difference_samples(x, y, how, reps, seed, paired)
+    return Estimate(point, *_interval(boot, level), level)
 
 
 # ------------------------------------------------- probability of improvement
@@ -374,14 +390,15 @@ def steps_to_threshold(grid, curves, target: float, how: str = "iqm", reps: int 
 
 
 def speedup(grid, fast_curves, slow_curves, target: float, how: str = "iqm", reps: int = DEFAULT_REPS,
-            level: float = DEFAULT_LEVEL, seed: int = 0) -> Estimate:
+            level: float = DEFAULT_LEVEL, seed: int = 0, paired: bool = False) -> Estimate:
     """``steps(slow) / steps(fast)`` to ``target`` on one grid (e.g. naive's over UGES's), with an interval.
 
     Both step counts are :func:`steps_to_threshold`'s; each group's runs are
-    resampled independently. inf when only the slow group never reaches the
-    target, 0 when only the fast one never does, NaN when neither does and when
-    the fast one is there at step 0 while the slow one gets there later (the
-    grid cannot resolve that ratio, and inf would read as "not reached").
+    resampled independently, or, ``paired``, row ``i`` of both (matched runs) is
+    drawn together, as in :func:`aggregate_difference`. inf when only the slow
+    group never reaches the target, 0 when only the fast one never does, NaN when
+    neither does and when the fast one is there at step 0 while the slow one gets
+    there later (the grid cannot resolve that ratio, and inf would read as "not reached").
     """
     g = np.asarray(grid, dtype=np.float64)
     f = np.atleast_2d(np.asarray(fast_curves, float))
@@ -394,7 +411,13 @@ def speedup(grid, fast_curves, slow_curves, target: float, how: str = "iqm", rep
             return np.where((tf == 0) & np.isfinite(ts), np.nan, ts / tf)
 
     point = float(ratio(f, s))
-    boot = ratio(_resample_runs(f, reps, rng), _resample_runs(s, reps, rng))
+    if paired:
+        if f.shape != s.shape:
+            raise ValueError(f"a paired speed-up needs runs matched one to one, got shapes {f.shape} and {s.shape}")
+        idx = rng.integers(0, f.shape[0], size=(reps, f.shape[0]))  # the same rows for both groups
+        boot = ratio(f[idx], s[idx])
+    else:
+        boot = ratio(_resample_runs(f, reps, rng), _resample_runs(s, reps, rng))
     return Estimate(point, *_interval(boot, level), level)
 
 
@@ -435,13 +458,178 @@ def data_multiplier(reference_scores, sweep: dict[float, np.ndarray], reference_
     return Estimate(point, *_interval(multiplier(boot_ref, boot_sweep), level), level)
 
 
+# ------------------------------------------- tests: a difference, equivalence, Holm
+def _share_below(s: np.ndarray, v: float) -> float:
+    """The tail ``q`` past which ``np.percentile(s, 100 q)`` is above ``v`` (``s`` sorted, finite).
+
+    The lower bound of a percentile interval with tail mass ``a`` each side lies
+    above ``v`` exactly when ``a > q``: ``q`` is where the linearly interpolated
+    quantile function of the replicates crosses ``v``, over ``len(s) - 1``.
+    """
+    n = len(s)
+    k = int(np.searchsorted(s, v, side="right"))  # replicates <= v
+    if k == 0:
+        return 0.0
+    if k == n:
+        return 1.0
+    return ((k - 1) + (v - s[k - 1]) / (s[k] - s[k - 1])) / (n - 1)
+
+
+def _share_above(s: np.ndarray, v: float) -> float:
+    """The tail ``q`` past which ``np.percentile(s, 100 (1 - q))`` is below ``v`` (mirror of :func:`_share_below`)."""
+    n = len(s)
+    k = int(np.searchsorted(s, v, side="left"))  # replicates < v
+    if k == n:
+        return 0.0
+    if k == 0:
+        return 1.0
+    return 1.0 - ((k - 1) + (v - s[k - 1]) / (s[k] - s[k - 1])) / (n - 1)
+
+
+def p_no_difference(samples, value: float = 0.0) -> float:
+    """Two-sided bootstrap p-value of "the statistic is ``value``", dual to the percentile interval.
+
+    ``p < alpha`` exactly when the ``1 - alpha`` percentile interval of ``samples``
+    excludes ``value``, so a verdict from the p-value and one from the interval agree.
+    NaN when a replicate is NaN.
+    """
+    s = np.sort(np.asarray(samples, dtype=np.float64))
+    if np.isnan(s).any() or s.size == 0:
+        return math.nan
+    return min(1.0, 2.0 * min(_share_below(s, value), _share_above(s, value)))
+
+
+def p_equivalence(samples, margin: float) -> float:
+    """TOST's bootstrap p-value for "the statistic lies within ``+-margin``": the larger one-sided p.
+
+    The two one-sided tests reject "below ``-margin``" and "above ``+margin``" at
+    ``alpha`` each exactly when the ``1 - 2 alpha`` percentile interval lies
+    inside ``(-margin, margin)`` (the 90% interval for ``alpha = 0.05``); the
+    p-value is below ``alpha`` exactly then. NaN when a replicate is NaN.
+    """
+    s = np.sort(np.asarray(samples, dtype=np.float64))
+    if np.isnan(s).any() or s.size == 0:
+        return math.nan
+    return max(_share_below(s, -margin), _share_above(s, margin))
+
+
+def holm(p_values: Sequence[float]) -> np.ndarray:
+    """Holm's step-down adjusted p-values; hypothesis ``i`` is rejected at ``alpha`` when ``adjusted[i] < alpha``.
+
+    Sorted ascending, the ``j``-th smallest p (from 0) is scaled by ``m - j`` and the
+    running maximum taken, so the family-wise error rate stays at most ``alpha`` for
+    the ``m`` hypotheses. NaN entries (nothing tested) stay NaN and do not count in ``m``.
+    """
+    p = np.asarray(p_values, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    tested = np.flatnonzero(~np.isnan(p))
+    order = tested[np.argsort(p[tested], kind="stable")]
+    m = len(order)
+    scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])
+    out[order] = np.maximum.accumulate(scaled) if m else scaled
+    return out
+
+
+@dataclass(frozen=True)
+class Difference:
+    """``agg(x) - agg(y)`` tested both ways: for a difference, and for equivalence within ``+-margin``.
+
+    Attributes:
+        estimate: the difference with its interval at ``level`` (the report's 95%).
+        equivalence: the same point with the TOST interval, at ``1 - 2 alpha`` (90% for a 95% level).
+        margin: the equivalence margin, in the scores' units.
+        p: two-sided p-value of "no difference" (below ``alpha`` exactly when ``estimate`` excludes 0).
+        p_equivalence: TOST's p-value (below ``alpha`` exactly when ``equivalence`` lies inside ``+-margin``).
+        paired: whether matched runs were resampled together.
+    """
+
+    estimate: Estimate
+    equivalence: Estimate
+    margin: float
+    p: float
+    p_equivalence: float
+    paired: bool
+
+    @property
+    def alpha(self) -> float:
+        """The tests' level: ``1 - level`` of the interval (0.05 for 95%)."""
+        return 1.0 - self.estimate.level
+
+    def outcome(self, p: float | None = None, p_equivalence: float | None = None) -> str:
+        """``higher``, ``lower``, ``equivalent``, ``not shown`` or ``not measurable`` at ``alpha``.
+
+        ``p`` and ``p_equivalence`` replace the uncorrected p-values (Holm's adjusted
+        ones for a comparison in a family). A significant difference wins over
+        equivalence: a difference smaller than the margin is still a difference.
+        """
+        p = self.p if p is None else p
+        pe = self.p_equivalence if p_equivalence is None else p_equivalence
+        if math.isnan(p) or math.isnan(pe):
+            return "not measurable"
+        if p < self.alpha:  # the side the interval lies on (an adjusted p < alpha implies the raw one is)
+            lo, hi = self.estimate.lo, self.estimate.hi
+            return "higher" if lo > 0 or (not hi < 0 and self.estimate.point > 0) else "lower"
+        return "equivalent" if pe < self.alpha else "not shown"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"estimate": self.estimate.to_dict(), "equivalence": self.equivalence.to_dict(),
+                "margin": self.margin, "p": self.p, "p_equivalence": self.p_equivalence, "paired": self.paired}
+
+
+def difference_test(x, y, margin: float, how: str = "iqm", reps: int = DEFAULT_REPS, level: float = DEFAULT_LEVEL,
+                    seed: int = 0, paired: bool = False) -> Difference:
+    """``agg(x) - agg(y)`` with a test of no difference and an equivalence test (TOST) within ``+-margin``.
+
+    The bootstrap is :func:`aggregate_difference`'s (the same replicates for the
+    same seed), paired where row ``i`` of ``x`` and ``y`` are matched runs. At
+    ``alpha = 1 - level``: a difference when the ``level`` interval excludes 0;
+    equivalence when the ``1 - 2 alpha`` interval lies inside ``(-margin, margin)``;
+    otherwise neither is shown.
+    """
+    if not margin > 0:
+        raise ValueError(f"an equivalence margin must be > 0, got {margin}")
+    point, boot = _difference_samples(x, y, how, reps, seed, paired)
+    tost_level = max(2.0 * level - 1.0, 0.0)
+    return Difference(Estimate(point, *_interval(boot, level), level),
+                      Estimate(point, *_interval(boot, tost_level), tost_level), float(margin),
+                      p_no_difference(boot), p_equivalence(boot, margin), paired)
+
+
+def difference_verdict(claim: str, d: Difference, subject: str, p: float | None = None,
+                       p_equivalence: float | None = None, fmt: str = ".3f") -> str:
+    """One line with three outcomes: ``subject`` better/worse (significant), equivalent within the margin, not shown.
+
+    e.g. ``"IQM(uges) - IQM(ratio) = -0.010 [-0.061, 0.040], 90% [-0.050, 0.031] (paired):
+    equivalent within +-0.05 (90% interval inside the margin)"``. Given ``p`` and
+    ``p_equivalence`` (Holm-adjusted, both), the outcome is read from them and the line says so.
+    """
+    margin = f"+-{d.margin:.3g}"
+    tost = d.equivalence.text(fmt).split(" ", 1)[1]  # its interval alone: the point is the estimate's
+    head = f"{claim} = {d.estimate.text(fmt)}, {d.equivalence.level:.0%} {tost} ({'paired' if d.paired else 'unpaired'})"
+    outcome = d.outcome(p, p_equivalence)
+    holm_p = None if p is None else {"higher": p, "lower": p, "equivalent": p_equivalence}.get(outcome)
+    after = f"adjusted p = {holm_p:.3g} after Holm's correction" if holm_p is not None else ""
+    if outcome == "not measurable":
+        return f"{head}: not measurable (a run without a score)"
+    if outcome in ("higher", "lower"):
+        pe = d.p_equivalence if p_equivalence is None else p_equivalence
+        within = f"; smaller than the {margin} margin" if pe < d.alpha else ""
+        why = after or f"{d.estimate.level:.0%} interval excludes 0"
+        return f"{head}: {subject} {'better' if outcome == 'higher' else 'worse'} (significant: {why}{within})"
+    if outcome == "equivalent":
+        return f"{head}: equivalent within {margin} ({after or f'{d.equivalence.level:.0%} interval inside the margin'})"
+    corrected = " after Holm's correction" if p is not None else ""
+    return f"{head}: not shown (neither a difference nor equivalence within {margin}{corrected})"
+
+
 # ------------------------------------------------------------------ verdicts
 def verdict(claim: str, estimate: Estimate, no_effect: float, fmt: str = ".2f", unit: str = "") -> str:
     """One line that states ``claim`` only if the interval excludes ``no_effect``.
 
     e.g. ``verdict("UGES beats naive: P(UGES > naive)", poi, 0.5)`` ->
     ``"UGES beats naive: P(UGES > naive) = 0.74 [0.58, 0.88]: supported (95% interval excludes 0.5)"``
-    or ``"... = 0.55 [0.38, 0.71]: not shown (95% interval includes 0.5, no effect)"``.
+    or ``"... = 0.55 [0.38, 0.71]: not shown (95% interval includes 0.5)"``: never "no effect",
+    which only an equivalence test can show (:func:`difference_verdict`).
     """
     pct = f"{estimate.level:.0%}"
     head = f"{claim} = {estimate.text(fmt, unit)}"
@@ -451,4 +639,4 @@ def verdict(claim: str, estimate: Estimate, no_effect: float, fmt: str = ".2f", 
         return f"{head}: supported ({pct} interval above {no_effect:g})"
     if estimate.hi < no_effect:
         return f"{head}: the opposite holds ({pct} interval below {no_effect:g})"
-    return f"{head}: not shown ({pct} interval includes {no_effect:g}, no effect)"
+    return f"{head}: not shown ({pct} interval includes {no_effect:g})"

@@ -60,6 +60,81 @@ def test_a_paired_difference_cancels_what_matched_runs_share():
         stats.aggregate_difference(x, y[:10], paired=True)
 
 
+def test_bootstrap_p_values_are_read_where_the_percentile_interval_crosses():
+    # Five replicates: np.percentile interpolates between them at position q * 4.
+    boot = np.array([-0.03, -0.01, 0.01, 0.03, 0.05])
+    # 0 sits at position 1.5 (halfway from -0.01 to 0.01): a tail of 1.5/4 each side, two-sided 0.75
+    assert stats.p_no_difference(boot) == pytest.approx(0.75)
+    # +0.04 sits at position 3.5: an upper tail of 1 - 3.5/4 = 0.125; nothing is below -0.04
+    assert stats.p_equivalence(boot, 0.04) == pytest.approx(0.125)
+    # so equivalent at alpha 0.2 (the 60% interval [-0.014, 0.034] is inside +-0.04), not at 0.1 (80%: up to 0.042)
+    assert stats._interval(boot, 0.6) == pytest.approx((-0.014, 0.034))
+    assert stats._interval(boot, 0.8)[1] == pytest.approx(0.042)
+    assert stats.p_no_difference(np.array([0.01, 0.02])) == 0.0  # every replicate above 0
+    assert stats.p_equivalence(np.array([0.1, 0.2]), 0.05) == 1.0  # every replicate beyond the margin
+    # 0.05 sits at position (0.05 - 0.01) / 0.19 of the one step from 0.01 to 0.2
+    assert stats.p_equivalence(np.array([0.01, 0.2]), 0.05) == pytest.approx(1 - 0.04 / 0.19)
+    assert math.isnan(stats.p_no_difference(np.array([0.1, math.nan])))
+
+
+def test_holm_scales_the_sorted_p_values_and_keeps_them_monotone():
+    # sorted 0.005, 0.01, 0.03, 0.04 -> x4, x3, x2, x1 = 0.02, 0.03, 0.06, 0.04 -> running max 0.06 for the last
+    np.testing.assert_allclose(stats.holm([0.01, 0.04, 0.03, 0.005]), [0.03, 0.06, 0.06, 0.02])
+    np.testing.assert_allclose(stats.holm([0.6, 0.7]), [1.0, 1.0])  # capped at 1
+    out = stats.holm([math.nan, 0.02, 0.04])  # NaN: nothing tested, not counted in m = 2
+    assert math.isnan(out[0]) and out[1:] == pytest.approx([0.04, 0.04])
+    assert stats.holm([]).shape == (0,)
+
+
+def test_a_paired_difference_test_has_three_outcomes():
+    seed_effect = np.array([0.1, 0.5, 0.9, 0.3])
+    # better on every seed by 0.02: each paired replicate is +0.02, significant and inside the margin
+    up = stats.difference_test(seed_effect + 0.02, seed_effect, 0.05, how="mean", reps=500, paired=True)
+    assert (up.estimate.lo, up.estimate.hi) == pytest.approx((0.02, 0.02)) and up.p == 0.0
+    assert up.outcome() == "higher" and up.equivalence.level == pytest.approx(0.9)
+    line = stats.difference_verdict("IQM(u) - IQM(r)", up, "u")
+    assert line == ("IQM(u) - IQM(r) = 0.020 [0.020, 0.020], 90% [0.020, 0.020] (paired): u better (significant: "
+                    "95% interval excludes 0; smaller than the +-0.05 margin)")
+    # differences of +-0.01 on two seeds: replicate means -0.01, 0 or +0.01 (1/4, 1/2, 1/4), all inside +-0.05
+    eq = stats.difference_test([0.51, 0.49], [0.5, 0.5], 0.05, how="mean", reps=2000, paired=True)
+    assert (eq.estimate.lo, eq.estimate.hi) == pytest.approx((-0.01, 0.01)) and eq.p_equivalence == 0.0
+    assert eq.outcome() == "equivalent" and "equivalent within +-0.05 (90% interval inside the margin)" in (
+        stats.difference_verdict("d", eq, "u"))
+    # +0.4 and -0.2: replicate means -0.2, +0.1, +0.4: neither excludes 0 nor fits the margin
+    wide = stats.difference_test([0.9, 0.3], [0.5, 0.5], 0.05, how="mean", reps=2000, paired=True)
+    assert wide.estimate.point == pytest.approx(0.1) and wide.outcome() == "not shown"
+    assert wide.p_equivalence > 0.2
+    assert stats.difference_verdict("d", wide, "u").endswith(
+        "not shown (neither a difference nor equivalence within +-0.05)")
+    # Holm-adjusted p-values decide instead, and the line says so
+    assert wide.outcome(p=0.01, p_equivalence=1.0) == "higher"
+    assert stats.difference_verdict("d", eq, "u", p=1.0, p_equivalence=0.2).endswith(
+        "not shown (neither a difference nor equivalence within +-0.05 after Holm's correction)")
+    assert stats.difference_verdict("d", eq, "u", p=1.0, p_equivalence=0.01).endswith(
+        "equivalent within +-0.05 (adjusted p = 0.01 after Holm's correction)")
+    # the bootstrap is aggregate_difference's: the same interval for the same seed
+    x, y = np.random.default_rng(1).random((2, 12))
+    assert stats.difference_test(x, y, 0.05, reps=300, seed=4).estimate == stats.aggregate_difference(
+        x, y, reps=300, seed=4)
+    with pytest.raises(ValueError, match="margin must be > 0"):
+        stats.difference_test(x, y, 0.0)
+
+
+def test_a_paired_speedup_resamples_matched_runs_together():
+    # Two seeds, each 2x slower in the slow group: seed A at 200 vs 400 steps, seed B at 400 vs 800.
+    grid = np.array([0, 200, 400, 600, 800])
+    fast = np.array([[0, 1, 1, 1, 1], [0, 0, 1, 1, 1]], dtype=float)
+    slow = np.array([[0, 0, 1, 1, 1], [0, 0, 0, 0, 1]], dtype=float)
+    # Paired, a replicate holds whole seeds of both groups: the ratio is 2 in each.
+    paired = stats.speedup(grid, fast, slow, 0.8, reps=2000, paired=True)
+    assert (paired.point, paired.lo, paired.hi) == (2.0, 2.0, 2.0)
+    # Unpaired, fast {A, A} with slow {B, B} gives 800 / 200 = 4 (3/16 of replicates), the mirror 400 / 400 = 1.
+    unpaired = stats.speedup(grid, fast, slow, 0.8, reps=2000)
+    assert (unpaired.point, unpaired.lo, unpaired.hi) == (2.0, 1.0, 4.0)
+    with pytest.raises(ValueError, match="matched one to one"):
+        stats.speedup(grid, fast, slow[:1], 0.8, paired=True)
+
+
 def test_steps_to_threshold_reads_the_grid_only():
     grid = np.array([0, 250, 500, 750])
     curves = np.array([[0.0, 0.7, 0.9, 0.9], [0.0, 0.75, 0.85, 0.9], [0.1, 0.79, 0.95, 1.0]])
@@ -141,6 +216,7 @@ def test_verdicts_claim_only_what_the_interval_supports():
     no = stats.verdict("P(UGES > naive)", stats.Estimate(0.55, 0.38, 0.71), 0.5)
     worse = stats.verdict("speed-up", stats.Estimate(0.5, 0.3, 0.8), 1.0)
     assert "supported" in yes and "not shown" in no and "includes 0.5" in no and "opposite" in worse
+    assert "no effect" not in no  # an interval that includes 0.5 does not show no effect: only equivalence can
     assert "not measurable" in stats.verdict("x", stats.Estimate(math.nan, math.nan, math.nan), 1.0)
 
 
