@@ -21,7 +21,10 @@ given directly), computes what :mod:`uges_cli.report` describes, and writes into
                            IQM with stratified-bootstrap intervals, probability of
                            improvement at several horizons, speed-ups on the evaluation
                            grid, the expert-data multipliers (the same estimates as
-                           report.json's), and the verdict lines
+                           report.json's), the final scores' paired difference and
+                           equivalence tests with their p-values (raw and Holm-adjusted),
+                           which comparison is primary and which family Holm's
+                           correction covers, and the verdict lines
     profiles.<fmt>         performance profiles of the final scores, per amount of data
     timing.<fmt>           when the expert batches came (runs with a decisions log)
 
@@ -101,18 +104,21 @@ def report(paths: Sequence[Path], opts: ReportOptions, out: Path | None = None, 
                                                "paths": list(map(str, shown))}))
         (tmp / "stats.json").write_text(to_json(stats_data))
         names += ["scores.csv", "report.json", "stats.json", "summary.md"]
-        (tmp / "summary.md").write_text(summary_md(rep, rows, figure_names, command) + _verdicts_md(section.lines))
+        (tmp / "summary.md").write_text(summary_md(rep, rows, figure_names, command)
+                                        + _verdicts_md(section.lines, section.method))
     return ReportResult(out, rep, [out / n for n in names], section.key_lines)
 
 
-def _verdicts_md(lines: Sequence[str]) -> str:
-    """The statistics section of summary.md: every verdict line."""
+def _verdicts_md(lines: Sequence[str], method: str) -> str:
+    """The statistics section of summary.md: how the verdicts were tested, then every verdict line."""
     if not lines:
         return ""
     return ("\n## Statistics (rliable: IQM, stratified bootstrap, probability of improvement)\n\n"
-            "An effect is claimed only where its interval excludes no effect (stats.json has every number). "
-            "The speed-up and the multiplier against the baseline are under Sample complexity.\n\n"
-            + "".join(f"- {line}\n" for line in lines))
+            "An effect is claimed only where its interval excludes 0 (a difference), 0.5 (a probability of "
+            "improvement) or 1 (a ratio); \"no difference\" only where an equivalence test shows it; anything else "
+            "is \"not shown\" (stats.json has every number). "
+            "The speed-up and the multiplier against the baseline are under Sample complexity, each once.\n\n"
+            + (f"{method}\n\n" if method else "") + "".join(f"- {line}\n" for line in lines))
 
 
 __all__ = ["REPORT_DIR", "METRICS", "ReportOptions", "ReportResult", "report", "load_runs", "score_rows", "headline"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Sequence
@@ -17,6 +18,26 @@ METRIC_LABELS = {"return": "eval return", "success": "success rate", "normalized
 MATCH_SCORES = ("auc", "final")
 #: File formats the report's figures can be written in.
 FIGURE_FORMATS = ("png", "svg", "pdf")
+#: ``--primary``: SAMPLER-vs-SAMPLER, optionally @DATA (a data label of the report: ``e10+s50``, or a dataset name).
+PRIMARY_FORM = re.compile(r"(?P<a>[^@\s]+?)-vs-(?P<b>[^@\s]+?)(?:@(?P<data>[^@\s]+))?")
+
+
+def parse_primary(text: str, measured: str) -> tuple[str, str, str | None]:
+    """``"uges-vs-naive@e10+s50"`` -> ``("uges", "naive", "e10+s50")`` (no ``@DATA``: None).
+
+    Raises:
+        UsageError: not of the form SAMPLER-vs-SAMPLER[@DATA], or the first sampler is not
+            ``measured`` (every comparison of the report is the measured sampler against another).
+    """
+    m = PRIMARY_FORM.fullmatch(text.strip())
+    if m is None:
+        raise UsageError(f"--primary is SAMPLER-vs-SAMPLER or SAMPLER-vs-SAMPLER@DATA (e.g. "
+                         f"{measured}-vs-naive@e10+s50), got {text!r}")
+    a, b = m["a"], m["b"]
+    if a != measured or b == measured:
+        raise UsageError(f"--primary compares the measured sampler (--uges-sampler {measured}) with another: "
+                         f"{measured}-vs-SAMPLER, got {text!r}")
+    return a, b, m["data"]
 
 
 def parse_formats(values: Sequence[str]) -> list[str]:
@@ -47,9 +68,14 @@ class ReportOptions:
     ``metric``: ``return`` (eval return), ``success`` (success rate) or
     ``normalized`` (0 = random, 100 = reference optimum). ``tolerance``: naive
     "follows" UGES when its score is at least UGES's minus this share of the
-    reference optimum. ``ci`` and ``seed``: the confidence level of bands and
-    intervals, and the bootstrap's seed. ``formats`` is not part
-    of the measurement, so report.json leaves it out.
+    reference optimum. ``equivalence_margin``: two samplers' final scores are
+    equivalent when their IQM difference lies within this share of the reference
+    optimum (the metric's units where there is none; 0.05 = 0.05 of Monolith's
+    return of 1.0, 5 normalised points). ``primary``: the one comparison tested
+    without correction; every other final-score comparison is in Holm's family.
+    ``ci`` and ``seed``: the confidence level of bands and intervals (and
+    ``1 - ci`` the tests' level), and the bootstrap's seed. ``formats`` is not
+    part of the measurement, so report.json leaves it out.
     """
 
     metric: str = option("return", help="return | success | normalized.")
@@ -58,6 +84,12 @@ class ReportOptions:
         None, help="An absolute threshold in the metric's units instead of --target.")
     match: str = option("auc", help="How naive 'follows' UGES in the expert-data sweep: auc (whole curve) | final.")
     tolerance: float = option(0.05, help="Naive matches UGES within this share of the optimum.", minimum=0)
+    equivalence_margin: float = option(
+        0.05, help="Final scores are equivalent (TOST) when their IQM difference is within this share of the optimum.",
+        interval=(0, 1, "(]"), domain="a share of the optimum")
+    primary: str | None = option(
+        None, help="The primary comparison, SAMPLER-vs-SAMPLER\\[@DATA], tested uncorrected; Holm's correction for "
+        "the rest \\[default: UGES vs the baseline on the smallest data both ran on].")
     uges: str = option("uges", flag="--uges-sampler", help="The sampler measured.")
     baseline: str = option("naive", help="The sampler it is compared with.")
     uges_expert: int | None = option(
@@ -79,6 +111,8 @@ class ReportOptions:
             raise UsageError(f"unknown --match {self.match!r} (known: {', '.join(MATCH_SCORES)})")
         if not 0 < self.target <= 1.5:
             raise UsageError(f"--target is a share of the optimum, in (0, 1.5], got {self.target}")
+        if self.primary is not None:
+            parse_primary(self.primary, self.uges)
         parse_formats(self.formats)
 
 

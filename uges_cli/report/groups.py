@@ -21,8 +21,9 @@ reaches the threshold, and the ratio of the two. Human-data efficiency needs the
 baseline at two or more expert trajectory counts: each run scores its AUC or its
 final score (``match``), and the multiplier reads the baseline's IQM score on the
 sweep. Both come with stratified-bootstrap intervals over seeds (none with fewer
-than two seeds a group) and are computed once, here; the statistics section
-(:mod:`uges_cli.report.verdicts`) reuses them.
+than two seeds a group; the speed-up's paired where every run has its match on the
+same dataset and seed, :func:`matched_rows`) and are computed once, here; the
+statistics section (:mod:`uges_cli.report.verdicts`) reuses them.
 """
 
 from __future__ import annotations
@@ -152,6 +153,10 @@ class GroupSummary:
     run_scores: np.ndarray
     #: their IQM with its stratified-bootstrap interval: what the multiplier and the sweep figure read
     match_score: Estimate
+    #: each seed's :func:`final_score` (rows as ``values``): what the statistics section compares
+    final_scores: np.ndarray
+    #: each row's ``(dataset, seed)``: runs of two samplers with the same key are matched (see :func:`matched_rows`)
+    pair_keys: list[tuple[str, int]]
     final_eval: dict[str, Any] | None = None  # mean over seeds of separate ``uges eval`` results
 
     @property
@@ -195,11 +200,12 @@ class SpeedComparison:
     speedup: Estimate  # other's steps / UGES's; no interval with fewer than 2 seeds a group
     seeds: tuple[int, int]  # (UGES, other)
     note: str = ""
+    paired: bool = False  # runs matched by dataset and seed, resampled together
 
     def to_dict(self) -> dict[str, Any]:
         return {"data": self.data, "other": self.other, "baseline_steps": self.baseline_steps,
                 "uges_steps": self.uges_steps, "speedup": self.speedup.to_dict(), "seeds": list(self.seeds),
-                "note": self.note}
+                "paired": self.paired, "note": self.note}
 
 
 @dataclass
@@ -291,7 +297,8 @@ def summarise_group(runs: list[RunRecord], opts: ReportOptions, threshold: float
     finals = [f for f in finals if math.isfinite(f)]
     final = bootstrap_mean_ci(finals, opts.n_boot, opts.ci, opts.seed) if finals else (math.nan,) * 3
     auc_runs = np.array([area_under_curve(grid, v) for v in vals])
-    run_scores = auc_runs if opts.match == "auc" else np.array([final_score(r, opts.metric) for r in runs])
+    final_scores = np.array([final_score(r, opts.metric) for r in runs])
+    run_scores = auc_runs if opts.match == "auc" else final_scores
     scored = run_scores[np.isfinite(run_scores)]
     match_score = (stats.aggregate(scored, reps=opts.n_boot, level=opts.ci, seed=opts.seed) if len(scored)
                    else Estimate(math.nan, math.nan, math.nan, opts.ci))
@@ -318,14 +325,37 @@ def summarise_group(runs: list[RunRecord], opts: ReportOptions, threshold: float
         grid=grid, values=vals, mean=mean, lo=lo, hi=hi, final=final, best=best, best_step=best_step,
         steps_to_target=to_target if math.isfinite(to_target) else None, auc=area_under_curve(grid, mean),
         last_step=float(grid[-1]) if len(grid) else math.nan, run_scores=run_scores, match_score=match_score,
-        final_eval=fe,
+        final_scores=final_scores, pair_keys=[(r.dataset, r.seed) for r in runs], final_eval=fe,
     )
 
 
+def matched_rows(a: GroupSummary, b: GroupSummary) -> tuple[np.ndarray, np.ndarray] | None:
+    """Row indices that put ``a``'s and ``b``'s runs side by side as matched pairs, or None.
+
+    Two runs are matched when they trained on the same dataset with the same seed:
+    they share the data draw (a per-seed mix) and the seed of their evaluation
+    starts, so a paired comparison cancels both. None unless every run of each group
+    has exactly one partner: a paired interval over part of the runs would not be the
+    difference of the groups' aggregates.
+    """
+    if len(set(a.pair_keys)) != len(a.pair_keys) or sorted(a.pair_keys) != sorted(b.pair_keys):
+        return None
+    where = {k: i for i, k in enumerate(b.pair_keys)}
+    return np.arange(len(a.pair_keys)), np.array([where[k] for k in a.pair_keys], dtype=int)
+
+
+
 def compare_speed(u: GroupSummary, o: GroupSummary, threshold: float, opts: ReportOptions) -> SpeedComparison:
-    """Speed of learning of UGES (``u``) against ``o`` on the steps both groups' seeds were evaluated at."""
+    """Speed of learning of UGES (``u``) against ``o`` on the steps both groups' seeds were evaluated at.
+
+    Paired (:func:`matched_rows`) where every run of one has its matched run in the other.
+    """
     grid, (fast, slow) = stats.common_grid((u.grid, u.values), (o.grid, o.values))
-    est = stats.speedup(grid, fast, slow, threshold, reps=opts.n_boot, level=opts.ci, seed=opts.seed)
+    rows = matched_rows(u, o)
+    if rows is not None:
+        fast, slow = fast[rows[0]], slow[rows[1]]
+    est = stats.speedup(grid, fast, slow, threshold, reps=opts.n_boot, level=opts.ci, seed=opts.seed,
+                        paired=rows is not None)
     seeds = (len(u.seeds), len(o.seeds))
     if min(seeds) < 2:
         est = est.without_interval()
@@ -340,7 +370,7 @@ def compare_speed(u: GroupSummary, o: GroupSummary, threshold: float, opts: Repo
     else:
         note = ""
     return SpeedComparison(u.data, o.sampler, None if math.isinf(to) else to, None if math.isinf(tu) else tu,
-                           est, seeds, note)
+                           est, seeds, note, paired=rows is not None)
 
 
 def compare_data(u: GroupSummary, sweep: dict[int, np.ndarray], tol: float, opts: ReportOptions) -> MultiplierResult:

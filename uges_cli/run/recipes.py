@@ -20,7 +20,7 @@ the key (``recipes/x.toml: unknown key train.stpes``). Schema::
                              plus the matrix: samplers = [...], seeds = [...] and
                              optionally datasets = [...] (default: every [mix] output)
     [eval]                   episodes (final evaluation of each training run), video (GIFs)
-    [report]                 ReportOptions (metric, target, match, tolerance, ...)
+    [report]                 ReportOptions (metric, target, match, tolerance, equivalence_margin, primary, ...)
 
 ``--set key.path=value`` overrides a value before validation (``--set
 train.steps=2000``, ``--set train.seeds=[0,1,2]``, ``--set mix.ratio=3:1``); the

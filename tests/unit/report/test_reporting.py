@@ -12,10 +12,11 @@ import pytest
 from uges_cli.commands.report import report
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.report import ReportOptions, RunRecord, build_report, parse_formats, stats
+from uges_cli.report.groups import matched_rows
 from uges_cli.report.runs import load_runs, read_jsonl
 from uges_cli.report.stats import align_curves, area_under_curve, bootstrap_band, common_grid
 from uges_cli.report.text import headline
-from uges_cli.report.verdicts import _timing_adds_line
+from uges_cli.report.verdicts import _timing_adds_line, build_section
 
 STEPS = np.arange(0, 10_001, 1000)
 
@@ -225,8 +226,15 @@ def test_report_files(tmp_path):
     summary = (res.out / "summary.md").read_text()
     assert "uges report" in summary
     # the speed-up against the baseline is stated once, in the headline, from the one definition
-    assert summary.count("2.00x") == 1 and "speed-up (naive / uges steps) = 2.00x [" in summary
-    assert "naive / uges =" not in summary
+    assert summary.count("speed-up (") == 1 and summary.count("x [") == 1  # one figure with its interval
+    assert "speed-up (naive / uges steps) = 2.00x [" in summary and "naive / uges =" not in summary
+    assert data["speed_of_learning"][0]["paired"]  # the same seed's runs on the same dataset
+    # the tests say what is primary and what is corrected; the seeds' shared offsets cancel in the paired test
+    assert "Primary comparison: uges against naive on e10+s50, uncorrected." in summary
+    assert "No other final-score comparison is tested, so there is no family to correct." in summary
+    assert ("final score (primary), IQM(uges) - IQM(naive) = 0.000 [0.000, 0.000], 90% [0.000, 0.000] (paired): "
+            "equivalent within +-0.05 (90% interval inside the margin)") in summary
+    assert "no effect" not in summary
     stats_data = json.loads((res.out / "stats.json").read_text())
     (comp,) = stats_data["by_data"][0]["comparisons"]
     assert comp["speedup"] == data["speed_of_learning"][0]["speedup"]
@@ -333,27 +341,154 @@ def test_a_metric_no_run_records_is_refused_in_one_line():
 # --------------------------------------------------------------------------- the timing verdict
 
 
-def _control(other, poi, speedup=None):
-    c = {"other": other, "final_poi": stats.Estimate(*poi).to_dict()}
+def _control(other, outcome, speedup=None, margin=0.05):
+    """A comparison as stats.json holds it: the final score's tested outcome and, optionally, the speed-up."""
+    c = {"other": other, "final_iqm_difference": {"outcome": outcome, "margin": margin}}
     if speedup is not None:
         c["speedup"] = stats.Estimate(*speedup).to_dict()
     return c
 
 
 def test_timing_line_says_when_uges_is_worse_than_its_matched_controls():
-    """An interval entirely below no effect is a measured effect (UGES is worse), not "nothing measurable"."""
-    worse = _timing_adds_line("e10", "uges", [_control("ratio", (0.1, 0.02, 0.2), (0.5, 0.4, 0.6)),
-                                              _control("shuffled", (0.5, 0.3, 0.7))])
-    assert "nothing measurable" not in worse and "no interval excludes" not in worse
-    assert "scores lower than ratio" in worse and "is slower than ratio" in worse and "shuffled" not in worse
-    slower = _timing_adds_line("e10", "uges", [_control("ratio", (0.5, 0.3, 0.7), (0.5, 0.4, 0.9))])
-    assert "is slower than ratio" in slower and "scores lower" not in slower and "nothing measurable" not in slower
-    mixed = _timing_adds_line("e10", "uges", [_control("ratio", (0.8, 0.6, 0.9)),
-                                              _control("shuffled", (0.5, 0.4, 0.6), (0.5, 0.4, 0.9))])
-    assert "beats ratio" in mixed and "is slower than shuffled" in mixed
-    none = _timing_adds_line("e10", "uges", [_control("ratio", (0.5, 0.3, 0.7), (1.0, 0.8, 1.3))])
-    assert "adds nothing measurable" in none and "no interval excludes no effect" in none
-    better = _timing_adds_line("e10", "uges", [_control("ratio", (0.5, 0.3, 0.7), (2.0, 1.5, 2.5))])
-    assert better == ("[e10] uges's timing adds to its expert share: it beats ratio with an interval excluding "
-                      "no effect")
-    assert _timing_adds_line("e10", "uges", [_control("naive", (0.1, 0.0, 0.2))]) is None  # not a matched control
+    """A difference below no effect is a measured effect (UGES is worse), never "nothing"."""
+    worse = _timing_adds_line("e10", "uges", [_control("ratio", "lower", (0.5, 0.4, 0.6)),
+                                              _control("shuffled", "not shown")])
+    assert worse == ("[e10] uges's timing costs against its expert share: it scores lower than ratio and is slower "
+                     "than ratio, each significant (a speed-up by its interval, uncorrected)")
+    slower = _timing_adds_line("e10", "uges", [_control("ratio", "equivalent", (0.5, 0.4, 0.9))])
+    assert "is slower than ratio" in slower and "scores lower" not in slower and "nothing" not in slower
+    mixed = _timing_adds_line("e10", "uges", [_control("ratio", "higher"),
+                                              _control("shuffled", "equivalent", (0.5, 0.4, 0.9))])
+    assert mixed == ("[e10] uges's timing has mixed effects over its expert share: it scores higher than ratio but "
+                     "is slower than shuffled, each significant (a speed-up by its interval, uncorrected)")
+    better = _timing_adds_line("e10", "uges", [_control("ratio", "not shown", (2.0, 1.5, 2.5))])
+    assert better == ("[e10] uges's timing adds to its expert share: it learns faster than ratio, each significant "
+                      "(a speed-up by its interval, uncorrected)")
+    assert _timing_adds_line("e10", "uges", [_control("naive", "lower")]) is None  # not a matched control
+
+
+def test_timing_adds_nothing_only_where_every_control_is_equivalent():
+    """"Adds nothing" rests on the equivalence tests; an interval that is merely wide says "not shown"."""
+    both = [_control("ratio", "equivalent", (1.0, 0.8, 1.3)), _control("shuffled", "equivalent")]
+    assert _timing_adds_line("e10", "uges", both) == (
+        "[e10] uges's timing adds nothing beyond +-0.05 to the final score over its expert share: equivalent to "
+        "ratio (ratio at its share) and shuffled (its expert batches at random steps) (two one-sided tests), "
+        "and no speed-up interval excludes 1")
+    one_open = [_control("ratio", "equivalent"), _control("shuffled", "not shown", (1.0, 0.8, 1.3))]
+    assert _timing_adds_line("e10", "uges", one_open) == (
+        "[e10] uges's timing: a gain or a loss over its expert share is not shown: equivalent to ratio; against "
+        "shuffled neither a difference nor equivalence within +-0.05")
+    assert "nothing" not in _timing_adds_line("e10", "uges", [_control("ratio", "not measurable")])
+
+
+def test_timing_line_reads_the_paired_difference_both_ways():
+    """UGES 0.1 below ratio on every seed: significantly worse, though P(uges > ratio) alone shows nothing.
+
+    The seeds spread the scores over 0.2..0.9 (each seed's own data draw) far more than the
+    samplers differ, so the unpaired probability of improvement, 36/100 (uges beats ratio
+    where its seed is two or more steps above ratio's), has an interval that includes 0.5.
+    Paired by dataset and seed, every replicate of the IQM difference is -0.1 exactly.
+    """
+    level = np.linspace(0.2, 0.9, 10)
+    runs = [record(s, seed, np.full(len(STEPS), v - (0.1 if s == "uges" else 0.0)))
+            for s in ("uges", "ratio") for seed, v in enumerate(level)]
+    opts = ReportOptions(n_boot=400)
+    sec = build_section(build_report(runs, opts, ref_max_score=1.0), runs, reps=400)
+    (timing,) = [line for line in sec.lines if "timing" in line]
+    assert timing == "[e10+s50] uges's timing costs against its expert share: it scores lower than ratio, each significant"
+    assert "nothing" not in " ".join(sec.lines)
+    (comp,) = sec.data["by_data"][0]["comparisons"]
+    assert comp["final_poi"]["point"] == pytest.approx(0.36)
+    assert comp["final_poi"]["lo"] < 0.5 < comp["final_poi"]["hi"]
+    diff = comp["final_iqm_difference"]
+    assert diff["paired"] and diff["estimate"]["point"] == pytest.approx(-0.1)
+    assert diff["estimate"]["lo"] == pytest.approx(-0.1) and diff["estimate"]["hi"] == pytest.approx(-0.1)
+    assert diff["p"] == 0.0 and diff["outcome"] == "lower"
+
+
+# --------------------------------------------------------------------------- pairs and the family of tests
+
+
+def test_runs_are_matched_by_dataset_and_seed():
+    """A per-seed mix (mix-s<seed>) is one data draw: the samplers' runs on it with that seed are a pair."""
+    runs = [record(s, seed, ramp(4000), dataset=f"mix-s{seed}") for s in ("uges", "naive") for seed in (2, 0, 1)]
+    rep = build_report(runs, ReportOptions(n_boot=50), ref_max_score=1.0)
+    u, n = rep.groups
+    iu, io = matched_rows(u, n)
+    assert [u.pair_keys[i] for i in iu] == [n.pair_keys[i] for i in io] == [("mix-s0", 0), ("mix-s1", 1),
+                                                                             ("mix-s2", 2)]
+    short = build_report(runs[:-1], ReportOptions(n_boot=50), ref_max_score=1.0)  # naive seed 1 missing
+    assert matched_rows(*short.groups) is None
+    other_data = [record("uges", 0, ramp(4000), dataset="a"), record("naive", 0, ramp(4000), dataset="b")]
+    assert matched_rows(*build_report(other_data, ReportOptions(n_boot=50), ref_max_score=1.0).groups) is None
+
+
+def _family_runs():
+    """Four samplers x 4 seeds at two amounts of data; ratio is UGES on every seed, naive 0.2 lower, shuffled +-0.2."""
+    level = np.array([0.3, 0.5, 0.7, 0.4])
+    shift = {"uges": 0.0, "naive": -0.2, "ratio": 0.0, "shuffled": 0.0}
+    runs = []
+    for expert in (2, 10):
+        for s, d in shift.items():
+            for seed, v in enumerate(level):
+                wobble = 0.2 * (-1) ** seed if s == "shuffled" else 0.0
+                runs.append(record(s, seed, np.full(len(STEPS), v + d + wobble), expert=expert,
+                                   dataset=f"mix-s{seed}-e{expert}"))
+    return runs
+
+
+def test_the_primary_comparison_is_uncorrected_and_holm_corrects_the_rest():
+    runs = _family_runs()
+    rep = build_report(runs, ReportOptions(n_boot=500), ref_max_score=1.0)
+    sec = build_section(rep, runs, reps=500)
+    comps = {(b["data"], c["other"]): c["final_iqm_difference"] for b in sec.data["by_data"] for c in b["comparisons"]}
+    tests = sec.data["tests"]
+    assert tests["primary"] == "uges-vs-naive@e2+s50" and tests["family_size"] == 5  # 6 comparisons, one primary
+    assert comps[("e2+s50", "naive")]["role"] == "primary" and comps[("e2+s50", "naive")]["p_adjusted"] is None
+    family = [c for c in comps.values() if c["role"] == "secondary"]
+    np.testing.assert_allclose([c["p_adjusted"] for c in family], stats.holm([c["p"] for c in family]))
+    np.testing.assert_allclose([c["p_equivalence_adjusted"] for c in family],
+                               stats.holm([c["p_equivalence"] for c in family]))
+    # paired, naive is 0.2 below on every seed; ratio is UGES itself; shuffled differs by +-0.2 a seed
+    assert comps[("e2+s50", "naive")]["outcome"] == comps[("e10+s50", "naive")]["outcome"] == "higher"
+    assert comps[("e10+s50", "ratio")]["outcome"] == "equivalent"
+    assert comps[("e10+s50", "shuffled")]["outcome"] == "not shown"
+    assert "Primary comparison: uges against naive on e2+s50, uncorrected." in sec.method
+    assert "Holm's correction over the family of the 5 other final-score comparisons" in sec.method
+    timing = [line for line in sec.lines if "timing" in line]
+    assert timing[0] == ("[e2+s50] uges's timing: a gain or a loss over its expert share is not shown: equivalent "
+                         "to ratio; against shuffled neither a difference nor equivalence within +-0.05")
+    primary_line = next(line for line in sec.lines if "(primary)" in line)
+    assert primary_line.startswith("[e2+s50] final score (primary), IQM(uges) - IQM(naive) = 0.200 [0.200, 0.200]")
+    assert primary_line.endswith("uges better (significant: 95% interval excludes 0)")
+    assert any("(secondary)" in line and "after Holm's correction" in line for line in sec.lines)
+    # a recipe names another primary, on a given amount of data
+    rep = build_report(runs, ReportOptions(n_boot=500, primary="uges-vs-ratio@e10+s50"), ref_max_score=1.0)
+    tests = build_section(rep, runs, reps=500).data["tests"]
+    assert tests["primary"] == "uges-vs-ratio@e10+s50" and tests["family_size"] == 5
+    rep = build_report(runs, ReportOptions(n_boot=500, primary="uges-vs-expert-only"), ref_max_score=1.0)
+    sec = build_section(rep, runs, reps=500)
+    assert sec.data["tests"]["primary"] is None and sec.data["tests"]["family_size"] == 6
+    assert "Primary comparison uges-vs-expert-only: no such pair" in sec.method
+
+
+def test_the_equivalence_margin_is_a_share_of_the_optimum():
+    """0.05 of an optimum return of 200 is a margin of 10 return units."""
+    runs = [record(s, seed, np.full(len(STEPS), 100.0 + seed + (3.0 if s == "uges" else 0.0)))
+            for s in ("uges", "ratio") for seed in range(3)]
+    rep = build_report(runs, ReportOptions(n_boot=200, threshold=150.0), ref_max_score=200.0)
+    (comp,) = build_section(rep, runs, reps=200).data["by_data"][0]["comparisons"]
+    assert comp["final_iqm_difference"]["margin"] == pytest.approx(10.0)
+    assert comp["final_iqm_difference"]["estimate"]["point"] == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("primary, message", [
+    ("uges", "--primary is SAMPLER-vs-SAMPLER or SAMPLER-vs-SAMPLER@DATA"),
+    ("uges-vs-naive@", "--primary is SAMPLER-vs-SAMPLER"),
+    ("naive-vs-uges", r"--primary compares the measured sampler \(--uges-sampler uges\) with another"),
+    ("uges-vs-uges", "--primary compares the measured sampler"),
+])
+def test_a_bad_primary_is_a_one_line_error(primary, message):
+    with pytest.raises(UsageError, match=message):
+        ReportOptions(primary=primary).validate()
+    ReportOptions(primary="uges-vs-return-weighted@e10+s50").validate()
