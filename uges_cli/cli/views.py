@@ -128,6 +128,8 @@ def print_report(res) -> None:
             cells.append(f(r["eval_mean"]))
         t.add_row(*cells)
     err.print(t)
+    for line in rep.behaviour:
+        say(f"data: {line}")
     for line in headline(rep):
         say(line)
     for line in getattr(res, "verdicts", []):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -39,16 +40,63 @@ def learner_label(algo: str | None, sampler: str) -> str:
     return f"{algo}-{sampler}" if algo in NO_ENSEMBLE else sampler
 
 
-def split_learner_label(label: str) -> tuple[str | None, str]:
-    """A recipe's ``train.samplers`` entry -> ``(algo or None, sampler)``: ``bc-soa-only`` is behaviour
-    cloning of D_SOA; any other entry is a sampler of the recipe's learner."""
+def cell_label(algo: str | None, sampler: str, variant: str | None) -> str:
+    """:func:`learner_label`, then ``-<variant>`` where the run has one."""
+    base = learner_label(algo, sampler)
+    return f"{base}-{variant}" if variant else base
+
+
+def sampler_entry(entry: str) -> tuple[dict[str, Any], str | None]:
+    """A recipe's ``train.samplers`` entry -> the config values it sets, and its part of the run's variant.
+
+    ``bc-<sampler>``: behaviour cloning of what ``<sampler>`` draws (``bc-soa-only``: of D_SOA);
+    ``ratio:<share>``: the ratio sampler at that expert share, tagged ``x<share>`` (a share curve is
+    a list of them beside ``ratio`` at ``match:uges``); any other entry: a sampler of the recipe's learner.
+
+    Raises:
+        UsageError: a ``ratio:`` share that is not a number in [0, 1].
+    """
     for algo in NO_ENSEMBLE:
-        if label.startswith(algo + "-"):
-            return algo, label[len(algo) + 1:]
-    return None, label
+        if entry.startswith(algo + "-"):
+            return {"algo": algo, "sampler": entry[len(algo) + 1:]}, None
+    if entry.startswith("ratio:"):
+        text = entry[len("ratio:"):]
+        try:
+            share = float(text)
+        except ValueError:
+            share = math.nan
+        if not 0.0 <= share <= 1.0:
+            raise UsageError(f"train.samplers: {entry!r}: ratio:<share> takes an expert share in [0, 1], got {text!r}")
+        return {"sampler": "ratio", "expert_ratio": share}, f"x{share:g}"
+    return {"sampler": entry}, None
+
+
+def reads_option(algo: str | None, sampler: str, key: str) -> bool:
+    """Whether a run of this learner and sampler reads option ``key`` (a sweep over it changes the run)."""
+    if algo in NO_ENSEMBLE and key in BC_IGNORES:
+        return False
+    return key not in SAMPLER_OPTIONS or sampler in SAMPLER_OPTIONS[key]
+
+
+def variant_part(key: str, value: Any) -> str:
+    """How a swept option's value shows in a run's variant: ``alpha0.1``, ``hidden64x64``, ``target-update100``."""
+    from uges_cli.config.schema import field_map, flag_of
+
+    name = flag_of(field_map(TrainConfig)[key]).removeprefix("--") if key in field_map(TrainConfig) else key
+    if isinstance(value, bool):
+        text = "on" if value else "off"
+    elif isinstance(value, float):
+        text = f"{value:g}"
+    elif isinstance(value, (list, tuple)):
+        text = "x".join(str(v) for v in value)
+    else:
+        text = str(value).replace(":", "-")
+    return f"{name}{text}"
 #: Options that only one learner reads (a non-default value for the other is an error).
 DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
 CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction")
+#: Options behaviour cloning does not read (it has no critics, targets or conservative term).
+BC_IGNORES = DISCRETE_ONLY + CONTINUOUS_ONLY + ("alpha", "n_critics", "gamma", "precision")
 #: Config fields that may differ between a run and its resume.
 RESUMABLE_CHANGES = ("steps", "resume", "force", "loggers")
 #: Options only some samplers read. A change to one of them leaves the other samplers'
@@ -201,7 +249,10 @@ class TrainConfig:
         help="Live logs beside metrics.jsonl: tensorboard | wandb (offline unless WANDB_MODE says otherwise) | "
              "csv; repeat or comma-separate for several (extras: pip install \"uges\\[tensorboard]\", "
              "\"uges\\[wandb]\").")
-    name: str | None = option(None, help="Training run name \\[default: <dataset>-<sampler>-s<seed>].")
+    variant: str | None = option(
+        None, help="A tag for this run's options beyond its sampler (a recipe's [train.sweep] sets it, e.g. "
+                   "alpha0.1): part of the run's name and of its group in reports.")
+    name: str | None = option(None, help="Training run name \\[default: <dataset>-<sampler>[-<variant>]-s<seed>].")
     device: str = option("cpu", help="cpu or cuda.")
     resume: bool = option(False, help="Continue the run from its last checkpoint (a training run folder "
                                       "RUN/train/NAME may follow: its config.json is the configuration).")
@@ -239,6 +290,9 @@ class TrainConfig:
 
         if self.precision not in PRECISIONS:
             raise UsageError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.variant is not None and (not _RUN_NAME_RE.match(self.variant) or ".." in self.variant):
+            raise UsageError(f"--variant must be one word of letters, digits, '-', '_' or '.' (it is part of a "
+                             f"folder name), got {self.variant!r}")
         if self.name is not None and (not _RUN_NAME_RE.match(self.name) or ".." in self.name):
             raise UsageError(f"--name must be one word of letters, digits, '-', '_' or '.' "
                              f"(it names a folder of RUN/train), got {self.name!r}")
@@ -292,7 +346,12 @@ class TrainConfig:
     def run_name(self, dataset_name: str) -> str:
         # A namespaced dataset (monolith/expert) names a flat folder: monolith-expert-uges-s0.
         # Behaviour cloning's runs carry the learner in their name: bc-naive, bc-soa-only, ...
-        return self.name or f"{dataset_name.replace('/', '-')}-{learner_label(self.algo, self.sampler)}-s{self.seed}"
+        return self.name or f"{dataset_name.replace('/', '-')}-{self.label}-s{self.seed}"
+
+    @property
+    def label(self) -> str:
+        """The run's group in reports: its learner and sampler, and its variant (``soa-only-alpha0.1``)."""
+        return cell_label(self.algo, self.sampler, self.variant)
 
     def sibling_run_name(self, sampler: str, dataset_name: str) -> str:
         """The run name of ``sampler``'s run on the same dataset and seed (what matched controls read; a

@@ -83,6 +83,9 @@ class RunRecord:
     evals: list[dict[str, Any]]
     planned_steps: int
     final_eval: dict[str, Any] | None = None
+    #: role -> (dataset id, successful episodes, episodes) of the pool each side of the mix was drawn
+    #: from: the behaviour policy's own success on its collection starts (empty for other datasets).
+    pools: dict[str, tuple[str, int, int]] = field(default_factory=dict)
 
     @property
     def data_key(self) -> tuple:
@@ -241,6 +244,8 @@ class Report:
     speed: list[SpeedComparison]
     multipliers: list[MultiplierResult]
     notes: list[str] = field(default_factory=list)
+    #: One line per data pool: how often its behaviour policy succeeded (see :func:`behaviour_lines`).
+    behaviour: list[str] = field(default_factory=list)
 
     @property
     def primary_data(self) -> tuple | None:
@@ -262,6 +267,7 @@ class Report:
             "speed_of_learning": [s.to_dict() for s in self.speed],
             "human_data_efficiency": [m.to_dict() for m in self.multipliers],
             "notes": self.notes,
+            "behaviour": self.behaviour,
         })
 
 
@@ -472,4 +478,16 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
 
     # Headline data: the smallest expert amount compared in the speed table.
     speed.sort(key=lambda s: next((g.expert_trajectories or 0) for g in groups if g.data == s.data))
-    return Report(envs[0], opts, optimum, threshold, groups, speed, multipliers, notes)
+    return Report(envs[0], opts, optimum, threshold, groups, speed, multipliers, notes, behaviour_lines(runs))
+
+
+def behaviour_lines(runs: Sequence[RunRecord]) -> list[str]:
+    """The data's own score beside the learners': each pool's success rate over the episodes it holds,
+    i.e. its behaviour policy on its collection starts (D_SOA: the sub-optimal agent as it collected)."""
+    seen: dict[tuple[str, str], tuple[int, int]] = {}
+    for r in runs:
+        for role, (ds, ok, n) in sorted(r.pools.items(), key=lambda kv: kv[0] != "soa"):  # D_SOA first
+            seen.setdefault((role, ds), (ok, n))
+    names = {"soa": "D_SOA", "expert": "D_H"}
+    return [f"{names.get(role, role)} {ds}: success {ok / n:.3f} ({ok} of {n} episodes): the behaviour policy "
+            f"that made it, on its own collection starts" for (role, ds), (ok, n) in seen.items() if n]

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
-from uges_cli.config.train import learner_label
+from uges_cli.config.train import cell_label
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
@@ -83,6 +83,12 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     comp = (meta.get("uges") or {}).get("composition") or {}
     sources = comp.get("sources") or {}
 
+    def pool(role: str) -> tuple[str, int, int] | None:
+        src = sources.get(role)
+        if not isinstance(src, dict) or not isinstance(src.get("available_episodes"), int):
+            return None
+        return str(src.get("dataset_id", role)), int(src.get("available_successful", 0)), int(src["available_episodes"])
+
     def count(role: str) -> int | None:
         src = sources.get(role)
         return int(src["successful"]) if isinstance(src, dict) and "successful" in src else None
@@ -97,12 +103,13 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
         final_eval = read_eval_result(root / EVAL / f"{train_dir.name}.json")
     ref = meta.get("ref_max_score")
     record = RunRecord(
-        name=train_dir.name, path=str(train_dir), sampler=learner_label(cfg.get("algo"), str(cfg.get("sampler", "?"))),
+        name=train_dir.name, path=str(train_dir), sampler=cell_label(cfg.get("algo"), str(cfg.get("sampler", "?")), cfg.get("variant")),
         seed=int(cfg.get("seed", 0)), dataset=ds_name, env_id=str(cfg["env_id"]),
         expert_trajectories=count("expert") if sources else None,
         soa_trajectories=count("soa") if sources else None,
         evals=sorted(evals, key=lambda r: r.get("step", 0)), planned_steps=int(cfg.get("steps", 0)),
         final_eval=final_eval,
+        pools={role: p for role in ("soa", "expert") if (p := pool(role)) is not None},
     )
     return record, float(ref) if ref is not None else None
 

@@ -146,6 +146,8 @@ def summary_md(rep: Report, rows: list[dict[str, Any]], figures: Sequence[str], 
             f"{fmt(r['steps_to_target']) if r['steps_to_target'] is not None else 'not reached'} | "
             f"{fmt(r['auc'])} |"
         )
+    if rep.behaviour:
+        out += ["", "## The data's own behaviour", ""] + [f"- {line}" for line in rep.behaviour]
     out += ["", "## Sample complexity", ""] + [f"- {line}" for line in headline(rep)]
     out += ["", "## Plots", ""] + figure_lines(figures)
     if rep.notes:

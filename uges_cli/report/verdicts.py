@@ -46,7 +46,8 @@ import numpy as np
 from uges_cli.config.report import parse_primary
 from uges_cli.report import stats
 from uges_cli.report.groups import GroupSummary, SpeedComparison, compare_speed, data_label, final_score, matched_rows
-from uges_cli.sampling.decisions import FILENAME as DECISIONS, read_decisions, timing_stats
+from uges_cli.sampling.decisions import FILENAME as DECISIONS
+from uges_cli.sampling.decisions import read_decisions, timing_stats
 
 HORIZONS = (0.25, 0.5, 1.0)
 #: The controls that hold UGES's expert share fixed and change only when the expert data comes.

@@ -29,6 +29,8 @@ value is read as a TOML value, and as a plain string when it is not one.
 
 from __future__ import annotations
 
+import itertools
+import json
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -46,10 +48,11 @@ from uges_cli.config.schema import (
     apply_overrides,
     check_bounds,
     check_table,
+    describe,
     option,
     parse_value,
 )
-from uges_cli.config.train import split_learner_label
+from uges_cli.config.train import reads_option, sampler_entry, variant_part
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.names import check_name
 
@@ -116,6 +119,29 @@ class TrainMatrix:
     datasets: list[str] = option(factory=list, flag="train.datasets", max_items=MAX_LIST)
 
 
+def _parse_sweep(table: Any, source: str) -> dict[str, list[Any]]:
+    """``[train.sweep]``: each key a train option (not one ``uges run`` sets), each value a non-empty list of
+    distinct values of that option's type.
+
+    Raises:
+        UsageError: one line naming the key and what is wrong.
+    """
+    if not isinstance(table, dict):
+        raise UsageError(f"{source}: train.sweep must be a table of option = [values], got {describe(table)}")
+    out: dict[str, list[Any]] = {}
+    for key, values in table.items():
+        if not isinstance(values, list) or not values:
+            raise UsageError(f"{source}: train.sweep.{key} must be a non-empty list of values, got {describe(values)}")
+        if len(values) > MAX_LIST:
+            raise UsageError(f"{source}: train.sweep.{key} has {len(values):,} values; at most {MAX_LIST:,}")
+        checked = [check_table({key: v}, TrainConfig, "train.sweep", source,
+                               exclude=TRAIN_MANAGED + ("variant",))[key] for v in values]
+        if len({json.dumps(v) for v in checked}) != len(checked):
+            raise UsageError(f"{source}: train.sweep.{key} has repeated values: {values}")
+        out[key] = checked
+    return out
+
+
 #: Keys a recipe may not set: the table key names the dataset, and ``uges run`` decides the rest.
 COLLECT_MANAGED = ("env", "env_options", "name", "force")
 MIX_MANAGED = ("force",)
@@ -143,6 +169,9 @@ class Recipe:
     data: dict[str, Any]
     #: ``mix.per_seed``: each training seed draws its own mix (see :meth:`mix_configs`).
     mix_per_seed: bool = False
+    #: ``[train.sweep]``: option -> values; the grid repeats for every combination, each cell tagged
+    #: with its values (``TrainConfig.variant``: ``alpha0.1-lr0.0003``).
+    sweep: dict[str, list[Any]] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -193,15 +222,27 @@ class Recipe:
             pairs = [[(by_seed[s].name, s) for s in self.matrix.seeds] for _, by_seed in self._mix_grid()]
         else:
             pairs = [[(ds, s) for s in self.matrix.seeds] for ds in self.dataset_names()]
-        out = []
-        for group in pairs:
-            for entry in self.matrix.samplers:
-                algo, sampler = split_learner_label(entry)  # bc-<sampler>: behaviour cloning
-                learner = {"algo": algo} if algo is not None else {}
-                for ds, seed in group:
-                    out.append(TrainConfig(**{**self.train, **learner, "dataset": ds, "sampler": sampler,
-                                              "seed": seed}))
+        out, seen = [], set()
+        for values in self.sweep_points():
+            for group in pairs:
+                for entry in self.matrix.samplers:
+                    sets, tag = sampler_entry(entry)  # bc-<sampler>, ratio:<share>, or a sampler
+                    # A swept option this learner and sampler do not read leaves the run as it is:
+                    # it is neither in the variant nor trained twice.
+                    read = {k: v for k, v in values.items() if reads_option(sets.get("algo"), sets["sampler"], k)}
+                    variant = "-".join([variant_part(k, v) for k, v in read.items()] + ([tag] if tag else [])) or None
+                    for ds, seed in group:
+                        cfg = TrainConfig(**{**self.train, **read, **sets, "variant": variant, "dataset": ds,
+                                             "seed": seed})
+                        if cfg.run_name(ds) not in seen:
+                            seen.add(cfg.run_name(ds))
+                            out.append(cfg)
         return out
+
+    def sweep_points(self) -> list[dict[str, Any]]:
+        """Every combination of ``[train.sweep]``'s values, in order (one empty point without a sweep)."""
+        keys = list(self.sweep)
+        return [dict(zip(keys, combo)) for combo in itertools.product(*(self.sweep[k] for k in keys))]
 
     def resolved(self) -> dict[str, Any]:
         """The recipe after overrides and defaults, as plain data (saved in the run directory)."""
@@ -268,8 +309,10 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         if mix.name in collect:
             raise UsageError(f"{source}: mix.name = {mix.name!r} is also a [collect] dataset")
 
-    matrix_hints = {"samplers": list[str], "seeds": list[int], "datasets": list[str]}
-    kw = check_table(data.get("train", {}), TrainConfig, "train", source, exclude=TRAIN_MANAGED, extra=matrix_hints)
+    matrix_hints = {"samplers": list[str], "seeds": list[int], "datasets": list[str], "sweep": dict}
+    kw = check_table(data.get("train", {}), TrainConfig, "train", source, exclude=TRAIN_MANAGED + ("variant",),
+                     extra=matrix_hints)
+    sweep = _parse_sweep(kw.pop("sweep", {}), source)
     matrix = TrainMatrix(**{k: kw.pop(k) for k in list(kw) if k in matrix_hints})
     _prefixed(source, "train", lambda: check_bounds(matrix))
     for key in ("samplers", "seeds"):
@@ -278,7 +321,8 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         vals = getattr(matrix, key)
         if len(set(vals)) != len(vals):
             raise UsageError(f"{source}: train.{key} has repeated values: {vals}")
-    recipe = Recipe(info, env, collect, mix, kw, matrix, EvalSection(), ReportOptions(), source, data, per_seed)
+    recipe = Recipe(info, env, collect, mix, kw, matrix, EvalSection(), ReportOptions(), source, data, per_seed,
+                    sweep)
     if per_seed and matrix.datasets:
         raise UsageError(f"{source}: mix.per_seed draws one mix per training seed; it cannot be combined "
                          f"with train.datasets")
@@ -290,9 +334,9 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
             raise UsageError(f"{source}: train.datasets: {ds!r} is not made by the recipe (it makes: {', '.join(made)})")
     if not recipe.dataset_names():
         raise UsageError(f"{source}: nothing to train on: add a [mix] section or train.datasets")
-    cells = len(recipe.dataset_names()) * len(matrix.samplers) * len(matrix.seeds)
-    if cells > MAX_CELLS:
-        raise UsageError(f"{source}: the train matrix has {cells:,} cells (datasets x samplers x seeds); at most "
+    cells = len(recipe.dataset_names()) * len(matrix.samplers) * len(matrix.seeds) * len(recipe.sweep_points())
+    if cells > MAX_CELLS:  # (counted before a sweep's duplicates are dropped: the grid as written)
+        raise UsageError(f"{source}: the train matrix has {cells:,} cells (datasets x samplers x seeds x sweep); at most "
                          f"{MAX_CELLS:,} fit in one run directory")
     for cfg in recipe.train_configs():
         _prefixed(source, "train", cfg.validate)

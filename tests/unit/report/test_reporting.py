@@ -492,3 +492,17 @@ def test_a_bad_primary_is_a_one_line_error(primary, message):
     with pytest.raises(UsageError, match=message):
         ReportOptions(primary=primary).validate()
     ReportOptions(primary="uges-vs-return-weighted@e10+s50").validate()
+
+
+def test_the_report_shows_each_pools_own_behaviour_once_d_soa_first():
+    from uges_cli.report.groups import RunRecord, behaviour_lines
+
+    def rec(name, pools):
+        return RunRecord(name=name, path=name, sampler="naive", seed=0, dataset="mix", env_id="e",
+                         expert_trajectories=10, soa_trajectories=50, evals=[], planned_steps=1, pools=pools)
+
+    pools = {"expert": ("expert-v0", 60, 63), "soa": ("soa-v0", 150, 251)}
+    lines = behaviour_lines([rec("a", pools), rec("b", pools), rec("c", {})])
+    assert len(lines) == 2
+    assert lines[0].startswith("D_SOA soa-v0: success 0.598 (150 of 251 episodes)")
+    assert lines[1].startswith("D_H expert-v0: success 0.952 (60 of 63 episodes)")

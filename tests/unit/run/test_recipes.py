@@ -191,3 +191,47 @@ def test_embedded_demo_recipe_validates():
     r = demo_recipe()
     assert r.name == "demo" and r.info.reproduces
     assert {"naive", "uges"} <= set(r.matrix.samplers)
+
+
+SWEEP = BASE.replace('samplers = ["naive", "uges"]',
+                     'samplers = ["uges", "soa-only", "bc-soa-only", "ratio:0.25", "ratio"]\nexpert_ratio = "match:uges"')
+
+
+def test_a_sweep_repeats_the_grid_for_each_combination_and_tags_every_cell():
+    r = loads_recipe(SWEEP + "\n[train.sweep]\nalpha = [0.1, 4]\ntarget_update_interval = [100, 250]\n", "s.toml")
+    cfgs = [c for c in r.train_configs() if c.dataset == r.dataset_names()[0] and c.seed == r.matrix.seeds[0]]
+    names = [c.run_name(c.dataset) for c in cfgs]
+    assert len(names) == len(set(names))
+    by_name = {c.run_name(c.dataset): c for c in cfgs}
+    uges = by_name[f"{cfgs[0].dataset}-uges-alpha0.1-target-update100-s{cfgs[0].seed}"]
+    assert (uges.alpha, uges.target_update_interval, uges.sampler) == (0.1, 100, "uges")
+    share = by_name[f"{cfgs[0].dataset}-ratio-alpha4-target-update250-x0.25-s{cfgs[0].seed}"]
+    assert (share.sampler, share.expert_ratio, share.alpha) == ("ratio", 0.25, 4.0)
+    # Behaviour cloning reads neither option: one run, not four identical ones.
+    bc = [c for c in cfgs if c.algo == "bc"]
+    assert len(bc) == 1 and bc[0].variant is None and bc[0].sampler == "soa-only"
+    # 4 combinations x (uges, soa-only, ratio:0.25, ratio) + 1 bc
+    assert len(cfgs) == 4 * 4 + 1
+    # A matched control reads the run of its own combination.
+    from uges_cli.run.graph import matched_run
+
+    matched = by_name[f"{cfgs[0].dataset}-ratio-alpha4-target-update250-s{cfgs[0].seed}"]
+    assert matched_run(matched) == f"{cfgs[0].dataset}-uges-alpha4-target-update250-s{cfgs[0].seed}"
+
+
+@pytest.mark.parametrize("sweep, message", [
+    ("alpha = 0.1", "train.sweep.alpha must be a non-empty list"),
+    ("alpha = []", "train.sweep.alpha must be a non-empty list"),
+    ("alpha = [0.1, 0.1]", "repeated values"),
+    ("alpha = [-1.0]", "alpha"),
+    ("sampler = [\"naive\"]", "unknown key train.sweep.sampler"),
+    ("colour = [1]", "unknown key train.sweep.colour"),
+])
+def test_a_bad_sweep_is_one_line(sweep, message):
+    with pytest.raises(UsageError, match=message.replace("[", r"\[")):
+        loads_recipe(SWEEP + "\n[train.sweep]\n" + sweep + "\n", "s.toml")
+
+
+def test_a_ratio_entry_needs_a_share_in_0_1():
+    with pytest.raises(UsageError, match=r"ratio:<share> takes an expert share in \[0, 1\]"):
+        loads_recipe(SWEEP.replace('"ratio:0.25"', '"ratio:1.5"'), "s.toml")
