@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 import matplotlib
+import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -30,6 +31,7 @@ from matplotlib.patches import Patch
 from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from uges_cli.config.report import METRIC_LABELS
+from uges_cli.report import stats
 from uges_cli.report.groups import GroupSummary, Report, data_label
 
 #: Pixels per inch of the PNGs (a 8 x 4.8 in figure is 1000 x 600 pixels).
@@ -247,6 +249,60 @@ def sweep_figure(rep: Report) -> Figure:
     return fig
 
 
+def has_share_curve(rep: Report) -> bool:
+    """Whether some amount of data has ratio runs at two or more fixed shares (``ratio:<share>`` cells)."""
+    by_data: dict[tuple, int] = {}
+    for g in rep.groups:
+        if g.sampler.startswith("ratio-x") and g.expert_share is not None:
+            by_data[g.data_key] = by_data.get(g.data_key, 0) + 1
+    return any(n >= 2 for n in by_data.values())
+
+
+def share_figure(rep: Report) -> Figure:
+    """Final score against the expert share of the batches, one panel per amount of data.
+
+    The ``ratio`` runs at fixed shares draw the share curve (what a fixed share alone buys); every
+    other sampler is a point at the share it ended up using, UGES among them, so a sampler above the
+    curve does better than its share explains. Points: IQM over seeds of each run's final score, with
+    its stratified-bootstrap interval.
+    """
+    o = rep.options
+    by_data: dict[tuple, list[GroupSummary]] = {}
+    for g in rep.groups:
+        if g.expert_share is not None:
+            by_data.setdefault(g.data_key, []).append(g)
+    panels = [gs for gs in by_data.values() if sum(g.sampler.startswith("ratio-x") for g in gs) >= 2]
+    styles = sampler_styles(rep)
+    label = METRIC_LABELS[o.metric]
+    with figure_style():
+        fig = new_figure((4.2 * len(panels) + 2.5, 4.2))
+        axes = fig.subplots(1, len(panels), squeeze=False)[0]
+        for ax, gs in zip(axes, panels):
+            est = {g.sampler: stats.aggregate(g.final_scores[np.isfinite(g.final_scores)], reps=o.n_boot,
+                                              level=o.ci, seed=o.seed) for g in gs}
+            curve = sorted((g for g in gs if g.sampler.startswith("ratio-x")), key=lambda g: g.expert_share)
+            ax.plot([g.expert_share for g in curve], [est[g.sampler].point for g in curve], color="0.45",
+                    linewidth=1.2, marker="o", markersize=3, label="ratio at fixed shares", zorder=1)
+            ax.fill_between([g.expert_share for g in curve], [est[g.sampler].lo for g in curve],
+                            [est[g.sampler].hi for g in curve], color="0.45", alpha=BAND_ALPHA, linewidth=0)
+            for g in gs:
+                if g.sampler.startswith("ratio-x"):
+                    continue
+                e, st = est[g.sampler], styles.get(g.sampler)
+                color = st.color if st is not None else "0.2"
+                ax.errorbar([g.expert_share], [e.point], yerr=[[e.point - e.lo], [e.hi - e.point]], fmt=st.marker
+                            if st is not None else "s", color=color, markersize=6 if g.sampler == o.uges else 4,
+                            capsize=2, label=g.sampler, zorder=3 if g.sampler == o.uges else 2)
+            ax.set_title(_panel_title(gs[0]))
+            ax.set_xlabel("expert share of the batches")
+            ax.set_xlim(-0.03, 1.03)
+        axes[0].set_ylabel(f"final {label} (IQM over seeds)")
+        from_zero(list(axes))
+        fig.suptitle(f"{rep.env_id}: final {label} against the expert share")
+        axes[-1].legend(loc="upper left", bbox_to_anchor=(1.02, 1), borderaxespad=0, frameon=False)
+    return fig
+
+
 def report_figures(rep: Report) -> list[tuple[str, Figure]]:
     """Every figure of a report as ``(file stem, figure)``, in the order the summary shows them."""
     by_data: dict[tuple, list[GroupSummary]] = {}
@@ -259,6 +315,8 @@ def report_figures(rep: Report) -> list[tuple[str, Figure]]:
         out += [(f"curves-{data_label(key, gs[0].datasets)}", curves_figure(rep, gs)) for key, gs in by_data.items()]
     if has_sweep(rep):
         out.append(("sweep", sweep_figure(rep)))
+    if has_share_curve(rep):
+        out.append(("share", share_figure(rep)))
     return out
 
 

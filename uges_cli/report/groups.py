@@ -86,6 +86,8 @@ class RunRecord:
     #: role -> (dataset id, successful episodes, episodes) of the pool each side of the mix was drawn
     #: from: the behaviour policy's own success on its collection starts (empty for other datasets).
     pools: dict[str, tuple[str, int, int]] = field(default_factory=dict)
+    #: the share of expert transitions in its batches, over the whole run (None where it logged none)
+    expert_share: float | None = None
 
     @property
     def data_key(self) -> tuple:
@@ -161,6 +163,8 @@ class GroupSummary:
     #: each row's ``(dataset, seed)``: runs of two samplers with the same key are matched (see :func:`matched_rows`)
     pair_keys: list[tuple[str, int]]
     final_eval: dict[str, Any] | None = None  # mean over seeds of separate ``uges eval`` results
+    #: the mean over its runs of each run's expert share (None where no run logged one)
+    expert_share: float | None = None
 
     @property
     def label(self) -> str:
@@ -332,6 +336,8 @@ def summarise_group(runs: list[RunRecord], opts: ReportOptions, threshold: float
         steps_to_target=to_target if math.isfinite(to_target) else None, auc=area_under_curve(grid, mean),
         last_step=float(grid[-1]) if len(grid) else math.nan, run_scores=run_scores, match_score=match_score,
         final_scores=final_scores, pair_keys=[(r.dataset, r.seed) for r in runs], final_eval=fe,
+        expert_share=float(np.mean(shares)) if (shares := [r.expert_share for r in runs
+                                                            if r.expert_share is not None]) else None,
     )
 
 

@@ -95,8 +95,18 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
 
     ds_name = base_name(Path(cfg.get("dataset_path") or cfg.get("dataset", "?")).name)
     # A run with a checkpoint has its first evaluation logged: an empty log is damaged, not new.
-    evals = [r for r in read_jsonl(train_dir / "metrics.jsonl", required=(train_dir / "last.pt").exists())
-             if r.get("kind") == "eval"]
+    records = read_jsonl(train_dir / "metrics.jsonl", required=(train_dir / "last.pt").exists())
+    evals = [r for r in records if r.get("kind") == "eval"]
+    # Each train line holds the expert share of the batches since the previous line (equal intervals
+    # but perhaps the last): weighted by the steps each covers.
+    shares, last = [], 0
+    for r in records:
+        if r.get("kind") == "train" and isinstance(r.get("expert_share"), (int, float)) and isinstance(
+                r.get("step"), int):
+            shares.append((float(r["expert_share"]), r["step"] - last))
+            last = r["step"]
+    weight = sum(w for _, w in shares)
+    expert_share = sum(x * w for x, w in shares) / weight if weight > 0 else None
     final_eval = None
     root = run_root(train_dir)
     if root is not None and (root / EVAL / f"{train_dir.name}.json").is_file():
@@ -110,6 +120,7 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
         evals=sorted(evals, key=lambda r: r.get("step", 0)), planned_steps=int(cfg.get("steps", 0)),
         final_eval=final_eval,
         pools={role: p for role in ("soa", "expert") if (p := pool(role)) is not None},
+        expert_share=expert_share,
     )
     return record, float(ref) if ref is not None else None
 
