@@ -267,8 +267,11 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
         assigned = np.concatenate([data.roles.soa, data.roles.expert])
         soa_pool = np.sort(np.concatenate([data.roles.soa, np.setdiff1d(np.arange(data.n), assigned)]))
 
+    # Success is an episode attribute, read only for the sampler that filters on it.
+    success = ([m.get("success") for m in reader.episode_metadata()] if cfg.sampler == "failures-removed"
+               else None)
     sampler = build_sampler(cfg, soa_pool, data.roles.expert, episode_of=data.transitions.episode,
-                            rewards=data.transitions.rewards, run_dir_of=run_dir_of)
+                            rewards=data.transitions.rewards, episode_success=success, run_dir_of=run_dir_of)
     if data.observations.ndim == 2:  # vector observations: freed step memory is kept (see uges_cli.nets.kernels.allocator)
         keep_freed_memory()
     torch.manual_seed(cfg.seed)

@@ -56,8 +56,8 @@ RESUMABLE_CHANGES = ("steps", "resume", "force", "loggers")
 #: another UGES rule retrains only UGES and its matched controls).
 SAMPLER_OPTIONS: dict[str, tuple[str, ...]] = {
     "threshold": ("uges",), "threshold_scale": ("uges",), "uges_quantile": ("uges",), "uges_window": ("uges",),
-    "expert_budget": ("uges",), "expert_ratio": ("ratio",), "match": ("shuffled",),
-    "rw_temperature": ("return-weighted",),
+    "expert_budget": ("uges",), "calibration_steps": ("uges",), "expert_ratio": ("ratio",),
+    "match": ("shuffled", "schedule"), "schedule": ("schedule",), "rw_temperature": ("return-weighted",),
 }
 #: A training run's name becomes a folder of RUN/train: one word, no path separators.
 _RUN_NAME_RE = re.compile(r"^[A-Za-z0-9][-\w.]*$")
@@ -128,18 +128,22 @@ class TrainConfig:
                                     "bc (behaviour cloning of what the sampler draws, either action space).")
     sampler: str = option(
         "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
-                     "steps) | return-weighted (Hong et al. 2023, label-free).")
+                     "steps) | schedule (UGES's expert batches on --schedule) | failures-removed (uniform over "
+                     "D_SOA's successful episodes and D_H) | return-weighted (Hong et al. 2023, label-free).")
     threshold: str = option(
         "detrended", help="UGES rule: 'detrended' (relative sigma of the candidate D_SOA batch, less its moving "
                           "level, against its recent quantile, with an expert budget), 'quantile' (the same "
-                          "without taking the trend out), 'running-mean' (the old 'auto': sigma against its "
-                          "running mean), or a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
+                          "without taking the trend out), 'calibrated' (relative sigma against eps fixed at its "
+                          "--uges-quantile over the first --calibration-steps steps: the share follows the "
+                          "signal), 'running-mean' (the old 'auto': sigma against its running mean), or a number: "
+                          "Algorithm 1's fixed eps in units of Q (the paper: 16).",
         file_type=float, parse_file=_threshold_text)
     threshold_scale: float = option(
         1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean (checked "
                   "with every rule).", positive=True)
     uges_quantile: float = option(
-        0.8, help="With --threshold detrended or quantile: eps is this quantile of the recent signal.",
+        0.8, help="With --threshold detrended or quantile: eps is this quantile of the recent signal; with "
+                  "calibrated, of the calibration steps' signal.",
         interval=(0, 1, "()"))
     uges_window: int = option(500, help="With --threshold detrended or quantile: steps of signal (and of "
                                         "decisions, for the budget) eps is computed over; the moving level of "
@@ -147,13 +151,19 @@ class TrainConfig:
                        maximum=MAX_WINDOW)
     expert_budget: float | None = option(
         None, help="UGES: most expert share over the last --uges-window decisions \\[default: 0.25 with "
-                   "detrended and quantile, none with the literal rules].", interval=(0, 1, "(]"))
+                   "detrended and quantile, none with calibrated and the literal rules].", interval=(0, 1, "(]"))
+    calibration_steps: int = option(
+        200, help="With --threshold calibrated: the first steps, whose signal sets eps (each takes D_H with "
+                  "probability 1 - --uges-quantile); eps is held after them.", positive=True, maximum=MAX_WINDOW)
     expert_ratio: float | str = option(
         0.5, cli_type=str, parse=_expert_ratio_value, file_type=str, parse_file=_expert_ratio_value,
         help="With --sampler ratio: expert share of every batch, or match:<sampler> (e.g. match:uges): the share "
              "that sampler's run of the same dataset and seed used.")
-    match: str = option("uges", help="With --sampler shuffled: the run (by sampler, same dataset and seed) whose "
-                                     "expert batches are placed at random steps.")
+    match: str = option("uges", help="With --sampler shuffled or schedule: the run (by sampler, same dataset and "
+                                     "seed) whose expert batches are placed at steps of their own.")
+    schedule: str = option(
+        "decaying", help="With --sampler schedule: front-loaded (the matched run's expert batches at the first "
+                         "steps) | decaying (their density falls linearly to zero at the last step).")
     rw_temperature: float = option(0.1, help="With --sampler return-weighted: softmax temperature over the "
                                              "trajectories' normalised returns.", positive=True)
     steps: int = option(50_000, help="Gradient steps.", positive=True, maximum=MAX_STEPS)
@@ -218,21 +228,26 @@ class TrainConfig:
         self._check_sizes()
         if self.algo not in ALGOS:
             raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
-        from uges_cli.sampling import SAMPLERS, parse_expert_ratio
+        from uges_cli.sampling import EXPERT_BATCH_CONTROLS, SAMPLERS, SCHEDULES, parse_expert_ratio
         from uges_cli.sampling.setup import threshold_of
 
         if self.sampler not in SAMPLERS:
             raise UsageError(f"unknown sampler {self.sampler!r} (known: {', '.join(SAMPLERS)})")
         threshold_of(self)
         parse_expert_ratio(self.expert_ratio)
-        if self.match not in SAMPLERS or self.match in ("shuffled",):
+        if self.match not in SAMPLERS or self.match in EXPERT_BATCH_CONTROLS:
             raise UsageError(f"--match must name the sampler whose run is matched (e.g. uges), got {self.match!r}")
-        if self.algo in NO_ENSEMBLE and self.sampler in ("uges", "shuffled"):
+        if self.schedule not in SCHEDULES:
+            raise UsageError(f"--schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.algo in NO_ENSEMBLE and self.sampler in ("uges", *EXPERT_BATCH_CONTROLS):
             raise UsageError(f"--algo {self.algo} has no Q-ensemble, so no uncertainty for --sampler {self.sampler}; "
                              f"use naive, soa-only, expert-only or ratio")
         if self.sampler == "uges" and self.n_critics < 2:
             raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {self.n_critics} "
                              f"critic sigma is 0 on every batch")
+        if self.sampler == "uges" and threshold_of(self).rule == "calibrated" and self.calibration_steps >= self.steps:
+            raise UsageError(f"--calibration-steps {self.calibration_steps} is not below --steps {self.steps}: "
+                             f"--threshold calibrated would never hold its eps")
         if self.actor_reduction not in ("min", "mean"):
             raise UsageError(f"--actor-reduction must be min or mean, got {self.actor_reduction!r}")
         from uges_cli.algos.cql_sac import PRECISIONS

@@ -33,11 +33,17 @@ import numpy as np
 
 from uges_cli.report import stats
 from uges_cli.report.groups import compare_speed, data_label, final_score
-from uges_cli.sampling.decisions import FILENAME as DECISIONS, read_decisions, timing_stats
+from uges_cli.sampling.decisions import FILENAME as DECISIONS
+from uges_cli.sampling.decisions import read_decisions, timing_stats
 
 HORIZONS = (0.25, 0.5, 1.0)
 #: The controls that hold UGES's expert share fixed and change only when the expert data comes.
-MATCHED_CONTROLS = ("ratio", "shuffled")
+MATCHED_CONTROLS = ("ratio", "shuffled", "schedule")
+#: How the timing verdict names each matched control.
+_CONTROL_WORDS = {"ratio": "ratio at its share", "shuffled": "its expert batches at random steps",
+                  "schedule": "its expert batches on a fixed schedule"}
+#: Samplers whose batches are whole-pool (all D_SOA or all D_H), so their timing can be read per step.
+_WHOLE_BATCH = ("uges", "shuffled", "schedule")
 
 
 @dataclass
@@ -159,8 +165,7 @@ def _timing_adds_line(data: str, u: str, comparisons: list[dict[str, Any]]) -> s
             losses.append(f"scores lower than {o}")
         if sp is not None and sp.hi < 1.0:
             losses.append(f"is slower than {o}")
-    names = " and ".join(f"{o} ({'ratio at its share' if o == 'ratio' else 'its expert batches at random steps'})"
-                         for o in against)
+    names = " and ".join(f"{o} ({_CONTROL_WORDS[o]})" for o in against)
     if losses:
         head = (f"[{data}] {u}'s timing costs against its expert share: it " if not gains else
                 f"[{data}] {u}'s timing has mixed effects over its expert share: it beats {' and '.join(gains)} "
@@ -174,11 +179,11 @@ def _timing_adds_line(data: str, u: str, comparisons: list[dict[str, Any]]) -> s
 
 
 def timing_summary(runs: Sequence) -> dict[str, dict[str, float]]:
-    """Timing statistics of every run with a decisions log whose batches are whole-pool (UGES, shuffled)."""
+    """Timing statistics of every run with a decisions log whose batches are whole-pool (UGES, its timing controls)."""
     out = {}
     for r in runs:
         path = Path(r.path) / DECISIONS
-        if r.sampler not in ("uges", "shuffled") or not path.exists():
+        if r.sampler not in _WHOLE_BATCH or not path.exists():
             continue
         d = read_decisions(path)
         t = timing_stats(d.expert_share >= 1.0)
@@ -193,7 +198,7 @@ def timing_figure(runs: Sequence, bins: int = 40):
     Returns a matplotlib Figure, or None when no run has a decisions log.
     """
     logs = [(r, read_decisions(Path(r.path) / DECISIONS)) for r in runs
-            if (Path(r.path) / DECISIONS).exists() and r.sampler in ("uges", "shuffled", "ratio", "naive")]
+            if (Path(r.path) / DECISIONS).exists() and r.sampler in (*_WHOLE_BATCH, "ratio", "naive")]
     if not logs:
         return None
     import matplotlib
@@ -203,12 +208,13 @@ def timing_figure(runs: Sequence, bins: int = 40):
 
     fig = Figure(figsize=(8, 5.5), layout="constrained")
     top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=[2, 1])
-    rows = [(r, d) for r, d in logs if r.sampler in ("uges", "shuffled")]
+    rows = [(r, d) for r, d in logs if r.sampler in _WHOLE_BATCH]
+    colours = {"uges": "C0", "shuffled": "C1", "schedule": "C2"}
     for i, (r, d) in enumerate(rows):
         steps = d.step[d.expert_share >= 1.0]
-        top.vlines(steps, i + 0.1, i + 0.9, linewidth=0.4, color="C0" if r.sampler == "uges" else "C1")
+        top.vlines(steps, i + 0.1, i + 0.9, linewidth=0.4, color=colours[r.sampler])
     top.set_yticks(np.arange(len(rows)) + 0.5, [r.name for r, _ in rows], fontsize=6)
-    top.set_title("expert (D_H) batches per step: UGES (blue) and shuffled timing (orange)")
+    top.set_title("expert (D_H) batches per step: UGES (blue), shuffled timing (orange), schedule (green)")
     by_sampler: dict[str, list[np.ndarray]] = {}
     for r, d in logs:
         edges = np.linspace(0, d.step.max(), bins + 1)

@@ -1,7 +1,7 @@
 """The order of a recipe's steps: every task after what it reads, the longest chains first.
 
-A ``ratio`` cell with ``expert_ratio = "match:<sampler>"`` and a ``shuffled``
-cell (matched to ``train.match``, UGES by default) read the decisions log of
+A ``ratio`` cell with ``expert_ratio = "match:<sampler>"`` and a ``shuffled`` or
+``schedule`` cell (matched to ``train.match``, UGES by default) read the decisions log of
 another cell of the grid: the same dataset and seed, that sampler; every cell
 reads its dataset, and every mix reads the collections it draws from.
 :func:`waves` checks those matches when a recipe is loaded. :class:`TaskGraph`
@@ -28,17 +28,13 @@ from dataclasses import dataclass, replace
 from typing import Any, Callable, Hashable, Sequence
 
 from uges_cli.errors import UsageError
-from uges_cli.sampling import parse_expert_ratio
+from uges_cli.sampling.setup import matched_target
 
 
 def matched_sampler(cfg: Any) -> str | None:
-    """The sampler whose run of the same dataset and seed ``cfg`` reads, or None."""
-    if cfg.sampler == "shuffled":
-        return cfg.match or "uges"
-    if cfg.sampler == "ratio":
-        target = parse_expert_ratio(cfg.expert_ratio)
-        return target if isinstance(target, str) else None
-    return None
+    """The sampler whose run of the same dataset and seed ``cfg`` reads, or None (one home for
+    which controls read which run: :func:`uges_cli.sampling.setup.matched_target`)."""
+    return matched_target(cfg)
 
 
 def matched_run(cfg: Any) -> str | None:

@@ -17,6 +17,9 @@ Samplers (``--sampler``):
   symmetric sampling); at a UGES run's share it is the matched-share control.
 - ``shuffled``: as many whole expert batches as a UGES run, at random steps (the
   matched-timing control), see :mod:`uges_cli.sampling.controls`.
+- ``schedule``: as many whole expert batches as a UGES run, front-loaded or on a
+  decaying density (:mod:`uges_cli.sampling.schedules`): timing without the signal.
+- ``failures-removed``: uniform over D_SOA's successful episodes and all of D_H.
 - ``return-weighted``: Hong et al. 2023's label-free return-weighted trajectory
   sampling over both pools.
 
@@ -24,6 +27,8 @@ Each step's decision goes to the run's decisions log (:mod:`uges_cli.sampling.de
 """
 
 from __future__ import annotations
+
+from typing import Sequence
 
 import numpy as np
 
@@ -37,15 +42,27 @@ from uges_cli.sampling.base import (
     SoaOnlySampler,
     Uncertainty,
 )
-from uges_cli.sampling.controls import ReturnWeightedSampler, ShuffledTimingSampler, return_weights
+from uges_cli.sampling.controls import (
+    FailuresRemovedSampler,
+    ReturnWeightedSampler,
+    ScheduledTimingSampler,
+    ShuffledTimingSampler,
+    return_weights,
+    successful_soa,
+)
+from uges_cli.sampling.schedules import SCHEDULES
 from uges_cli.sampling.uges import RULES, Threshold, UgesSampler, relative_sigma
 
-SAMPLERS = ("naive", "uges", "soa-only", "expert-only", "ratio", "shuffled", "return-weighted")
+SAMPLERS = ("naive", "uges", "soa-only", "expert-only", "ratio", "shuffled", "schedule", "failures-removed",
+            "return-weighted")
+#: Controls that place the expert batches of another run (``--match``) at steps of their own.
+EXPERT_BATCH_CONTROLS = ("shuffled", "schedule")
 #: The pools each sampler draws from and so needs non-empty ("naive" and
 #: "return-weighted" ignore the labels and draw from whatever the dataset holds).
 POOLS_NEEDED: dict[str, tuple[str, ...]] = {
     "naive": (), "uges": ("soa", "expert"), "ratio": ("soa", "expert"), "soa-only": ("soa",),
-    "expert-only": ("expert",), "shuffled": ("soa", "expert"), "return-weighted": (),
+    "expert-only": ("expert",), "shuffled": ("soa", "expert"), "schedule": ("soa", "expert"),
+    "failures-removed": ("soa", "expert"), "return-weighted": (),
 }
 #: Samplers that ignore the D_SOA/D_H labels (a dataset without roles is one pool for them).
 LABEL_FREE = ("naive", "return-weighted")
@@ -87,6 +104,9 @@ def make_sampler(
     total_steps: int | None = None,
     n_expert_batches: int | None = None,
     probabilities: np.ndarray | None = None,
+    schedule: str = "decaying",
+    episode_of: np.ndarray | None = None,
+    episode_success: Sequence[bool | None] | None = None,
 ) -> Sampler:
     """Build the sampler ``name`` over the two pools.
 
@@ -95,7 +115,10 @@ def make_sampler(
         expert_ratio: ``ratio``: the expert share of each batch (a number here;
             ``match:`` specs are resolved by the trainer).
         n_critics: the ensemble size, when known: ``uges`` needs at least 2.
-        total_steps, n_expert_batches: ``shuffled``: the run's length and its expert batches.
+        total_steps, n_expert_batches: ``shuffled``, ``schedule``: the run's length and its expert batches.
+        schedule: ``schedule``: ``front-loaded`` or ``decaying``.
+        episode_of, episode_success: ``failures-removed``: each transition's episode and each
+            episode's success (True, False, or None where not recorded).
         probabilities: ``return-weighted``: per-transition weights (:func:`return_weights`).
 
     Raises:
@@ -127,6 +150,14 @@ def make_sampler(
         if total_steps is None or n_expert_batches is None:
             raise UsageError("--sampler shuffled needs the UGES run to match (its expert batches)")
         return ShuffledTimingSampler(soa, expert, batch_size, seed, n_expert_batches, total_steps)
+    if name == "schedule":
+        if total_steps is None or n_expert_batches is None:
+            raise UsageError("--sampler schedule needs the UGES run to match (its expert batches)")
+        return ScheduledTimingSampler(soa, expert, batch_size, seed, n_expert_batches, total_steps, schedule)
+    if name == "failures-removed":
+        if episode_of is None or episode_success is None:
+            raise UsageError("--sampler failures-removed needs the dataset's episodes and their success")
+        return FailuresRemovedSampler(successful_soa(soa, episode_of, episode_success), expert, batch_size, seed)
     if name == "return-weighted":
         if probabilities is None:
             raise UsageError("--sampler return-weighted needs the trajectories' returns")
@@ -135,7 +166,8 @@ def make_sampler(
 
 
 __all__ = [
-    "SAMPLERS", "POOLS_NEEDED", "LABEL_FREE", "MATCH_PREFIX", "RULES", "Sampler", "NaiveSampler", "SoaOnlySampler",
-    "ExpertOnlySampler", "RatioSampler", "UgesSampler", "ShuffledTimingSampler", "ReturnWeightedSampler",
-    "Threshold", "Uncertainty", "Probe", "make_sampler", "parse_expert_ratio", "relative_sigma", "return_weights",
+    "SAMPLERS", "POOLS_NEEDED", "LABEL_FREE", "MATCH_PREFIX", "RULES", "SCHEDULES", "EXPERT_BATCH_CONTROLS", "Sampler",
+    "NaiveSampler", "SoaOnlySampler", "ExpertOnlySampler", "RatioSampler", "UgesSampler", "ShuffledTimingSampler",
+    "ScheduledTimingSampler", "FailuresRemovedSampler", "ReturnWeightedSampler", "Threshold", "Uncertainty", "Probe",
+    "make_sampler", "parse_expert_ratio", "relative_sigma", "return_weights", "successful_soa",
 ]

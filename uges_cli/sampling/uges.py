@@ -1,7 +1,7 @@
 """UGES: Uncertainty-Guided Expert Sampling (Kumar & Kuzovkin 2022, Algorithm 1), and its rules.
 
 Each step the sampler compares an uncertainty signal with a threshold eps and
-answers D_SOA (below) or D_H (at or above). Four rules for the signal and eps
+answers D_SOA (below) or D_H (at or above). Five rules for the signal and eps
 (``--threshold``):
 
 ``detrended`` (the default)
@@ -18,7 +18,25 @@ answers D_SOA (below) or D_H (at or above). Four rules for the signal and eps
     which stays meaningful while the level moves: on a stationary, rising or
     falling signal alike the share is about ``1 - quantile``, decisions are
     about independent, and any common factor of ``u`` (or of sigma and Q, the
-    reward scale) cancels.
+    reward scale) cancels. The other side of that: its share is about
+    ``1 - quantile`` *whatever* the signal does (about 0.2 of 4,000 batches on
+    i.i.d. noise, on a signal falling tenfold, and on one ten times higher for its
+    first 300 steps alike), so where the expert batches fall is decided by the
+    signal but how many is a schedule; ``calibrated`` is the rule whose share moves.
+``calibrated``
+    *Signal*: the relative spread ``u`` on the candidate D_SOA batch, as for
+    ``quantile``, with no trend taken out. *eps*: calibrated once, then held:
+    over the first ``calibration_steps`` steps the sampler only collects ``u``
+    (each of those steps takes D_H with probability ``1 - quantile``, drawn from
+    the sampler's own seeded generator, so calibration neither starves the
+    learner of D_H nor lets an untrained threshold decide), and eps becomes the
+    ``quantile`` of those values. From then on an expert batch comes when
+    ``u > eps``. Algorithm 1's fixed threshold made scale-free: eps is in the
+    units of the run's own early signal rather than of Q, so any common factor
+    of sigma and Q cancels as in ``quantile``. Because eps does not follow the
+    signal, the share does: about ``1 - quantile`` while the ensemble is as
+    uncertain as at the start, falling as it converges, rising if it grows less
+    sure. *Budget*: none unless ``--expert-budget`` is given.
 ``quantile``
     *Signal*: before the update, the learner measures the ensemble on the
     candidate D_SOA batch, the batch it would train on if this step goes to
@@ -67,18 +85,19 @@ import numpy as np
 from uges_cli.errors import UsageError
 from uges_cli.sampling.base import Probe, Sampler
 
-RULES = ("detrended", "quantile", "fixed", "running-mean")
+RULES = ("detrended", "quantile", "calibrated", "fixed", "running-mean")
 #: ``--threshold`` words and the rule each selects (``auto`` is a synonym of ``running-mean``).
-THRESHOLD_WORDS = {"detrended": "detrended", "quantile": "quantile", "running-mean": "running-mean",
-                   "auto": "running-mean"}
+THRESHOLD_WORDS = {"detrended": "detrended", "quantile": "quantile", "calibrated": "calibrated",
+                   "running-mean": "running-mean", "auto": "running-mean"}
 #: Rules that probe the candidate D_SOA batch before the update.
-PROBING_RULES = ("detrended", "quantile")
+PROBING_RULES = ("detrended", "quantile", "calibrated")
 #: ``detrended``: the half-life of the level ``L`` is this fraction of ``window``.
 LEVEL_HALFLIFE_OF_WINDOW = 0.1
 #: ``detrended``: the smallest relative spread taken as is (log 0 would be -inf).
 _MIN_SIGNAL = 1e-12
 #: The budget each rule has when none is given: the literal rules have none (1.0).
-DEFAULT_BUDGET = {"detrended": 0.25, "quantile": 0.25, "fixed": 1.0, "running-mean": 1.0}
+#: ``calibrated`` has none either: its share is meant to move with the signal.
+DEFAULT_BUDGET = {"detrended": 0.25, "quantile": 0.25, "calibrated": 1.0, "fixed": 1.0, "running-mean": 1.0}
 
 
 @dataclass
@@ -88,10 +107,13 @@ class Threshold:
     Attributes:
         value: a fixed eps in units of Q (rule ``fixed``), or None.
         scale, halflife: ``running-mean``: expert when sigma >= scale x EMA(sigma).
-        rule: ``fixed`` when ``value`` is given, else ``running-mean``, ``quantile`` or ``detrended``.
-        quantile, window: ``quantile`` / ``detrended``: eps = this quantile of the last ``window`` signals.
+        rule: ``fixed`` when ``value`` is given, else ``running-mean``, ``quantile``, ``detrended``
+            or ``calibrated``.
+        quantile, window: ``quantile`` / ``detrended``: eps = this quantile of the last ``window`` signals;
+            ``calibrated``: of the first ``calibration_steps`` signals.
         budget: the most expert share allowed over the last ``window`` decisions
             (None: the rule's default, :data:`DEFAULT_BUDGET`).
+        calibration_steps: ``calibrated``: steps of signal eps is calibrated on before it is held.
     """
 
     value: float | None = None
@@ -101,6 +123,7 @@ class Threshold:
     quantile: float = 0.8
     window: int = 500
     budget: float | None = None
+    calibration_steps: int = 200
 
     def __post_init__(self) -> None:
         if self.value is not None:
@@ -114,8 +137,9 @@ class Threshold:
 
     @classmethod
     def parse(cls, text: str | float, scale: float = 1.0, halflife: float = 1000.0, *,
-              quantile: float = 0.8, window: int = 500, budget: float | None = None) -> "Threshold":
-        """``detrended``, ``quantile``, ``running-mean`` (or its synonym ``auto``), or a positive number.
+              quantile: float = 0.8, window: int = 500, budget: float | None = None,
+              calibration_steps: int = 200) -> "Threshold":
+        """``detrended``, ``quantile``, ``calibrated``, ``running-mean`` (or its synonym ``auto``), or a number > 0.
 
         Raises:
             UsageError: anything else, or a parameter out of range.
@@ -124,12 +148,15 @@ class Threshold:
             raise UsageError(f"--uges-quantile must be in (0, 1), got {quantile}")
         if isinstance(window, bool) or int(window) != window or window < 2:
             raise UsageError(f"--uges-window must be a whole number >= 2, got {window}")
+        if isinstance(calibration_steps, bool) or int(calibration_steps) != calibration_steps or calibration_steps < 1:
+            raise UsageError(f"--calibration-steps must be a whole number >= 1, got {calibration_steps}")
         if budget is not None and not (0.0 < budget <= 1.0):
             raise UsageError(f"--expert-budget must be in (0, 1], got {budget}")
         # Checked with every rule, also those that do not read it (one policy: every value is checked).
         if not (scale > 0 and math.isfinite(scale)):
             raise UsageError(f"--threshold-scale must be a positive number, got {scale}")
-        extra = dict(quantile=float(quantile), window=int(window), budget=budget)
+        extra = dict(quantile=float(quantile), window=int(window), budget=budget,
+                     calibration_steps=int(calibration_steps))
         word = text.strip().lower() if isinstance(text, str) else None
         if word in THRESHOLD_WORDS:
             rule = THRESHOLD_WORDS[word]
@@ -139,8 +166,8 @@ class Threshold:
         except (TypeError, ValueError):
             v = math.nan
         if not (v > 0 and math.isfinite(v)):
-            raise UsageError(f"--threshold must be detrended, quantile, running-mean (auto) or a positive number "
-                             f"(eps in units of Q), got {text!r}")
+            raise UsageError(f"--threshold must be detrended, quantile, calibrated, running-mean (auto) or a positive "
+                             f"number (eps in units of Q), got {text!r}")
         return cls(v, scale, halflife, **extra)
 
     @property
@@ -155,6 +182,10 @@ class Threshold:
             return (f"detrended (log relative sigma on the candidate D_SOA batch minus its moving level, half-life "
                     f"{self.level_halflife:g} steps, > its {self.quantile:g} quantile over the last {self.window} "
                     f"steps{cap})")
+        if self.rule == "calibrated":
+            return (f"calibrated (relative sigma on the candidate D_SOA batch > eps, eps its {self.quantile:g} "
+                    f"quantile over the first {self.calibration_steps} steps, then held; D_H with probability "
+                    f"{1 - self.quantile:g} during those steps{cap})")
         if self.rule == "quantile":
             return (f"quantile (relative sigma on the candidate D_SOA batch > its {self.quantile:g} quantile "
                     f"over the last {self.window} steps{cap})")
@@ -202,6 +233,8 @@ class UgesSampler(Sampler):
         self._recent: deque[int] = deque(maxlen=w)  # 1 = expert batch, for the budget
         self.budget_refusals = 0  # expert wishes the budget turned into D_SOA batches
         self._candidate: np.ndarray | None = None  # drawn by propose(), probed by the next decision
+        self._calibration: list[float] = []  # calibrated: the signals collected before eps is held
+        self.calibrated_eps: float | None = None  # calibrated: eps, once calibration is over
 
     # ------------------------------------------------------- the literal rules
     @property
@@ -212,6 +245,8 @@ class UgesSampler(Sampler):
             return t.value
         if t.rule == "running-mean":
             return None if self.sigma_ema is None else t.scale * self.sigma_ema
+        if t.rule == "calibrated":
+            return self.calibrated_eps
         if not self._signals:
             return None
         return float(np.quantile(np.fromiter(self._signals, float), t.quantile))
@@ -246,6 +281,19 @@ class UgesSampler(Sampler):
                                                    self.threshold.level_halflife)
         return d
 
+    def _calibrated_wish(self, u: float) -> bool:
+        """``calibrated``: during calibration, collect ``u`` and draw D_H at the target share; then ``u > eps``."""
+        if self.calibrated_eps is not None:
+            return u > self.calibrated_eps
+        t = self.threshold
+        self._calibration.append(u)
+        # Drawn before the threshold is known: the decisions of calibration do not depend on the signal.
+        wish = bool(self.rng.random() < 1.0 - t.quantile)
+        if len(self._calibration) >= t.calibration_steps:
+            self.calibrated_eps = float(np.quantile(np.asarray(self._calibration, dtype=np.float64), t.quantile))
+            self._calibration = []
+        return wish
+
     def propose(self) -> np.ndarray | None:
         if self.threshold.rule not in PROBING_RULES:
             return None
@@ -262,8 +310,11 @@ class UgesSampler(Sampler):
             if self.threshold.rule == "detrended":
                 signal = self._detrend(signal)
             eps = self.eps
-            wish = eps is None or signal > eps
-            self._signals.append(signal)
+            if self.threshold.rule == "calibrated":
+                wish = self._calibrated_wish(signal)
+            else:
+                wish = eps is None or signal > eps
+                self._signals.append(signal)
             self.last_signal, self.last_eps = signal, (math.nan if eps is None else eps)
         else:
             candidate = None
@@ -296,6 +347,8 @@ class UgesSampler(Sampler):
         s.update(sigma=self.sigma, sigma_ema=self.sigma_ema, ema_weight=self._ema_weight)
         if self.threshold.rule == "detrended":
             s.update(level=self.level, level_weight=self._level_weight)
+        if self.threshold.rule == "calibrated":
+            s.update(calibration=list(self._calibration), calibrated_eps=self.calibrated_eps)
         if self.threshold.rule in PROBING_RULES or self.threshold.budget < 1.0:
             s.update(signals=list(self._signals), recent=list(self._recent), budget_refusals=self.budget_refusals,
                      last_signal=self.last_signal, last_eps=self.last_eps)
@@ -309,6 +362,10 @@ class UgesSampler(Sampler):
         if "level" in state:
             self.level = None if state["level"] is None else float(state["level"])
             self._level_weight = float(state["level_weight"])
+        if "calibration" in state:
+            self._calibration = [float(x) for x in state["calibration"]]
+            eps = state["calibrated_eps"]
+            self.calibrated_eps = None if eps is None else float(eps)
         if "signals" in state:
             self._signals.clear()
             self._signals.extend(float(x) for x in state["signals"])

@@ -27,6 +27,7 @@ from uges_cli.config import (
 from uges_cli.config.schema import flag_of, meta_of
 from uges_cli.errors import UsageError
 from uges_cli.run.recipes import COLLECT_MANAGED, MIX_MANAGED, TRAIN_MANAGED, EvalSection, TrainMatrix, load_recipe
+from uges_cli.sampling import SAMPLERS as ALL_SAMPLERS
 
 SMOKE = Path(__file__).resolve().parents[3] / "recipes" / "smoke.toml"
 CLASSES = [CollectConfig, CollectCommand, MixConfig, TrainConfig, EvalConfig, ReportOptions, ExportConfig,
@@ -45,8 +46,8 @@ def test_every_count_declares_an_upper_bound(cls, f):
 
 # --------------------------------------------------------------------------- class 3: whatever the sampler or rule
 
-SAMPLERS = ["naive", "uges", "soa-only", "expert-only", "ratio", "shuffled", "return-weighted"]
-RULES = ["detrended", "quantile", "running-mean", "16"]
+SAMPLERS = list(ALL_SAMPLERS)  # every sampler, those added later included
+RULES = ["detrended", "quantile", "calibrated", "running-mean", "16"]
 
 
 @pytest.mark.parametrize("f, bad", [pytest.param(f, b, id=f.name) for f, b in bounded(TrainConfig)])

@@ -357,3 +357,6 @@ def test_timing_line_says_when_uges_is_worse_than_its_matched_controls():
     assert better == ("[e10] uges's timing adds to its expert share: it beats ratio with an interval excluding "
                       "no effect")
     assert _timing_adds_line("e10", "uges", [_control("naive", (0.1, 0.0, 0.2))]) is None  # not a matched control
+    scheduled = _timing_adds_line("e10", "uges", [_control("schedule", (0.5, 0.3, 0.7)),
+                                                  _control("shuffled", (0.5, 0.3, 0.7))])
+    assert "schedule (its expert batches on a fixed schedule) and shuffled (its expert batches at random" in scheduled

@@ -46,6 +46,20 @@ def test_matched_controls_run_in_a_later_wave():
     assert {cfgs[i].sampler for i in second} == {"ratio", "shuffled"}
 
 
+def test_the_schedule_control_waits_for_its_uges_run_and_failures_removed_for_nothing():
+    recipe = RECIPE.replace('["ratio", "uges", "shuffled", "naive"]', '["schedule", "failures-removed", "uges"]')
+    cfgs = loads_recipe(recipe + 'schedule = "front-loaded"\n', "r.toml").train_configs()
+    first, second = waves(cfgs)
+    assert {cfgs[i].sampler for i in first} == {"uges", "failures-removed"}
+    assert {cfgs[i].sampler for i in second} == {"schedule"}
+    for i in second:
+        c = cfgs[i]
+        assert c.schedule == "front-loaded"
+        assert matched_run(c) == c.run_name(c.dataset).replace("-schedule-", "-uges-")
+    with pytest.raises(UsageError, match="add 'uges' to train.samplers"):
+        loads_recipe(recipe.replace(', "uges"', ""), "r.toml")
+
+
 def test_a_control_without_its_run_is_refused():
     with pytest.raises(UsageError, match="add 'uges' to train.samplers"):
         loads_recipe(RECIPE.replace('"uges", ', ""), "r.toml")

@@ -13,6 +13,8 @@ EXPERT = np.arange(100, 120)
 # Extra arguments the samplers that need them get in the shared tests below.
 EXTRA = {
     "shuffled": {"total_steps": 40, "n_expert_batches": 9},
+    "schedule": {"total_steps": 40, "n_expert_batches": 9, "schedule": "decaying"},
+    "failures-removed": {"episode_of": np.arange(120) // 10, "episode_success": [True, False] * 6},
     "return-weighted": {"probabilities": np.linspace(1.0, 2.0, 120) / np.linspace(1.0, 2.0, 120).sum()},
 }
 
