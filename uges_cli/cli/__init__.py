@@ -18,8 +18,10 @@ from __future__ import annotations
 import signal
 
 # Importing the command modules registers their commands, in the order ``uges --help`` lists them.
-from uges_cli.cli import step_commands  # noqa: F401
-from uges_cli.cli import recipe_commands  # noqa: F401
+from uges_cli.cli import (
+    recipe_commands,  # noqa: F401
+    step_commands,  # noqa: F401
+)
 from uges_cli.cli.typer_app import app
 from uges_cli.run.executors.interrupts import resend_when_dropped
 

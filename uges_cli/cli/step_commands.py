@@ -39,7 +39,8 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     expert's return). Prints the dataset's path on stdout. Every option's value is
     checked, whatever the policy.
     """
-    from uges_cli.commands.collect import collect as run_collect, import_dataset
+    from uges_cli.commands.collect import collect as run_collect
+    from uges_cli.commands.collect import import_dataset
     from uges_cli.config.collect import ImportConfig, collect_config
     from uges_cli.run.run_dir import RunDir
 
@@ -60,7 +61,8 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
 @config_command(InfoConfig)
 def info(ctx: typer.Context, given: dict) -> None:
     """Show what a dataset or a run directory holds."""
-    from uges_cli.commands.info import RunSummary, info as run_info
+    from uges_cli.commands.info import RunSummary
+    from uges_cli.commands.info import info as run_info
     from uges_cli.run.run_dir import RunDir
 
     cfg = InfoConfig(**given)

@@ -379,6 +379,8 @@ def test_timing_adds_nothing_only_where_every_control_is_equivalent():
         "[e10] uges's timing: a gain or a loss over its expert share is not shown: equivalent to ratio; against "
         "shuffled neither a difference nor equivalence within +-0.05")
     assert "nothing" not in _timing_adds_line("e10", "uges", [_control("ratio", "not measurable")])
+    scheduled = _timing_adds_line("e10", "uges", [_control("schedule", "equivalent"), _control("shuffled", "equivalent")])
+    assert "schedule (its expert batches on a fixed schedule) and shuffled (its expert batches at random" in scheduled
 
 
 def test_timing_line_reads_the_paired_difference_both_ways():
