@@ -51,7 +51,9 @@ def sampler_entry(entry: str) -> tuple[dict[str, Any], str | None]:
 
     ``bc-<sampler>``: behaviour cloning of what ``<sampler>`` draws (``bc-soa-only``: of D_SOA);
     ``ratio:<share>``: the ratio sampler at that expert share, tagged ``x<share>`` (a share curve is
-    a list of them beside ``ratio`` at ``match:uges``); any other entry: a sampler of the recipe's learner.
+    a list of them beside ``ratio`` at ``match:uges``); ``uges:<rule>``: UGES with that threshold rule,
+    tagged with it (``uges-calibrated`` beside ``uges`` at the recipe's rule, which the matched controls
+    copy); any other entry: a sampler of the recipe's learner.
 
     Raises:
         UsageError: a ``ratio:`` share that is not a number in [0, 1].
@@ -59,6 +61,13 @@ def sampler_entry(entry: str) -> tuple[dict[str, Any], str | None]:
     for algo in NO_ENSEMBLE:
         if entry.startswith(algo + "-"):
             return {"algo": algo, "sampler": entry[len(algo) + 1:]}, None
+    if entry.startswith("uges:"):
+        from uges_cli.sampling.uges import RULES
+
+        rule = entry[len("uges:"):]
+        if rule not in RULES:
+            raise UsageError(f"train.samplers: {entry!r}: uges:<rule> takes one of {', '.join(RULES)}, got {rule!r}")
+        return {"sampler": "uges", "threshold": rule}, rule
     if entry.startswith("ratio:"):
         text = entry[len("ratio:"):]
         try:
