@@ -235,3 +235,13 @@ def test_a_bad_sweep_is_one_line(sweep, message):
 def test_a_ratio_entry_needs_a_share_in_0_1():
     with pytest.raises(UsageError, match=r"ratio:<share> takes an expert share in \[0, 1\]"):
         loads_recipe(SWEEP.replace('"ratio:0.25"', '"ratio:1.5"'), "s.toml")
+
+
+def test_a_uges_rule_entry_trains_uges_with_that_rule_beside_the_recipes_own():
+    r = loads_recipe(SWEEP.replace('"ratio:0.25", ', '"ratio:0.25", "uges:calibrated", ').replace("steps = 100", "steps = 300"), "s.toml")
+    cfgs = [c for c in r.train_configs() if c.seed == r.matrix.seeds[0] and c.dataset == r.dataset_names()[0]]
+    labels = {c.label: c for c in cfgs}
+    assert labels["uges-calibrated"].threshold == "calibrated" and labels["uges-calibrated"].sampler == "uges"
+    assert labels["uges"].threshold == "detrended"  # the recipe's rule: what the matched controls copy
+    with pytest.raises(UsageError, match="uges:<rule> takes one of"):
+        loads_recipe(SWEEP.replace('"ratio:0.25"', '"uges:bogus"'), "s.toml")
