@@ -126,6 +126,31 @@ def test_resume_gives_the_same_result(pendulum_run):
     assert full.steps == resumed.steps == 30
 
 
+def test_uncertainty_weighted_reads_the_actors_action_and_resumes_exactly(pendulum_run):
+    from uges_cli.sampling.decisions import read_decisions
+
+    rd = RunDir(pendulum_run)
+    kw = dict(sampler="uncertainty-weighted", uw_refresh_every=7, checkpoint_every=10, log_every=5)
+    ref = train(tiny_config(name="uw-ref", **kw), rd)
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(rec):
+        if rec["kind"] == "train" and rec["step"] >= 15:
+            raise Stop  # after the checkpoint at 10, which holds the spread of the refresh at 7
+
+    with pytest.raises(Stop):
+        train(tiny_config(name="uw-cut", **kw), rd, on_progress=interrupt)
+    resumed = train(tiny_config(name="uw-cut", resume=True, **kw), rd)
+    _same(torch.load(ref.path / "last.pt", weights_only=True)["learner"],
+          torch.load(resumed.path / "last.pt", weights_only=True)["learner"])
+    a, b = read_decisions(ref.path), read_decisions(resumed.path)
+    assert np.isnan(a.signal[:7]).all() and np.isfinite(a.signal[7:]).all()  # refreshed from step 8 on
+    assert np.array_equal(a.signal, b.signal, equal_nan=True) and np.array_equal(a.expert_share, b.expert_share)
+    assert (a.expert_share >= 0.1).all()  # the default floor: 2 of 16 from D_H
+
+
 def test_same_seed_same_run_other_seed_differs(pendulum_run):
     rd = RunDir(pendulum_run)
     a = train(tiny_config(steps=10, name="sa"), rd)

@@ -283,7 +283,8 @@ def _train(cfg: TrainConfig, run: RunDir, on_progress: ProgressFn | None, attemp
     # draws nothing today; its checkpoints record that generator as a run alone records torch's).
     torch_rng = torch.Generator().manual_seed(cfg.seed) if grouped else None
     # (a grouped run's UGES sampler is probed by the group's own pass, train_loop._group_step;
-    # this probe serves probing samplers that draw no candidate ahead)
+    # this probe serves probing samplers that draw no candidate ahead, and uncertainty-weighted's
+    # per-transition refreshes, which read the run's own learner in either path)
     probe = make_probe(learner, data, keep_pass=not grouped) if sampler.needs_probe else None
     decisions = DecisionLog(out / DECISIONS_FILE, cfg.sampler, threshold_of(cfg).describe())
     log = MetricsLog(out / "metrics.jsonl")

@@ -115,6 +115,8 @@ SAMPLER_OPTIONS: dict[str, tuple[str, ...]] = {
     "threshold": ("uges",), "threshold_scale": ("uges",), "uges_quantile": ("uges",), "uges_window": ("uges",),
     "expert_budget": ("uges",), "calibration_steps": ("uges",), "expert_ratio": ("ratio",),
     "match": ("shuffled", "schedule"), "schedule": ("schedule",), "rw_temperature": ("return-weighted",),
+    "uw_temperature": ("uncertainty-weighted",), "expert_floor": ("uncertainty-weighted",),
+    "uw_refresh_every": ("uncertainty-weighted",),
 }
 #: A training run's name becomes a folder of RUN/train: one word, no path separators.
 _RUN_NAME_RE = re.compile(r"^[A-Za-z0-9][-\w.]*$")
@@ -186,7 +188,9 @@ class TrainConfig:
     sampler: str = option(
         "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
                      "steps) | schedule (UGES's expert batches on --schedule) | failures-removed (uniform over "
-                     "D_SOA's successful episodes and D_H) | return-weighted (Hong et al. 2023, label-free).")
+                     "D_SOA's successful episodes and D_H) | return-weighted (Hong et al. 2023, label-free) | "
+                     "uncertainty-weighted (transitions drawn by the ensemble's spread at the policy's action, "
+                     "with --expert-floor).")
     threshold: str = option(
         "detrended", help="UGES rule: 'detrended' (relative sigma of the candidate D_SOA batch, less its moving "
                           "level, against its recent quantile, with an expert budget), 'quantile' (the same "
@@ -223,6 +227,16 @@ class TrainConfig:
                          "steps) | decaying (their density falls linearly to zero at the last step).")
     rw_temperature: float = option(0.1, help="With --sampler return-weighted: softmax temperature over the "
                                              "trajectories' normalised returns.", positive=True)
+    uw_temperature: float = option(
+        1.0, help="With --sampler uncertainty-weighted: T of p proportional to exp(z / T), z the spread at the "
+                  "policy's action standardised over D_SOA and D_H; positive prioritises uncertain transitions, "
+                  "negative down-weights them (UWAC's direction); |T| >= 0.001, large |T| is uniform.")
+    expert_floor: float = option(
+        0.1, help="With --sampler uncertainty-weighted: at least this share of every batch is drawn from D_H "
+                  "first (ceil(share x batch size) transitions, uniformly).", interval=(0, 1, "[]"))
+    uw_refresh_every: int = option(
+        100, help="With --sampler uncertainty-weighted: steps between two measurements of every transition's "
+                  "spread (uniform before the first).", positive=True, maximum=MAX_STEPS)
     steps: int = option(50_000, help="Gradient steps.", positive=True, maximum=MAX_STEPS)
     seed: int = option(0, help="Seeds network init and the sampler.", minimum=0, maximum=MAX_SEED)
     batch_size: int | None = option(None, help="\\[default: 32 discrete-cql, 256 cql-sac]", positive=True,
@@ -288,7 +302,7 @@ class TrainConfig:
         self._check_sizes()
         if self.algo not in ALGOS:
             raise UsageError(f"unknown algo {self.algo!r} (known: {', '.join(ALGOS)})")
-        from uges_cli.sampling import EXPERT_BATCH_CONTROLS, SAMPLERS, SCHEDULES, parse_expert_ratio
+        from uges_cli.sampling import EXPERT_BATCH_CONTROLS, NEEDS_ENSEMBLE, SAMPLERS, SCHEDULES, parse_expert_ratio
         from uges_cli.sampling.setup import threshold_of
 
         if self.sampler not in SAMPLERS:
@@ -299,12 +313,15 @@ class TrainConfig:
             raise UsageError(f"--match must name the sampler whose run is matched (e.g. uges), got {self.match!r}")
         if self.schedule not in SCHEDULES:
             raise UsageError(f"--schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
-        if self.algo in NO_ENSEMBLE and self.sampler in ("uges", *EXPERT_BATCH_CONTROLS):
+        from uges_cli.sampling.per_transition import check_temperature
+
+        check_temperature(self.uw_temperature)  # whatever the sampler, as every option's bounds
+        if self.algo in NO_ENSEMBLE and self.sampler in (*NEEDS_ENSEMBLE, *EXPERT_BATCH_CONTROLS):
             raise UsageError(f"--algo {self.algo} has no Q-ensemble, so no uncertainty for --sampler {self.sampler}; "
                              f"use naive, soa-only, expert-only or ratio")
-        if self.sampler == "uges" and self.n_critics < 2:
-            raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {self.n_critics} "
-                             f"critic sigma is 0 on every batch")
+        if self.sampler in NEEDS_ENSEMBLE and self.n_critics < 2:
+            raise UsageError(f"--sampler {self.sampler} needs an ensemble (--critics 2 or more): with "
+                             f"{self.n_critics} critic sigma is 0 on every transition")
         if self.sampler == "uges" and threshold_of(self).rule == "calibrated" and self.calibration_steps >= self.steps:
             raise UsageError(f"--calibration-steps {self.calibration_steps} is not below --steps {self.steps}: "
                              f"--threshold calibrated would never hold its eps")

@@ -22,6 +22,8 @@ Samplers (``--sampler``):
 - ``failures-removed``: uniform over D_SOA's successful episodes and all of D_H.
 - ``return-weighted``: Hong et al. 2023's label-free return-weighted trajectory
   sampling over both pools.
+- ``uncertainty-weighted``: transitions of both pools drawn by the ensemble's spread
+  at the policy's action, with an expert floor (:mod:`uges_cli.sampling.per_transition`).
 
 Each step's decision goes to the run's decisions log (:mod:`uges_cli.sampling.decisions`).
 """
@@ -50,11 +52,12 @@ from uges_cli.sampling.controls import (
     return_weights,
     successful_soa,
 )
+from uges_cli.sampling.per_transition import UncertaintyWeightedSampler, spread_weights
 from uges_cli.sampling.schedules import SCHEDULES
 from uges_cli.sampling.uges import RULES, Threshold, UgesSampler, relative_sigma
 
 SAMPLERS = ("naive", "uges", "soa-only", "expert-only", "ratio", "shuffled", "schedule", "failures-removed",
-            "return-weighted")
+            "return-weighted", "uncertainty-weighted")
 #: Controls that place the expert batches of another run (``--match``) at steps of their own.
 EXPERT_BATCH_CONTROLS = ("shuffled", "schedule")
 #: The pools each sampler draws from and so needs non-empty ("naive" and
@@ -62,8 +65,10 @@ EXPERT_BATCH_CONTROLS = ("shuffled", "schedule")
 POOLS_NEEDED: dict[str, tuple[str, ...]] = {
     "naive": (), "uges": ("soa", "expert"), "ratio": ("soa", "expert"), "soa-only": ("soa",),
     "expert-only": ("expert",), "shuffled": ("soa", "expert"), "schedule": ("soa", "expert"),
-    "failures-removed": ("soa", "expert"), "return-weighted": (),
+    "failures-removed": ("soa", "expert"), "return-weighted": (), "uncertainty-weighted": ("soa", "expert"),
 }
+#: Samplers that read the ensemble's uncertainty (refused without one: one critic, behaviour cloning).
+NEEDS_ENSEMBLE = ("uges", "uncertainty-weighted")
 #: Samplers that ignore the D_SOA/D_H labels (a dataset without roles is one pool for them).
 LABEL_FREE = ("naive", "return-weighted")
 #: ``expert_ratio = "match:<sampler>"``: the share of that sampler's run of the same dataset and seed.
@@ -107,6 +112,9 @@ def make_sampler(
     schedule: str = "decaying",
     episode_of: np.ndarray | None = None,
     episode_success: Sequence[bool | None] | None = None,
+    uw_temperature: float = 1.0,
+    expert_floor: float = 0.1,
+    uw_refresh_every: int = 100,
 ) -> Sampler:
     """Build the sampler ``name`` over the two pools.
 
@@ -120,15 +128,18 @@ def make_sampler(
         episode_of, episode_success: ``failures-removed``: each transition's episode and each
             episode's success (True, False, or None where not recorded).
         probabilities: ``return-weighted``: per-transition weights (:func:`return_weights`).
+        uw_temperature, expert_floor, uw_refresh_every: ``uncertainty-weighted``: the softmax
+            temperature over the standardised spread, the least D_H share of each batch, and the
+            steps between two measurements of the spread.
 
     Raises:
         UsageError: unknown sampler, a pool it needs is empty, or a needed option is missing.
     """
     if name not in SAMPLERS:
         raise UsageError(f"unknown sampler {name!r} (known: {', '.join(SAMPLERS)})")
-    if name == "uges" and n_critics is not None and n_critics < 2:
-        raise UsageError(f"--sampler uges needs an ensemble (--critics 2 or more): with {n_critics} critic "
-                         f"sigma is 0 on every batch")
+    if name in NEEDS_ENSEMBLE and n_critics is not None and n_critics < 2:
+        raise UsageError(f"--sampler {name} needs an ensemble (--critics 2 or more): with {n_critics} critic "
+                         f"sigma is 0 on every transition")
     needs_soa = "soa" in POOLS_NEEDED[name]
     needs_expert = "expert" in POOLS_NEEDED[name]
     if name in LABEL_FREE and len(soa) + len(expert) == 0:
@@ -162,12 +173,16 @@ def make_sampler(
         if probabilities is None:
             raise UsageError("--sampler return-weighted needs the trajectories' returns")
         return ReturnWeightedSampler(soa, expert, batch_size, seed, probabilities)
+    if name == "uncertainty-weighted":
+        return UncertaintyWeightedSampler(soa, expert, batch_size, seed, uw_temperature, expert_floor,
+                                          uw_refresh_every)
     return UgesSampler(soa, expert, batch_size, seed, threshold)
 
 
 __all__ = [
-    "SAMPLERS", "POOLS_NEEDED", "LABEL_FREE", "MATCH_PREFIX", "RULES", "SCHEDULES", "EXPERT_BATCH_CONTROLS", "Sampler",
+    "SAMPLERS", "POOLS_NEEDED", "LABEL_FREE", "NEEDS_ENSEMBLE", "MATCH_PREFIX", "RULES", "SCHEDULES", "EXPERT_BATCH_CONTROLS", "Sampler",
     "NaiveSampler", "SoaOnlySampler", "ExpertOnlySampler", "RatioSampler", "UgesSampler", "ShuffledTimingSampler",
-    "ScheduledTimingSampler", "FailuresRemovedSampler", "ReturnWeightedSampler", "Threshold", "Uncertainty", "Probe",
-    "make_sampler", "parse_expert_ratio", "relative_sigma", "return_weights", "successful_soa",
+    "ScheduledTimingSampler", "FailuresRemovedSampler", "ReturnWeightedSampler", "UncertaintyWeightedSampler", "Threshold", "Uncertainty", "Probe",
+    "make_sampler", "parse_expert_ratio", "relative_sigma", "return_weights", "spread_weights",
+    "successful_soa",
 ]

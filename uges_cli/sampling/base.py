@@ -47,7 +47,10 @@ class Uncertainty:
 
 
 #: ``probe(indices) -> Uncertainty``: the learner's uncertainty about the given
-#: transitions under the current networks, measured without training on them.
+#: transitions under the current networks, measured without training on them. The
+#: learner's probe (:class:`uges_cli.algos.probe.EnsembleProbe`) also has
+#: ``per_transition(indices) -> [n] float32``: each transition's spread at the
+#: policy's action, which the per-transition sampler reads.
 Probe = Callable[[np.ndarray], Uncertainty]
 
 

@@ -3,8 +3,8 @@
 Resolves what a sampler needs beyond its pools: UGES's rule and budget, a
 ``ratio`` share or the expert-batch count of ``shuffled`` and ``schedule``
 matched to the UGES run of the same dataset and seed (read from that run's
-decisions log), the episodes' success for ``failures-removed``, and the return
-weights of ``return-weighted``. Torch-free, like the rest of :mod:`uges_cli.sampling`.
+decisions log), the episodes' success for ``failures-removed``, the return
+weights of ``return-weighted``, and ``uncertainty-weighted``'s temperature, floor and refresh period. Torch-free, like the rest of :mod:`uges_cli.sampling`.
 """
 
 from __future__ import annotations
@@ -112,5 +112,8 @@ def build_sampler(cfg: Any, soa: np.ndarray, expert: np.ndarray, *, episode_of: 
         if episode_of is None or rewards is None:
             raise UsageError("--sampler return-weighted needs the dataset's episodes and rewards")
         kw["probabilities"] = return_weights(episode_of, rewards, getattr(cfg, "rw_temperature", 0.1))
+    if name == "uncertainty-weighted":
+        kw.update(uw_temperature=getattr(cfg, "uw_temperature", 1.0), expert_floor=getattr(cfg, "expert_floor", 0.1),
+                  uw_refresh_every=getattr(cfg, "uw_refresh_every", 100))
     return make_sampler(name, soa, expert, cfg.batch_size, cfg.seed, threshold=threshold_of(cfg),
                         expert_ratio=ratio if isinstance(ratio, float) else 0.5, **kw)

@@ -16,12 +16,17 @@ EXTRA = {
     "schedule": {"total_steps": 40, "n_expert_batches": 9, "schedule": "decaying"},
     "failures-removed": {"episode_of": np.arange(120) // 10, "episode_success": [True, False] * 6},
     "return-weighted": {"probabilities": np.linspace(1.0, 2.0, 120) / np.linspace(1.0, 2.0, 120).sum()},
+    "uncertainty-weighted": {"uw_refresh_every": 7},  # refreshed before and after the state round trip
 }
 
 
 def _probe(idx):
     """A stand-in for the learner: uncertainty as a fixed function of the indices."""
     return Uncertainty(sigma=float(np.sin(idx).mean() + 1.5), q_abs=1.0)
+
+
+# and per transition (the per-transition sampler's refreshes), as the learner's probe has it
+_probe.per_transition = lambda idx: (np.cos(np.asarray(idx)) + 1.5).astype(np.float32)
 
 
 def _make(name, seed, batch=16):
