@@ -30,6 +30,8 @@ def operator(plan=None):
     plan = dict(plan or {})
 
     def source(status):
+        if status.holding:  # the window holds the final result: Enter closes it
+            return [teleop.key_event(pygame.K_RETURN)]
         key = plan.pop((status.attempt, status.step), None)
         if key is None:
             key = ACTION_KEYS[expert_action(*status.env.unwrapped.robot_pose())]
@@ -108,6 +110,10 @@ def test_no_display_suggests_scripted(tmp_path, monkeypatch):
         (["--policy", "human", "--episodes", "1", "--operator", "a", "--author", "b"], "give --operator only"),
         (["--policy", "human", "--episodes", "1", "--env", "HalfCheetah-v5"], "no human policy"),
         (["--policy", "human", "--episodes", "1", "--label", "x"], "--label is for --import"),
+        (["--policy", "human", "--episodes", "1", "--device", "cuda"], "must be one of keyboard, gamepad"),
+        (["--policy", "scripted", "--episodes", "1", "--device", "gamepad"], "only for --policy soa, expert or human"),
+        (["--policy", "scripted", "--episodes", "1", "--no-hold"], "--no-hold is for --policy human"),
+        (["--policy", "human", "--episodes", "1", "--hold", "--no-hold"], "give one of --hold and --no-hold"),
     ],
 )
 def test_bad_human_input(tmp_path, args, message):
@@ -160,6 +166,9 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
         for a in actions:  # one press = one step; the recorder redraws between presses
             subprocess.run(["xdotool", "key", XDOTOOL_KEYS[a]], check=True, **xdo)
             time.sleep(0.03)
+        time.sleep(1.0)
+        assert child.poll() is None, "the window closed on the last step instead of holding the result"
+        subprocess.run(["xdotool", "key", "Return"], check=True, **xdo)  # a key that does not drive closes it
         out, err = child.communicate(timeout=90)
     finally:
         if child.poll() is None:
@@ -170,3 +179,115 @@ def test_teleop_on_an_x_server_typed_on_the_keyboard(tmp_path, xvfb_env):
     ep = next(ds.iter_episodes())
     assert ds.total_episodes == 1 and ds.episode_metadata()[0]["success"]
     assert [int(a) for a in ep.actions] == [int(a) for a in actions]
+
+
+def test_gamepad_without_a_pad_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(pygame.joystick, "get_count", lambda: 0)  # whatever this machine has plugged in
+    monkeypatch.setattr(teleop, "EVENT_SOURCE", operator())
+    r = human(tmp_path, "--episodes", "1", "--device", "gamepad")
+    assert r.exit_code == 1 and "Traceback" not in r.output, r.output
+    assert r.output.strip().startswith("error: no gamepad found") and "--device keyboard" in r.output
+    datasets = tmp_path / "run" / "datasets"
+    assert not datasets.exists() or not list(datasets.iterdir())
+
+
+def test_no_hold_closes_after_the_last_episode(tmp_path, monkeypatch):
+    calls = []
+
+    def source(status):
+        calls.append(status.holding)
+        return [teleop.key_event(ACTION_KEYS[expert_action(*status.env.unwrapped.robot_pose())])]
+
+    monkeypatch.setattr(teleop, "EVENT_SOURCE", source)
+    r = human(tmp_path, "--episodes", "1", "--no-hold")
+    assert r.exit_code == 0, r.output
+    assert calls and not any(calls)
+    entry = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"][-1]
+    assert entry["config"]["hold"] is False and entry["teleop"]["device"] == "keyboard"
+
+
+# --- `uges collect --policy human --device gamepad` on an X server, a virtual gamepad attached to SDL ---
+
+_GAMEPAD_SESSION = r"""
+import os, sys, threading, time
+sys.path.insert(0, sys.argv[1])  # tests/: the virtual gamepad
+import pygame
+from virtual_gamepad import VirtualGamepad
+from uges_cli.cli import main
+from uges_cli.rollout import teleop
+
+moves = [tuple(int(v) for v in m.split(":")) for m in sys.argv[2].split(",")]
+pad = VirtualGamepad()  # before uges starts: it opens the first pad pygame sees
+holding = threading.Event()
+real_hold = teleop._hold
+
+
+def hold(*a, **kw):  # only to know when the result is on screen; the real hold runs
+    holding.set()
+    return real_hold(*a, **kw)
+
+
+def wait_for(read, want):
+    deadline = time.monotonic() + 30
+    while read() != want:  # SDL has polled the pad, so the event is in the queue
+        assert time.monotonic() < deadline, f"SDL never saw the pad at {want}"
+        time.sleep(0.005)
+
+
+def operator():
+    while not (pygame.display.get_init() and pygame.display.get_surface()):
+        time.sleep(0.05)
+    seen = pygame.joystick.Joystick(pad.index)
+    for move in moves:  # one d-pad press and release per step
+        for state in (move, (0, 0)):
+            pad.hat(*state)
+            wait_for(lambda: seen.get_hat(0), state)
+    if not holding.wait(20):  # the episode did not end on the last move: fail now, not at the test's timeout
+        print("the recorder never held a result", file=sys.stderr, flush=True)
+        os._exit(3)
+    time.sleep(0.5)
+    print("held:", pygame.display.get_surface() is not None, file=sys.stderr)
+    pad.button(0, True)  # A: any button closes the window
+    wait_for(lambda: seen.get_button(0), 1)
+    pad.button(0, False)
+
+
+teleop._hold = hold
+threading.Thread(target=operator, daemon=True).start()
+sys.argv = ["uges", *sys.argv[3:]]
+main()
+"""
+
+
+def test_gamepad_teleop_on_an_x_server(tmp_path, xvfb_env):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import gymnasium as gym
+
+    from uges_cli.rollout.core import episode_seed
+
+    env = gym.make("uges/Monolith-v0")
+    env.reset(seed=episode_seed(4, 0))
+    actions, done = [], False
+    while not done:
+        actions.append(expert_action(*env.unwrapped.robot_pose()))
+        done = any(env.step(actions[-1])[2:4])
+    env.close()
+    hat = {LEFT: "-1:0", RIGHT: "1:0", FORWARD: "0:1", BACKWARD: "0:-1"}
+    tests = str(Path(__file__).resolve().parents[1])
+    cmd = [sys.executable, "-c", _GAMEPAD_SESSION, tests, ",".join(hat[a] for a in actions),
+           "collect", "--policy", "human", "--device", "gamepad", "--episodes", "1", "--seed", "4",
+           "--operator", "pad", "--obs", "depth", "--window-scale", "0.5", "--run-dir", str(tmp_path / "run")]
+    r = subprocess.run(cmd, env=xvfb_env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "X Error" not in r.stderr, r.stderr[-3000:]
+    assert "held: True" in r.stderr  # the window stayed on the result until the button
+    ds = open_dataset(r.stdout.strip().splitlines()[-1])
+    ep = next(ds.iter_episodes())
+    assert ds.total_episodes == 1 and ds.episode_metadata()[0]["success"]
+    assert [int(a) for a in ep.actions] == [int(a) for a in actions]
+    assert ds.uges["teleop"]["device"] == "gamepad" and "d-pad / left stick" in ds.uges["teleop"]["gamepad"]
+    assert "gamepad" in ds.metadata["description"]
+    entry = json.loads((tmp_path / "run" / "manifest.json").read_text())["entries"][-1]
+    assert entry["teleop"]["device"] == "gamepad" and entry["teleop"]["gamepad"]

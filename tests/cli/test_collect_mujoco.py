@@ -159,7 +159,7 @@ def test_no_snapshot_in_the_band_and_another_setup_are_one_line_errors(expert_ru
     (["--env", ENV, "--policy", "soa", "--target", "2"], "--target must be a fraction of optimal in (0, 1]"),
     (["--env", ENV, "--policy", "expert", "--target", "0.6"], "--target: only for --policy soa"),
     (["--env", ENV, "--policy", "expert", "--agent", "x", "--agent-steps", "9"], "--agent uses one as it is"),
-    (["--env", ENV, "--policy", "random", "--device", "cpu"], "--device: only for --policy soa or expert"),
+    (["--env", ENV, "--policy", "random", "--device", "cpu"], "--device: only for --policy soa, expert or human"),
     (["--policy", "soa", "--device", "cpu"], "--device: only for SAC agents"),
     (["--env", ENV, "--policy", "expert", "--agent-steps", "100"], "must exceed the 200 random start steps"),
 ])

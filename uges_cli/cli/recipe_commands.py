@@ -15,7 +15,15 @@ import typer
 
 from uges_cli.cli import views
 from uges_cli.cli.support import check_jobs, handle_errors, set_torch_threads, state
-from uges_cli.cli.typer_app import RUN_DIR_HELP, address_option, app, executor_option, jobs_option, threads_option
+from uges_cli.cli.typer_app import (
+    RUN_DIR_HELP,
+    address_option,
+    app,
+    executor_option,
+    jobs_option,
+    threads_option,
+)
+from uges_cli.config.cli_params import typer_option
 
 
 def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[str], jobs: int = 0,
@@ -28,7 +36,11 @@ def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[
     """
     import torch
 
-    from uges_cli.cli.grid_progress import GridProgress, print_recipe_outcome, print_recipe_plan
+    from uges_cli.cli.grid_progress import (
+        GridProgress,
+        print_recipe_outcome,
+        print_recipe_plan,
+    )
     from uges_cli.commands.run import run_recipe
     from uges_cli.errors import UgesError
     from uges_cli.run.executors import make_executor
@@ -84,7 +96,7 @@ def run_command(
 @handle_errors
 def demo(
     set_: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override a value of the demo recipe."),
-    run_dir: Path = typer.Option(Path("runs/demo"), "--run-dir", help=RUN_DIR_HELP),
+    run_dir: Path = typer_option(Path("runs/demo"), "--run-dir", help=RUN_DIR_HELP),
     threads: int = threads_option(),
     jobs: int = jobs_option(),
     executor: str = executor_option(),

@@ -14,11 +14,27 @@ from typing import Optional
 import typer
 
 from uges_cli.cli import views
-from uges_cli.cli.support import check_threads, echo_paths, handle_errors, say, set_torch_threads, state
+from uges_cli.cli.support import (
+    check_threads,
+    echo_paths,
+    handle_errors,
+    say,
+    set_torch_threads,
+    state,
+)
 from uges_cli.cli.typer_app import app, run_dir_param, threads_param
-from uges_cli.config import CollectCommand, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportCommand, TrainConfig
+from uges_cli.config import (
+    CollectCommand,
+    EvalConfig,
+    ExportConfig,
+    InfoConfig,
+    MixConfig,
+    ReportCommand,
+    TrainConfig,
+)
 from uges_cli.config.cli_params import config_command, param, was_given
 from uges_cli.config.collect import CLI_ORDER as COLLECT_ORDER
+from uges_cli.config.train import HELP_PANELS as TRAIN_PANELS
 
 
 @app.command()
@@ -30,16 +46,25 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     --policy human opens a window (camera, top-down view, status): arrows or WASD
     drive, one press = one step; Backspace/Delete discards the episode (new start),
     R re-records it (same start); Esc/Q quits, keeping the completed episodes.
+    --device gamepad drives with a gamepad's d-pad or left stick (B discards, Y
+    re-records, Back quits). The window stays on the last result until a key is
+    pressed (--no-hold: it closes at once).
+
     --import PATH_OR_ID --label LABEL copies an existing dataset after checking its
-    spaces against the env. --policy soa trains QR-DQN online until its evaluated
-    mean return is in target..target+0.15 of optimal (saved in RUN/agents/soa,
-    resumed after an interruption), then collects with it. On MuJoCo envs one SAC training
-    (RUN/agents/sac) gives --policy expert (its final snapshot) and --policy soa (the earliest
-    snapshot in the band of the share (R - R_random)/(R_ref - R_random), R_ref = --optimal or the
-    expert's return). Prints the dataset's path on stdout. Every option's value is
-    checked, whatever the policy.
+    spaces against the env.
+
+    --policy soa trains QR-DQN online until its evaluated mean return is in
+    target..target+0.15 of optimal (saved in RUN/agents/soa, resumed after an
+    interruption), then collects with it. On MuJoCo envs one SAC training
+    (RUN/agents/sac) gives --policy expert (its final snapshot) and --policy soa
+    (the earliest snapshot in the band of the share (R - R_random)/(R_ref -
+    R_random), R_ref = --optimal or the expert's return).
+
+    Prints the dataset's path on stdout. Every option's value is checked, whatever
+    the policy.
     """
-    from uges_cli.commands.collect import collect as run_collect, import_dataset
+    from uges_cli.commands.collect import collect as run_collect
+    from uges_cli.commands.collect import import_dataset
     from uges_cli.config.collect import ImportConfig, collect_config
     from uges_cli.run.run_dir import RunDir
 
@@ -60,7 +85,8 @@ def collect(ctx: typer.Context, given: dict, run_dir: Path) -> None:
 @config_command(InfoConfig)
 def info(ctx: typer.Context, given: dict) -> None:
     """Show what a dataset or a run directory holds."""
-    from uges_cli.commands.info import RunSummary, info as run_info
+    from uges_cli.commands.info import RunSummary
+    from uges_cli.commands.info import info as run_info
     from uges_cli.run.run_dir import RunDir
 
     cfg = InfoConfig(**given)
@@ -98,18 +124,17 @@ def mix(ctx: typer.Context, given: dict, run_dir: Path) -> None:
     param("train_run", typer.Argument(None, help="With --resume: the training run to continue, RUN/train/NAME (or "
                                                  "NAME in --run-dir); its config.json is the configuration.",
                                       show_default=False), Optional[str]),
-    threads_param(), run_dir_param(), exclude_from_file=("resume", "force"),
+    threads_param(), run_dir_param(), exclude_from_file=("resume", "force"), panels=TRAIN_PANELS,
 )
 def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: int, run_dir: Path) -> None:
     """Train CQL on an ensemble of M critics offline, evaluating online as it goes.
 
     Discrete actions: CQL on QR-DQN critics. Continuous (Box) actions: CQL-SAC.
-    `uges train --resume RUN/train/NAME` continues a run with nothing else to retype.
+    `uges train --resume RUN/train/NAME` continues a run, nothing to retype.
 
-    Every option's value is checked, also one the chosen sampler or UGES rule
-    does not read (--threshold-scale -1 is refused with every rule).
-
-    Prints the training run's folder on stdout.
+    Every option's value is checked, even one the sampler or UGES rule does not
+    read (--threshold-scale -1 is refused with every rule). Prints the training
+    run's folder on stdout.
     """
     from uges_cli.commands.train import train as run_train
     from uges_cli.config.train import resume_hint, train_config

@@ -11,6 +11,7 @@ user's to read.
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 import sys
 import traceback
@@ -54,8 +55,30 @@ def say(message: str, style: str | None = None, console: Console | None = None) 
     (console or err).print(f"[{style}]{text}[/]" if style else text, highlight=False, soft_wrap=True)
 
 
+def reflow(text: str | None) -> str | None:
+    """A docstring with each paragraph on one line, so that ``--help`` wraps it to the terminal.
+
+    typer's rich help keeps a docstring's line breaks: a line wider than the
+    terminal wraps and then breaks again where the source did, leaving a word
+    alone on a line at 80 columns.
+    """
+    if not text:
+        return text
+    paragraphs = inspect.cleandoc(text).split("\n\n")
+    return "\n\n".join(" ".join(line.strip() for line in p.splitlines()) for p in paragraphs)
+
+
 class OneLineErrors(TyperGroup):
-    """The ``uges`` group: click's usage errors as one ``error:`` line instead of a panel."""
+    """The ``uges`` group: click's usage errors as one ``error:`` line instead of a panel.
+
+    Its and its commands' help texts are reflowed (:func:`reflow`).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.help = reflow(self.help)
+        for command in self.commands.values():
+            command.help = reflow(command.help)
 
     def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
              standalone_mode: bool = True, **extra: Any) -> Any:

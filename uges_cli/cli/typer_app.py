@@ -14,7 +14,7 @@ import typer
 
 from uges_cli import __version__
 from uges_cli.cli.support import THREADS_HELP, OneLineErrors, state
-from uges_cli.config.cli_params import param
+from uges_cli.config.cli_params import param, typer_option
 
 app = typer.Typer(
     name="uges",
@@ -25,7 +25,7 @@ app = typer.Typer(
     ),
     cls=OneLineErrors,
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
     pretty_exceptions_enable=False,
     rich_markup_mode="rich",
 )
@@ -35,13 +35,13 @@ RUN_DIR_HELP = "Run directory shared by all commands (datasets, checkpoints, met
 
 def run_dir_param(default: Optional[str] = "runs/default", help: str = RUN_DIR_HELP):
     """``--run-dir`` for a command built from its config (:func:`uges_cli.config.cli_params.config_command`)."""
-    return param("run_dir", typer.Option(Path(default) if default else None, "--run-dir", help=help),
+    return param("run_dir", typer_option(Path(default) if default else None, "--run-dir", help=help),
                  Path if default else Optional[Path])
 
 
 def threads_option():
     """``--threads``: torch's CPU threads (bounded by :func:`uges_cli.cli.support.set_torch_threads`)."""
-    return typer.Option(1, "--threads", help=THREADS_HELP)
+    return typer_option(1, "--threads", help=THREADS_HELP)
 
 
 def threads_param():
@@ -52,17 +52,17 @@ def threads_param():
 # Where the cells of a recipe run: the same options on ``uges run`` and ``uges demo``.
 def jobs_option():
     """``--jobs`` / ``-j``: cells at a time."""
-    return typer.Option(0, "--jobs", "-j", help="Cells (a training run with its evaluation) at a time, in worker processes or Ray tasks (0 = as many as the cores hold at --threads each). Results are the same bit for bit whatever the count.")
+    return typer_option(0, "--jobs", "-j", help="Cells (a training run with its evaluation) at a time, in worker processes or Ray tasks (0 = as many as the cores hold at --threads each). Results are the same bit for bit whatever the count.")
 
 
 def executor_option():
     """``--executor``: this machine or Ray."""
-    return typer.Option("local", "--executor", help="Where cells run: local (this machine) | ray (pip install \"uges\\[ray]\").")
+    return typer_option("local", "--executor", help="Where cells run: local (this machine) | ray (pip install \"uges\\[ray]\").")
 
 
 def address_option():
     """``--address``: the Ray cluster."""
-    return typer.Option(None, "--address", help="With --executor ray: the cluster to run on (auto | HOST:PORT); the run directory must be on storage every node mounts at the same path \\[default: start a local Ray instance].")
+    return typer_option(None, "--address", help="With --executor ray: the cluster to run on (auto | HOST:PORT); the run directory must be on storage every node mounts at the same path \\[default: start a local Ray instance].")
 
 
 def _version(value: bool) -> None:

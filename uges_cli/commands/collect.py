@@ -137,13 +137,20 @@ def collect(
             operator = (cfg.operator or cfg.author or default_author()).strip()
             author = operator
             summary = teleop.TeleopSummary()
+            device = cfg.device or "keyboard"
             episodes = teleop.record_demonstrations(
                 env, operator=operator, seed=cfg.seed, success_rule=rule, episodes=cfg.episodes,
-                successful=cfg.successful, window_scale=cfg.window_scale, summary=summary, on_episode=count,
+                successful=cfg.successful, window_scale=cfg.window_scale, device=device, hold=cfg.hold,
+                summary=summary, on_episode=count,
             )
-            extra_meta = {"operator": operator, "teleop": {"keys": dict(teleop.KEY_HELP), "one_press_one_step": True}}
-            description = (f"human demonstrations on {cfg.env} by {operator}, teleoperated with the keyboard "
-                           f"(one key press = one step); recorded by uges.")
+            controls = {"keys": dict(teleop.KEY_HELP)}  # the keys work with a gamepad too
+            if device == "gamepad":
+                controls["gamepad"] = dict(teleop.GAMEPAD_HELP)
+            extra_meta = {"operator": operator,
+                          "teleop": {"device": device, **controls, "one_press_one_step": True}}
+            how = ("a gamepad (one d-pad press or stick push = one step)" if device == "gamepad"
+                   else "the keyboard (one key press = one step)")
+            description = f"human demonstrations on {cfg.env} by {operator}, teleoperated with {how}; recorded by uges."
         elif cfg.policy in ("soa", "expert"):
             prepared = prepare_agent(cfg, run, env, continuous, on_train)
             notes.extend(prepared.notes)

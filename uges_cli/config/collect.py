@@ -14,12 +14,21 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from uges_cli.config.schema import MAX_ENVS, MAX_EPISODES, MAX_IMAGE_SIZE, MAX_SEED, MAX_STEPS, check_bounds, option
+from uges_cli.config.schema import (
+    MAX_ENVS,
+    MAX_EPISODES,
+    MAX_IMAGE_SIZE,
+    MAX_SEED,
+    MAX_STEPS,
+    check_bounds,
+    option,
+)
 from uges_cli.errors import UgesError, UsageError
 
 MONOLITH_ID = "uges/Monolith-v0"
 _LABEL_RE = re.compile(r"^[A-Za-z0-9][-\w]*$")
-#: Options of ``CollectConfig`` that only the trained agents (``--policy soa`` or ``expert``) take.
+#: Options of ``CollectConfig`` that only the trained agents (``--policy soa`` or ``expert``) take
+#: (``device`` also ``--policy human``, where it is the input device).
 AGENT_OPTIONS = ("target", "agent", "agent_steps", "optimal", "agent_name", "device")
 #: The agent options that train an agent (meaningless with ``--agent``, which uses one as it is).
 TRAIN_OPTIONS = ("agent_steps", "agent_name", "device")
@@ -77,7 +86,7 @@ class CollectConfig:
     policy: str = option(
         "scripted", help="Who acts: random | scripted | soa (a sub-optimal agent, trained first unless --agent or "
         "a matching one in RUN/agents: QR-DQN on Monolith, a SAC snapshot on MuJoCo) | expert (MuJoCo: the fully "
-        "trained SAC agent) | human (a person at the keyboard, in a window) \\[default: scripted].")
+        "trained SAC agent) | human (a person at the keyboard or a gamepad, in a window) \\[default: scripted].")
     episodes: int | None = option(None, help="Collect exactly this many episodes.", positive=True,
                                   maximum=MAX_EPISODES)
     successful: int | None = option(None, help="Collect until this many successful trajectories.", positive=True,
@@ -116,9 +125,15 @@ class CollectConfig:
     agent_name: str | None = for_policy(
         "soa|expert", "the agent's folder RUN/agents/NAME, reused when it matches env, obs, target and optimal "
         "(SAC: env, options, seed and --agent-steps) \\[default: soa; SAC: sac].")
-    device: str | None = for_policy(
-        "soa|expert on MuJoCo", "torch device of the SAC training, cpu or cuda \\[default: cpu].")
+    device: str | None = option(
+        None, help="--policy human: what the operator drives with, keyboard | gamepad \\[default: keyboard]. "
+        "--policy soa|expert on MuJoCo: torch device of the SAC training, cpu or cuda \\[default: cpu].")
     lockstep_envs: int = option(16, cli=False, positive=True, maximum=MAX_ENVS)
+    hold: bool = option(
+        True, flag="--hold/--no-hold",
+        help="--policy human: keep the window on the result of the last episode until a key (not one that "
+             "drives) or a gamepad button is pressed.",
+        off_help="--policy human: close the window as soon as the last episode is kept.")
 
     def validate(self) -> None:
         """Raise UsageError on bad or inconsistent options (UgesError: ``human`` without a display).
@@ -142,6 +157,8 @@ class CollectConfig:
                 raise UsageError("--operator is for --policy human (use --author for other policies)")
             if self.window_scale != 1.0:
                 raise UsageError("--window-scale is for --policy human")
+            if not self.hold:
+                raise UsageError("--no-hold is for --policy human")
             return
         if self.max_episodes is not None:
             raise UsageError("--max-episodes does not apply to --policy human (the operator stops with Esc or Q)")
@@ -152,14 +169,20 @@ class CollectConfig:
         if not 0 < self.window_scale <= 4:
             raise UsageError(f"--window-scale must be in (0, 4], got {self.window_scale}")
         from uges_cli.rollout.teleop import check_display
+        from uges_cli.rollout.teleop_input import check_device
 
+        if self.device is not None:
+            check_device(self.device)
         check_display()  # before anything is made: no display, no session
 
     def _validate_agent(self) -> None:
-        given = [f"--{k.replace('_', '-')}" for k in AGENT_OPTIONS if getattr(self, k) is not None]
+        human_device = ("device",) if self.policy == "human" else ()  # checked with the human options
+        given = [f"--{k.replace('_', '-')}" for k in AGENT_OPTIONS
+                 if getattr(self, k) is not None and k not in human_device]
         if self.policy not in ("soa", "expert"):
             if given:
-                raise UsageError(f"{', '.join(given)}: only for --policy soa or expert")
+                only = "soa, expert or human" if given == ["--device"] else "soa or expert"
+                raise UsageError(f"{', '.join(given)}: only for --policy {only}")
             return
         if self.policy == "expert" and self.env == MONOLITH_ID:
             raise UsageError(f"--policy expert is a SAC agent for MuJoCo envs (HalfCheetah-v5, Ant-v5); "
@@ -315,7 +338,7 @@ class CollectCommand(CollectConfig):
 
 #: The order ``uges collect --help`` lists the options in (``run_dir`` is the command's own).
 CLI_ORDER = ["env", "policy", "episodes", "successful", "max_episodes", "seed", "obs", "image_size", "name",
-             "success_return", "author", "operator", "window_scale", "import_source", "label", "target", "agent",
+             "success_return", "author", "operator", "window_scale", "hold", "import_source", "label", "target", "agent",
              "agent_steps", "optimal", "agent_name", "device", "force", "run_dir"]
 
 

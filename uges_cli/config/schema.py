@@ -35,7 +35,9 @@ class OptionMeta:
     Attributes:
         help: the option's help text.
         flag: its command-line spelling when it differs from ``--field-name``
-            (``--critics``; a boolean pair as ``--auto-alpha/--fixed-alpha``).
+            (``--critics``; a boolean pair as ``--auto-alpha/--fixed-alpha``: two switches,
+            ``help`` for the first and ``off_help`` for the second).
+        off_help: the help of a boolean pair's second switch.
         cli: whether the command line has it (False: recipe and config file only).
         cli_type: the type typer parses when it differs from the field's (``--hidden 256,256``).
         cli_default: the default typer shows and passes, when it differs from the field's.
@@ -59,6 +61,7 @@ class OptionMeta:
 
     help: str = ""
     flag: str | None = None
+    off_help: str = ""
     cli: bool = True
     cli_type: Any = None
     cli_default: Any = UNSET

@@ -109,14 +109,14 @@ class TrainConfig:
         "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
                      "steps) | return-weighted (Hong et al. 2023, label-free).")
     threshold: str = option(
-        "detrended", help="UGES rule: 'detrended' (relative sigma of the candidate D_SOA batch, less its moving "
-                          "level, against its recent quantile, with an expert budget), 'quantile' (the same "
-                          "without taking the trend out), 'running-mean' (the old 'auto': sigma against its "
-                          "running mean), or a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
+        "detrended", help="UGES rule: detrended (relative sigma of the candidate D_SOA batch, less its moving "
+                          "level, against its recent quantile, within an expert budget) | quantile (the same, "
+                          "trend kept) | running-mean (sigma against its running mean; the old 'auto') | a "
+                          "number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
         file_type=float, parse_file=_threshold_text)
     threshold_scale: float = option(
-        1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean (checked "
-                  "with every rule).", positive=True)
+        1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean.",
+        positive=True)
     uges_quantile: float = option(
         0.8, help="With --threshold detrended or quantile: eps is this quantile of the recent signal.",
         interval=(0, 1, "()"))
@@ -156,16 +156,16 @@ class TrainConfig:
         factory=lambda: [256, 256], cli_type=str, cli_default="256,256", parse=parse_widths,
         help="Hidden layer widths of each critic (and of the cql-sac actor), comma-separated.",
         positive=True, maximum=MAX_WIDTH, max_items=MAX_LAYERS)
-    actor_lr: float | None = option(None, help="cql-sac: actor learning rate \\[default: 1e-4].", positive=True)
+    actor_lr: float | None = option(None, help="Actor learning rate \\[default: 1e-4].", positive=True)
     n_action_samples: int = option(10, flag="--action-samples",
-                                   help="cql-sac: actions sampled per state for CQL's logsumexp.", positive=True,
+                                   help="Actions sampled per state for CQL's logsumexp.", positive=True,
                                    maximum=MAX_ACTION_SAMPLES)
     auto_alpha: bool = option(
         True, flag="--auto-alpha/--fixed-alpha",
-        help="cql-sac: learn CQL's Lagrange multiplier (d3rlpy's default) or keep it at 1.")
-    alpha_threshold: float = option(10.0, help="cql-sac: the conservative gap the Lagrangian aims for.")
+        help="Learn CQL's Lagrange multiplier, as d3rlpy does.", off_help="Keep CQL's Lagrange multiplier at 1.")
+    alpha_threshold: float = option(10.0, help="The conservative gap the Lagrangian aims for.")
     actor_reduction: str = option(
-        "min", help="cql-sac: the actor maximises the min (pessimistic) or the mean of the M critics.")
+        "min", help="The actor maximises the critics' min (pessimistic) or mean.")
     precision: str = option(
         "auto", help="auto | fp32 | bf16: cql-sac's conservative term's sampled actions, discrete-cql's "
                      "image encoders (auto: bf16 on CPUs with AVX512-BF16/AMX, else fp32).")
@@ -176,15 +176,15 @@ class TrainConfig:
     checkpoint_every: int = option(5000, positive=True, maximum=MAX_STEPS)
     log_every: int = option(500, help="Steps per metrics line.", positive=True, maximum=MAX_STEPS)
     loggers: list[str] = option(
-        factory=list, flag="--logger", cli_type=list[str], parse=_logger_names,
+        factory=list, flag="--logger", metavar="NAME", cli_type=list[str], parse=_logger_names,
         help="Live logs beside metrics.jsonl: tensorboard | wandb (offline unless WANDB_MODE says otherwise) | "
              "csv; repeat or comma-separate for several (extras: pip install \"uges\\[tensorboard]\", "
              "\"uges\\[wandb]\").")
     name: str | None = option(None, help="Training run name \\[default: <dataset>-<sampler>-s<seed>].")
     device: str = option("cpu", help="cpu or cuda.")
-    resume: bool = option(False, help="Continue the run from its last checkpoint (a training run folder "
-                                      "RUN/train/NAME may follow: its config.json is the configuration).")
-    force: bool = option(False, help="Discard an existing run of the same name and start again.")
+    resume: bool = option(False, help="Continue the run from its last checkpoint (train_run may name its "
+                                      "folder, RUN/train/NAME).")
+    force: bool = option(False, help="Discard a run of the same name and start again.")
 
     def validate(self) -> None:
         """Raise UsageError on bad values (the one check for the CLI, recipes and config files).
@@ -277,6 +277,17 @@ class TrainConfig:
 
         return cls(**check_table({k: v for k, v in d.items() if k not in RECORDED}, cls, "", "train config"))
 
+
+#: ``uges train --help``'s panels after the main one (dataset, sampler, steps, seed, the run): each is a
+#: table of its own, as narrow as its options need, so the descriptions keep room at 80 columns.
+HELP_PANELS = {
+    "Sampler settings": ("threshold", "threshold_scale", "uges_quantile", "uges_window", "expert_budget",
+                         "expert_ratio", "match", "rw_temperature"),
+    "Learner": ("batch_size", "n_critics", "n_quantiles", "lr", "gamma", "alpha", "target_update_interval",
+                "hidden", "precision"),
+    "cql-sac (continuous actions)": CONTINUOUS_ONLY,
+    "Evaluation and logs": ("eval_every", "eval_episodes", "checkpoint_every", "log_every", "loggers"),
+}
 
 #: Keys ``config.json`` records besides the options (what the run was trained on, and how).
 RECORDED = ("dataset_path", "dataset_hash", "env_id", "env_options", "torch_threads")

@@ -7,6 +7,11 @@ import os
 # render() go through EGL on Mesa (llvmpipe) rather than a missing X display.
 # setdefault keeps a user's explicit choice (e.g. MUJOCO_GL=osmesa or glfw).
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's llvmpipe rasterises on the calling thread: a process forked after rendering
+# (gymnasium's async vector envs) then renders too instead of waiting forever for
+# the parent's worker threads, and these small frames render faster without them
+# (uges_cli.envs.renderers). Read when the first renderer opens the display.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import sys  # noqa: E402
 

@@ -18,6 +18,7 @@ egocentric camera rendered headless (or from the true state, for fast tests).
 from __future__ import annotations
 
 import math
+import os
 from enum import IntEnum
 from importlib import resources
 from typing import Any
@@ -26,6 +27,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+
+from uges_cli.envs.renderers import keep_inherited, made_here, make_renderer
 
 __all__ = [
     "LEFT",
@@ -205,9 +208,12 @@ class MonolithEnv(gym.Env):
             self.observation_space = spaces.Box(0, 255, shape=shape, dtype=np.uint8)
 
         # Renderers need a GL context, so they are made on first use: state-mode
-        # envs without render() never touch OpenGL at all.
+        # envs without render() never touch OpenGL at all. A GL context belongs to the
+        # process that made it: an env copied into a forked child makes its own there
+        # (uges_cli.envs.renderers says when a child may render at all).
         self._ego_renderer: mujoco.Renderer | None = None
         self._top_renderer: mujoco.Renderer | None = None
+        self._renderer_pid: int | None = None
 
     # ------------------------------------------------------------------ pose
     def robot_pose(self) -> tuple[float, float, float]:
@@ -326,23 +332,33 @@ class MonolithEnv(gym.Env):
         )
 
     def _ego(self) -> mujoco.Renderer:
+        self._forget_inherited_renderers()
         if self._ego_renderer is None:
             self._ego_renderer = self._make_renderer(self.image_size)
         return self._ego_renderer
 
     def _make_renderer(self, size: int) -> mujoco.Renderer:
-        renderer = mujoco.Renderer(self.model, height=size, width=size)
-        # Belt and braces with the XML (shadowsize=0, reflectance=0): shadow and
-        # reflection passes are what make llvmpipe frames ~10x slower.
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        renderer = make_renderer(self.model, size)
+        self._renderer_pid = os.getpid()
         return renderer
+
+    def _forget_inherited_renderers(self) -> None:
+        # Renderers a fork copied from the parent are the parent's: never drawn with nor
+        # closed here (closing would free GL objects through a context this process does
+        # not own). They are set aside, and new ones made on first use.
+        if self._renderer_pid is not None and not made_here(self._renderer_pid):
+            for renderer in (self._ego_renderer, self._top_renderer):
+                if renderer is not None:
+                    keep_inherited(renderer)
+            self._ego_renderer = self._top_renderer = None
+            self._renderer_pid = None
 
     def render(self) -> np.ndarray | None:
         """Top-down RGB view of the whole arena (H x W x 3 uint8) in ``rgb_array`` mode."""
         if self.render_mode is None:
             gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'.")
             return None
+        self._forget_inherited_renderers()
         if self._top_renderer is None:
             self._top_renderer = self._make_renderer(self.render_size)
         self._top_renderer.update_scene(self.data, camera="top")
@@ -350,6 +366,7 @@ class MonolithEnv(gym.Env):
 
     def close(self) -> None:
         """Free the GL renderers. Safe to call more than once."""
+        self._forget_inherited_renderers()
         for name in ("_ego_renderer", "_top_renderer"):
             renderer = getattr(self, name, None)
             if renderer is not None:

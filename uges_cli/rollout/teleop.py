@@ -3,6 +3,9 @@
 A pygame window shows the operator the robot's camera, a top-down view of the
 arena and a status panel; every key press is one env step (the task is
 step-based: OffWorld Gym's own teleop mapped one arrow press to one action).
+With ``device="gamepad"`` (``--device gamepad``) a gamepad drives instead: one
+d-pad press or left-stick push is one step, B discards, Y re-records, Back quits
+(:mod:`uges_cli.rollout.teleop_input` reads both devices; the keys below still work).
 
 Keys:
 
@@ -14,6 +17,10 @@ Keys:
   start pose (same reset seed);
 * Esc or Q (or closing the window): quit, keeping every completed episode; the
   episode in progress is dropped.
+
+When the last episode asked for is kept, the window stays open on the result
+until the operator presses a key that does not drive (or a gamepad button, or
+closes it); ``hold=False`` (``--no-hold``) closes it at once.
 
 An episode that ends (monolith reached, arena left, or the 100-step limit) is
 kept, successful or not, as ``Episode(source="human", extra={"operator": ...})``.
@@ -65,9 +72,28 @@ import pygame  # noqa: E402
 
 from uges_cli.data.episodes import Episode  # noqa: E402
 from uges_cli.envs.make import max_episode_steps  # noqa: E402
-from uges_cli.envs.monolith import BACKWARD, FORWARD, LEFT, MONOLITH_XY, RIGHT, Action, wrap_angle  # noqa: E402
+from uges_cli.envs.monolith import MONOLITH_XY, Action, wrap_angle  # noqa: E402
+from uges_cli.envs.renderers import make_renderer  # noqa: E402
 from uges_cli.errors import UgesError, UsageError  # noqa: E402
 from uges_cli.rollout.core import EpisodeRecorder, SuccessRule, episode_seed  # noqa: E402
+from uges_cli.rollout.teleop_input import (  # noqa: E402
+    DISCARD,
+    DISCARD_KEYS,
+    GAMEPAD_HELP,
+    HOLD_HELP,
+    KEY_ACTIONS,
+    KEY_HELP,
+    QUIT,
+    QUIT_KEYS,
+    RERECORD,
+    RERECORD_KEYS,
+    Gamepad,
+    Keyboard,
+    check_device,
+    controls_help,
+    ends_hold,
+    open_gamepad,
+)
 
 __all__ = [
     "KEY_ACTIONS",
@@ -75,6 +101,8 @@ __all__ = [
     "RERECORD_KEYS",
     "QUIT_KEYS",
     "KEY_HELP",
+    "GAMEPAD_HELP",
+    "HOLD_HELP",
     "VIEW_PIXELS",
     "EVENT_SOURCE",
     "TeleopStatus",
@@ -84,23 +112,6 @@ __all__ = [
     "record_demonstrations",
 ]
 
-#: Keys that drive the robot (a ``keys -> action`` table as in ``gymnasium.utils.play``).
-KEY_ACTIONS: dict[int, int] = {
-    pygame.K_LEFT: LEFT, pygame.K_a: LEFT,
-    pygame.K_RIGHT: RIGHT, pygame.K_d: RIGHT,
-    pygame.K_UP: FORWARD, pygame.K_w: FORWARD,
-    pygame.K_DOWN: BACKWARD, pygame.K_s: BACKWARD,
-}
-DISCARD_KEYS = frozenset({pygame.K_BACKSPACE, pygame.K_DELETE})
-RERECORD_KEYS = frozenset({pygame.K_r})
-QUIT_KEYS = frozenset({pygame.K_ESCAPE, pygame.K_q})
-#: What each key does, for the window, --help and the dataset's metadata.
-KEY_HELP: dict[str, str] = {
-    "arrows / WASD": "LEFT, RIGHT, FORWARD, BACKWARD (one press = one step)",
-    "Backspace / Delete": "discard this episode, next start pose",
-    "R": "re-record this episode from the same start pose",
-    "Esc / Q": "quit, keeping the completed episodes",
-}
 #: Side of each view at ``window_scale=1``, in screen pixels.
 VIEW_PIXELS = 256
 _MAX_SCALE = 4.0
@@ -155,12 +166,16 @@ class TeleopStatus:
         discarded: attempts thrown away with Backspace/Delete.
         re_recorded: attempts restarted with R.
         message: the last thing that happened, for the window.
+        device: ``"keyboard"`` or ``"gamepad"`` (which controls the window lists).
+        holding: the session is over and the window holds the result until a key (see ``hold``).
     """
 
     env: gym.Env
     operator: str
     target: int
     target_kind: str
+    device: str = "keyboard"
+    holding: bool = False
     attempt: int = 0
     step: int = 0
     kept: int = 0
@@ -195,7 +210,7 @@ def _wait_for_events(status: TeleopStatus) -> list[pygame.event.Event]:
 class _Window:
     """The pygame window: camera, top-down view, the observation in image modes, a status panel."""
 
-    def __init__(self, env: gym.Env, operator: str, scale: float):
+    def __init__(self, env: gym.Env, operator: str, scale: float, device: str = "keyboard"):
         base = env.unwrapped
         self.model, self.data = base.model, base.data
         self.obs_mode = getattr(base, "obs_mode", "state")
@@ -204,7 +219,7 @@ class _Window:
         # that large and let pygame scale up, rather than resize the env's model.
         vis = self.model.vis.global_
         render_px = min(self.px, int(vis.offwidth), int(vis.offheight))
-        self._renderers = {cam: self._renderer(render_px) for cam in (_EGO_CAMERA, _TOP_CAMERA)}
+        self._renderers = {cam: make_renderer(self.model, render_px) for cam in (_EGO_CAMERA, _TOP_CAMERA)}
         self.panels = [("camera", _EGO_CAMERA), ("top-down", _TOP_CAMERA)]
         if self.obs_mode in ("rgb", "rgbd"):
             self.panels.append(("observation: rgb", "obs_rgb"))
@@ -225,22 +240,13 @@ class _Window:
         self.width = max(width, _MIN_WIDTH)  # room for the key help
         # Room for the status text at its longest (wrapped to the window's width), so
         # nothing is ever cut at the edge, whatever the numbers or the operator's name.
-        self.text_lines = len(self._wrap(_longest_status(env, operator)))
+        self.text_lines = len(self._wrap(_longest_status(env, operator, device)))
         height = self.line + self.px + self.gap + self.text_lines * self.line + 2 * self.gap
         self.screen = pygame.display.set_mode((self.width, height))
         #: Each line of text of the last draw and where it went (all inside the window).
         self.drawn_text: list[tuple[str, pygame.Rect]] = []
         pygame.display.set_caption(f"uges teleop: {operator}")
         pygame.key.set_repeat()  # off: one press is one step, holding a key does not repeat
-
-    def _renderer(self, size: int):
-        import mujoco
-
-        r = mujoco.Renderer(self.model, height=size, width=size)
-        # As the env does: shadows and reflections make software-GL frames ~10x slower.
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        return r
 
     def _camera(self, cam: str) -> np.ndarray:
         r = self._renderers[cam]
@@ -336,23 +342,25 @@ def _status_lines(status: TeleopStatus, pose: tuple[float, float, float],
           f"distance {math.hypot(dx, dy):.2f} m", f"monolith {abs(bearing):.0f} deg {'left' if bearing > 0 else 'right'}"],
          _WHITE),
         ([status.message], _ACCENT),
+        *([([f"done: {status.kept} episodes kept ({status.successful} successful)", HOLD_HELP], _ACCENT)]
+          if status.holding else []),
         ([""], _WHITE),
-        *(([f"{k}: {v}"], _GREY) for k, v in KEY_HELP.items()),
+        *(([f"{k}: {v}"], _GREY) for k, v in controls_help(status.device).items()),
     ]
 
 
-def _longest_status(env: gym.Env, operator: str) -> list[tuple[list[str], tuple[int, int, int]]]:
-    """The status text with every number at its widest, to size the window once."""
+def _longest_status(env: gym.Env, operator: str, device: str) -> list[tuple[list[str], tuple[int, int, int]]]:
+    """The status text with every number at its widest (and the hold line), to size the window once."""
     limit = max_episode_steps(env)
     big = 10**5 - 1
     status = TeleopStatus(env=env, operator=operator, target=big, target_kind="successful", attempt=big,
-                          step=limit, kept=big, successful=big,
+                          step=limit, kept=big, successful=big, device=device, holding=True,
                           message=f"episode {big} kept: no success in {limit} steps")
     return _status_lines(status, (-88.88, -88.88, -math.pi * 179 / 180), limit)
 
 
 # What an attempt ended with.
-_KEPT, _DISCARD, _RERECORD, _QUIT = "kept", "discard", "re-record", "quit"
+_KEPT, _DISCARD, _RERECORD, _QUIT = "kept", DISCARD, RERECORD, QUIT
 
 
 def record_demonstrations(
@@ -364,6 +372,8 @@ def record_demonstrations(
     episodes: int | None = None,
     successful: int | None = None,
     window_scale: float = 1.0,
+    device: str = "keyboard",
+    hold: bool = True,
     event_source: EventSource | None = None,
     summary: TeleopSummary | None = None,
     on_episode: Callable[[Episode], None] | None = None,
@@ -382,14 +392,18 @@ def record_demonstrations(
         success_rule: decides success (Monolith: reaching the monolith).
         episodes, successful: when to stop.
         window_scale: size of the views (1.0 = 256-pixel views).
-        event_source: replaces the keyboard (see the module docstring);
-            default :data:`EVENT_SOURCE`, else the keyboard.
+        device: ``"keyboard"``, or ``"gamepad"``: the first gamepad pygame sees
+            drives (:mod:`uges_cli.rollout.teleop_input`); the keys work with both.
+        hold: once the target is reached, keep the window on the result until the
+            operator presses a key that does not drive, a gamepad button, or closes it.
+        event_source: replaces the event queue (see the module docstring);
+            default :data:`EVENT_SOURCE`, else the queue.
         summary: filled in with the session's counts as it goes.
         on_episode: called with each kept episode.
 
     Raises:
         UgesError: the operator quit before completing any episode (nothing is
-            yielded, so nothing is written).
+            yielded, so nothing is written), or no gamepad is connected.
         UsageError: bad arguments.
     """
     if (episodes is None) == (successful is None):
@@ -398,21 +412,29 @@ def record_demonstrations(
         raise UsageError(f"--window-scale must be in (0, {_MAX_SCALE:g}], got {window_scale}")
     if not isinstance(env.action_space, gym.spaces.Discrete) or env.action_space.n != len(Action):
         raise UsageError(f"the teleop recorder drives the four Monolith actions; this env has {env.action_space}")
+    check_device(device)
     rule = success_rule or SuccessRule()
     summary = summary if summary is not None else TeleopSummary()
     source = event_source or EVENT_SOURCE or _wait_for_events
     target = episodes if episodes is not None else successful
-    status = TeleopStatus(env=env, operator=operator, target=int(target),
+    status = TeleopStatus(env=env, operator=operator, target=int(target), device=device,
                           target_kind="episodes" if episodes is not None else "successful")
 
     def done() -> bool:
         return status.kept >= target if episodes is not None else status.successful >= target
 
-    window = _Window(env, operator, window_scale)
+    pad = open_gamepad() if device == "gamepad" else None  # before the window: no pad, no window
+    reader = Gamepad(pad.get_instance_id()) if pad is not None else Keyboard()
+    summary.extra["device"] = device
+    if pad is not None:
+        summary.extra["gamepad"] = pad.get_name()
+    window = _Window(env, operator, window_scale, device)
     try:
         seed_index = 0
+        obs = None
         while not done():
-            outcome, ep = _record_attempt(env, window, status, source, episode_seed(seed, seed_index), rule)
+            outcome, ep, obs = _record_attempt(env, window, status, source, reader, episode_seed(seed, seed_index),
+                                               rule)
             summary.attempts += 1
             status.attempt += 1
             if outcome == _RERECORD:
@@ -441,8 +463,21 @@ def record_demonstrations(
             if on_episode is not None:
                 on_episode(ep)
             yield ep
+        if hold:
+            _hold(window, status, source, obs)
     finally:
         window.close()
+        if pad is not None:
+            pad.quit()
+
+
+def _hold(window: _Window, status: TeleopStatus, source: EventSource, obs: np.ndarray) -> None:
+    """Show the final result until the operator dismisses it (:func:`~uges_cli.rollout.teleop_input.ends_hold`)."""
+    status.holding = True  # the window adds the session's count and how to close it
+    while True:
+        window.draw(status, obs)
+        if any(ends_hold(event) for event in source(status)):
+            return
 
 
 def _record_attempt(
@@ -450,34 +485,36 @@ def _record_attempt(
     window: _Window,
     status: TeleopStatus,
     source: EventSource,
+    reader: Keyboard,
     seed: int,
     rule: SuccessRule,
-) -> tuple[str, Episode | None]:
-    """One attempt from ``env.reset(seed=seed)`` until it ends, or a discard/re-record/quit key."""
+) -> tuple[str, Episode | None, np.ndarray]:
+    """One attempt from ``env.reset(seed=seed)`` until it ends, or a discard/re-record/quit command.
+
+    Returns:
+        What ended it, the episode (when kept) and the last observation.
+    """
     obs, info = env.reset(seed=seed)
     rec = EpisodeRecorder(env, obs, seed, first_info=info)
     status.step = 0
     while True:
         window.draw(status, obs)
-        for event in source(status):
-            if event.type == pygame.QUIT:
-                return _QUIT, None
-            if event.type != pygame.KEYDOWN:
-                continue  # key releases, mouse, window events: nothing to do but redraw
-            if event.key in QUIT_KEYS:
-                return _QUIT, None
-            if event.key in DISCARD_KEYS:
-                return _DISCARD, None
-            if event.key in RERECORD_KEYS:
-                return _RERECORD, None
-            action = KEY_ACTIONS.get(event.key)
-            if action is None:
+        events = iter(source(status))
+        for event in events:
+            # Key releases, mouse and window events, other pads' input: nothing to do but redraw.
+            command = reader.command(event)
+            if command is None:
                 continue
-            obs, reward, terminated, truncated, info = env.step(action)
+            if command in (_QUIT, _DISCARD, _RERECORD):
+                return command, None, obs
+            obs, reward, terminated, truncated, info = env.step(command)
             obs = np.asarray(obs)
-            done = rec.add(action, obs, reward, terminated, truncated, info)
+            done = rec.add(command, obs, reward, terminated, truncated, info)
             status.step = rec.t
             if done:
-                # Any keys left in this batch are dropped: they were typed before the
-                # operator saw the next start pose.
-                return _KEPT, rec.episode("human", rule, extra={"operator": status.operator})
+                # Any input left in this batch is dropped: it was typed before the operator
+                # saw the next start pose. The reader still sees it, so a d-pad or stick
+                # released in it counts as released.
+                for rest in events:
+                    reader.command(rest)
+                return _KEPT, rec.episode("human", rule, extra={"operator": status.operator}), obs

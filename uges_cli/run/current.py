@@ -16,8 +16,9 @@ from typing import Any, Iterable, Mapping
 from uges_cli.config.train import RESUMABLE_CHANGES, options_without_effect
 from uges_cli.storage.atomic import to_json
 
-#: A dataset's config keys that do not change its bits: ``force`` is how it was asked for, ``author`` who asked.
-DATASET_IGNORES = frozenset({"force", "author"})
+#: A dataset's config keys that do not change its bits: ``force`` is how it was asked for, ``author`` who asked,
+#: ``hold`` when the teleop window closed.
+DATASET_IGNORES = frozenset({"force", "author", "hold"})
 
 
 def training_run_ignores(sampler: str | None) -> frozenset[str]:

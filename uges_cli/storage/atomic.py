@@ -9,6 +9,11 @@ line after the partial output has been removed (the errno rules are in
 (:mod:`uges_cli.storage.temps`), so the leftovers of a dead writer can be told
 from a live one's.
 
+What they make gets the modes any other program's files get under the user's
+umask (0644 files and 0755 folders under umask 022), not the 0600 / 0700 that
+``tempfile`` gives its temporary names: a dataset or an exported policy is meant to
+be read by others (:func:`current_umask`).
+
 Also here: the lock that keeps two processes from writing one folder
 (:func:`exclusive_folder`), the ``--force`` removal that never leaves the run
 directory (:func:`safe_rmtree`), and a file's sha256.
@@ -32,6 +37,21 @@ from uges_cli.storage.space import WRITE_FAILURES, disk_error, free_bytes
 from uges_cli.storage.temps import WRITER_LOCK, hold_lock, is_locked, temp_prefix
 
 # --------------------------------------------------------------------------- atomic writes
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where Linux reports it (``/proc/self/status``)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    # Elsewhere: set and restore it (another thread creating a file in between would get 022).
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _make_parents(folder: Path) -> list[Path]:
@@ -95,6 +115,7 @@ def _temp_file(path: Path, what: str | None) -> Iterator[tuple[int, str]]:
     try:
         created = _make_parents(path.parent)
         fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=".tmp", dir=path.parent)
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 is for the temporary name only
         hold_lock(fd)
         yield fd, tmp
         os.replace(tmp, path)
@@ -208,6 +229,7 @@ def atomic_dir(dest: Path, force: bool = False, what: str = "output") -> Iterato
     try:
         created = _make_parents(dest.parent)
         tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(dest), suffix=".tmp", dir=dest.parent))
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's 0700 is for the temporary name only
         lock_fd = os.open(tmp / WRITER_LOCK, os.O_WRONLY | os.O_CREAT, 0o644)
         hold_lock(lock_fd)
         yield tmp

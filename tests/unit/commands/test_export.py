@@ -176,3 +176,33 @@ def test_uges_export_command(tmp_path):
     assert r.exit_code == 1 and "already exists" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["export", str(out), "--format", "keras"])
     assert r.exit_code == 2 and "--format must be one of" in r.output
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_exported_files_take_the_users_umask(tmp_path, fmt, one_thread):
+    # They were 0600 (the temporary file's mode): a policy file is made to be copied to a robot.
+    import os
+
+    out, _, _ = make_checkpoint(tmp_path, "state-discrete")
+    before = os.umask(0o022)
+    try:
+        path = export.export_policy(out, fmt)
+        os.umask(0o027)
+        other = export.export_policy(out, fmt, out=tmp_path / f"other.{fmt}")
+    finally:
+        os.umask(before)
+    assert (path.stat().st_mode & 0o777, other.stat().st_mode & 0o777) == (0o644, 0o640)
+
+
+def test_the_onnx_extra_runs_what_it_exports():
+    # pip install "uges[onnx]" must bring what a user needs to run the file, not only to write it.
+    from pathlib import Path
+
+    import tomllib
+
+    pyproject = tomllib.loads((Path(__file__).resolve().parents[3] / "pyproject.toml").read_text())
+    extras = pyproject["project"]["optional-dependencies"]
+    for extra in ("onnx", "export"):
+        names = {req.split(">")[0].split("=")[0].split("<")[0].strip() for req in extras[extra]}
+        assert {"onnx", "onnxscript", "onnxruntime"} <= names, (extra, names)
+    assert any(req.startswith("onnxruntime") for req in extras["test"])  # so the ONNX tests run the files

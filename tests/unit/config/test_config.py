@@ -8,8 +8,16 @@ from typer.testing import CliRunner
 
 import uges_cli.commands.train as train_mod
 from uges_cli.cli import app
-from uges_cli.config import CollectConfig, EvalConfig, ExportConfig, InfoConfig, MixConfig, ReportOptions, TrainConfig
-from uges_cli.config.cli_params import config_params
+from uges_cli.config import (
+    CollectConfig,
+    EvalConfig,
+    ExportConfig,
+    InfoConfig,
+    MixConfig,
+    ReportOptions,
+    TrainConfig,
+)
+from uges_cli.config.cli_params import PAIR_OFF_SUFFIX, config_params
 from uges_cli.config.collect import CollectCommand
 from uges_cli.config.schema import meta_of
 from uges_cli.errors import UgesError
@@ -55,10 +63,30 @@ def test_one_source_for_the_cql_weight():
 def test_every_cli_option_is_a_field_with_help(cls):
     params = config_params(cls)
     names = {f.name for f in fields(cls)}
-    assert set(params) <= names and params
+    assert {p.removesuffix(PAIR_OFF_SUFFIX) for p in params} <= names and params
     for f in fields(cls):
         if meta_of(f).cli:
             assert meta_of(f).help or f.name in ("gamma", "eval_episodes", "checkpoint_every"), f.name
+
+
+@pytest.mark.parametrize("args, auto_alpha", [([], True), (["--auto-alpha"], True), (["--fixed-alpha"], False)])
+def test_a_boolean_pair_is_two_switches_of_one_field(captured, tmp_path, args, auto_alpha):
+    assert invoke("train", *args, "--run-dir", tmp_path).exit_code == 1
+    assert captured["cfg"].auto_alpha is auto_alpha
+
+
+def test_both_switches_of_a_pair_are_refused(tmp_path):
+    r = invoke("train", "--auto-alpha", "--fixed-alpha", "--run-dir", tmp_path)
+    assert r.exit_code == 2 and r.output.strip() == "error: give one of --auto-alpha and --fixed-alpha, not both"
+
+
+def test_a_config_file_sets_a_pair_by_its_field_and_the_command_line_wins(captured, tmp_path):
+    path = tmp_path / "t.toml"
+    path.write_text("auto_alpha = false\n")
+    assert invoke("train", "--config", path, "--run-dir", tmp_path).exit_code == 1
+    assert captured["cfg"].auto_alpha is False
+    assert invoke("train", "--config", path, "--auto-alpha", "--run-dir", tmp_path).exit_code == 1
+    assert captured["cfg"].auto_alpha is True
 
 
 def test_flags_keep_their_names_and_help():

@@ -25,16 +25,23 @@ def headless(monkeypatch):
 
 
 class ExpertOperator:
-    """An event source: the expert's key each step; ``plan[(attempt, step)]`` overrides it with a key."""
+    """An event source: the expert's key each step; ``plan[(attempt, step)]`` overrides it with a key.
+
+    When the recorder holds the final result, Enter closes the window (``holds`` counts those calls).
+    """
 
     def __init__(self, plan=None, drive=None):
         self.plan = dict(plan or {})
         self.drive = drive  # a fixed action instead of the expert's
         self.calls = 0
+        self.holds = 0
 
     def __call__(self, status):
         self.calls += 1
         assert self.calls < 5000, "the recorder never finished"
+        if status.holding:
+            self.holds += 1
+            return [teleop.key_event(pygame.K_RETURN)]
         key = self.plan.pop((status.attempt, status.step), None)
         if key is not None:
             return [teleop.key_event(key)]
@@ -225,6 +232,170 @@ def test_window_uses_sdl_software_framebuffer_and_restores_the_environment(monke
     assert "SDL_FRAMEBUFFER_ACCELERATION" not in teleop.os.environ
 
 
+# --- the final result stays on screen ---
+
+
+def test_the_window_holds_the_final_result_until_a_key_that_does_not_drive():
+    seen = []
+
+    def operator(status):
+        if not status.holding:
+            return ExpertOperator()(status)
+        seen.append(status.message)
+        # arrows, a d-pad press, a stick push and a key release do not close it: Space does
+        return [[teleop.key_event(pygame.K_UP), teleop.key_event(pygame.K_a)],
+                [pygame.event.Event(pygame.JOYHATMOTION, joy=0, instance_id=0, hat=0, value=(0, 1)),
+                 pygame.event.Event(pygame.KEYUP, key=pygame.K_SPACE, mod=0)],
+                [teleop.key_event(pygame.K_SPACE)]][len(seen) - 1]
+
+    eps, summary = record(operator, episodes=2)
+    assert len(eps) == 2 and summary.kept == 2
+    assert len(seen) == 3 and seen[0].startswith("episode 2 kept: success in")  # the last result, still shown
+    assert summary.steps == sum(e.length for e in eps)  # the keys pressed while holding did not step
+
+
+def test_hold_lines_fit_the_window():
+    env = gym.make("uges/Monolith-v0", image_size=16)
+    try:
+        o, _ = env.reset(seed=0)
+        for device in ("keyboard", "gamepad"):
+            window = teleop._Window(env, "alice", 0.25, device)
+            try:
+                status = teleop.TeleopStatus(env=env, operator="alice", target=3, target_kind="episodes", kept=3,
+                                             successful=2, device=device, holding=True, step=100,
+                                             message="episode 3 kept: no success in 100 steps")
+                window.draw(status, o)
+                text = "\n".join(t for t, _ in window.drawn_text)
+                assert "done: 3 episodes kept (2 successful)" in text and teleop.HOLD_HELP in text
+                assert len(window.drawn_text) <= window.text_lines  # sized for it up front
+                screen = window.screen.get_rect()
+                assert all(screen.contains(rect) for _, rect in window.drawn_text)
+                assert ("d-pad / left stick" in text) == (device == "gamepad")
+            finally:
+                window.close()
+    finally:
+        env.close()
+
+
+def test_no_hold_closes_at_once_and_quitting_never_holds():
+    op = ExpertOperator()
+    eps, _ = record(op, episodes=1, hold=False)
+    assert len(eps) == 1 and op.holds == 0
+    op = ExpertOperator(plan={(1, 2): pygame.K_ESCAPE})
+    eps, summary = record(op, episodes=3)
+    assert len(eps) == 1 and summary.quit_early and op.holds == 0
+    op = ExpertOperator()
+    record(op, episodes=1)
+    assert op.holds == 1
+
+
+# --- the gamepad: pygame's joystick API, a virtual pad attached to SDL ---
+
+HAT = {LEFT: (-1, 0), RIGHT: (1, 0), FORWARD: (0, 1), BACKWARD: (0, -1)}
+STICK = {LEFT: (0, -1.0), RIGHT: (0, 1.0), FORWARD: (1, -1.0), BACKWARD: (1, 1.0)}  # (axis, value); y is down
+
+
+@pytest.fixture
+def pad():
+    from virtual_gamepad import VirtualGamepad
+
+    pygame.display.init()  # SDL's event queue, as the window has it
+    gamepad = VirtualGamepad()
+    yield gamepad
+    gamepad.close()
+
+
+class PadOperator:
+    """An event source: the expert's action as gamepad events, d-pad and stick by turns; ``plan`` gives buttons.
+
+    The events are what SDL posts for the pad the recorder opened (its instance id), each
+    push followed by its release (the d-pad back to the centre, the stick inside the dead zone).
+    """
+
+    def __init__(self, instance_id, plan=None):
+        self.instance_id = instance_id
+        self.plan = dict(plan or {})
+        self.calls = 0
+
+    def joy(self, kind, **kw):
+        return pygame.event.Event(kind, joy=0, instance_id=self.instance_id, **kw)
+
+    def __call__(self, status):
+        self.calls += 1
+        assert self.calls < 5000, "the recorder never finished"
+        if status.holding:
+            return [self.joy(pygame.JOYBUTTONDOWN, button=0)]  # A: any button closes the window
+        button = self.plan.pop((status.attempt, status.step), None)
+        if button is not None:
+            return [self.joy(pygame.JOYBUTTONDOWN, button=button), self.joy(pygame.JOYBUTTONUP, button=button)]
+        action = expert_action(*status.env.unwrapped.robot_pose())
+        if self.calls % 2:
+            return [self.joy(pygame.JOYHATMOTION, hat=0, value=HAT[action]),
+                    self.joy(pygame.JOYHATMOTION, hat=0, value=(0, 0))]
+        axis, value = STICK[action]
+        return [self.joy(pygame.JOYAXISMOTION, axis=axis, value=value / 2),  # half way: not yet a step
+                self.joy(pygame.JOYAXISMOTION, axis=axis, value=value),
+                self.joy(pygame.JOYAXISMOTION, axis=axis, value=value * 0.5),  # wobble on the way back: no step
+                self.joy(pygame.JOYAXISMOTION, axis=axis, value=0.0)]
+
+
+def test_gamepad_drives_discards_and_rerecords(pad):
+    instance = pygame.joystick.Joystick(pad.index).get_instance_id()
+    op = PadOperator(instance, plan={(0, 3): 1, (2, 2): 3})  # B discards attempt 0, Y re-records attempt 2
+    eps, summary = record(op, episodes=2, device="gamepad")
+    # attempt 0 discarded, 1 kept, 2 restarted as 3 from the same start, 3 kept
+    assert [e.seed for e in eps] == [episode_seed(7, 1), episode_seed(7, 2)]
+    assert all(e.success and e.source == "human" for e in eps)
+    assert (summary.discarded, summary.re_recorded, summary.kept) == (1, 1, 2)
+    assert summary.extra["device"] == "gamepad" and summary.extra["gamepad"]
+    for e in eps:
+        replay(e)  # one push, one step: the recording is what the env did
+
+
+def test_gamepad_back_quits_and_keys_still_work(pad):
+    instance = pygame.joystick.Joystick(pad.index).get_instance_id()
+    eps, summary = record(PadOperator(instance, plan={(1, 1): 6}), successful=3, device="gamepad")
+    assert len(eps) == 1 and summary.quit_early
+    eps, summary = record(ExpertOperator(plan={(1, 0): pygame.K_ESCAPE}), episodes=3, device="gamepad")
+    assert len(eps) == 1 and summary.quit_early
+
+
+def test_gamepad_reader_steps_once_per_push():
+    from uges_cli.rollout.teleop_input import DISCARD, Gamepad
+
+    reader = Gamepad(instance_id=5)
+
+    def joy(kind, instance_id=5, **kw):
+        return reader.command(pygame.event.Event(kind, joy=0, instance_id=instance_id, **kw))
+
+    hat = pygame.JOYHATMOTION
+    assert joy(hat, hat=0, value=(0, 1)) == FORWARD
+    assert joy(hat, hat=0, value=(1, 0)) is None  # not through the centre: no second step
+    assert joy(hat, hat=0, value=(0, 0)) is None and joy(hat, hat=0, value=(1, 1)) is None  # a diagonal is none
+    assert joy(hat, hat=0, value=(0, 0)) is None and joy(hat, hat=0, value=(-1, 0)) == LEFT
+    axis = pygame.JOYAXISMOTION
+    assert joy(axis, axis=0, value=0.25) is None  # drift of a resting stick
+    assert joy(axis, axis=1, value=0.9) == BACKWARD
+    assert joy(axis, axis=1, value=1.0) is None and joy(axis, axis=1, value=0.4) is None  # still pushed
+    assert joy(axis, axis=1, value=0.1) is None and joy(axis, axis=0, value=0.1) is None  # centred again
+    assert joy(axis, axis=0, value=-0.7) == LEFT
+    assert joy(axis, axis=3, value=-1.0) is None  # the right stick does nothing
+    assert joy(pygame.JOYBUTTONDOWN, button=1) == DISCARD and joy(pygame.JOYBUTTONDOWN, button=0) is None
+    assert joy(pygame.JOYBUTTONDOWN, instance_id=6, button=1) is None  # another pad
+    assert reader.command(teleop.key_event(pygame.K_LEFT)) == LEFT  # keys work too
+
+
+def test_gamepad_without_a_pad_is_an_error_before_the_window(monkeypatch):
+    monkeypatch.setattr(pygame.joystick, "get_count", lambda: 0)
+    opened = []
+    monkeypatch.setattr(teleop, "_Window", lambda *a, **k: opened.append(a))
+    with pytest.raises(UgesError, match="no gamepad found.*--device keyboard"):
+        record(ExpertOperator(), episodes=1, device="gamepad")
+    assert not opened
+    with pytest.raises(UgesError, match="keyboard, gamepad"):
+        record(ExpertOperator(), episodes=1, device="joystick")
+
+
 # --- the real path: an X server (Xvfb) with Mesa, MuJoCo's EGL renderer, the keyboard queue ---
 
 _XVFB_DRIVER = r'''
@@ -247,10 +418,28 @@ def press():
         pygame.event.post(teleop.key_event(k))
         time.sleep(0.02)
 
+holding = threading.Event()
+real_hold = teleop._hold
+
+
+def hold(*a, **kw):  # only to know when the result is on screen; the real hold runs
+    holding.set()
+    return real_hold(*a, **kw)
+
+
+def dismiss():
+    holding.wait(60)
+    time.sleep(0.2)
+    seen["held"] = pygame.display.get_surface() is not None  # the window is still open on the result
+    pygame.event.post(teleop.key_event(pygame.K_RETURN))
+
+
+teleop._hold = hold
 threading.Thread(target=press, daemon=True).start()
+threading.Thread(target=dismiss, daemon=True).start()
 eps = list(teleop.record_demonstrations(env, operator="xvfb", seed=3, episodes=1, window_scale=0.5))
 print("driver:", seen["driver"], "actions:", ",".join(str(int(a)) for a in eps[0].actions),
-      "success:", eps[0].success)
+      "success:", eps[0].success, "held:", seen["held"])
 '''
 
 
@@ -281,4 +470,4 @@ def test_recorder_on_an_x_server_with_mesa_reads_the_keyboard_queue(xvfb_env):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "X Error" not in r.stderr
-    assert f"driver: x11 actions: {','.join(map(str, actions))} success: True" in r.stdout
+    assert f"driver: x11 actions: {','.join(map(str, actions))} success: True held: True" in r.stdout
