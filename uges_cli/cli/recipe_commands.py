@@ -31,6 +31,7 @@ from uges_cli.cli.typer_app import (
     jobs_option,
     threads_option,
 )
+from uges_cli.config.cli_params import typer_option
 
 
 def _run_recipe_live(recipe, run_dir: Optional[Path], threads: int, again: list[str], jobs: int = 0,
@@ -106,7 +107,7 @@ def run_command(
 @handle_errors
 def demo(
     set_: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override a value of the demo recipe."),
-    run_dir: Path = typer.Option(Path("runs/demo"), "--run-dir", help=RUN_DIR_HELP),
+    run_dir: Path = typer_option(Path("runs/demo"), "--run-dir", help=RUN_DIR_HELP),
     threads: int = threads_option(),
     jobs: int = jobs_option(),
     executor: str = executor_option(),
