@@ -129,12 +129,10 @@ def mix(ctx: typer.Context, given: dict, run_dir: Path) -> None:
 def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: int, run_dir: Path) -> None:
     """Train CQL on an ensemble of M critics offline, evaluating online as it goes.
 
-    Discrete actions: CQL on QR-DQN critics. Continuous (Box) actions: CQL-SAC.
-    `uges train --resume RUN/train/NAME` continues a run, nothing to retype.
-
-    Every option's value is checked, even one the sampler or UGES rule does not
-    read (--threshold-scale -1 is refused with every rule). Prints the training
-    run's folder on stdout.
+    Discrete actions: CQL on QR-DQN critics; Box actions: CQL-SAC; --algo bc:
+    behaviour cloning. `uges train --resume RUN/train/NAME` continues a run.
+    Every option is checked, even one the sampler does not read. Prints the
+    training run's folder on stdout.
     """
     from uges_cli.commands.train import train as run_train
     from uges_cli.config.train import resume_hint, train_config

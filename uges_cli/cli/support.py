@@ -164,8 +164,7 @@ def progress_bar(*columns: ProgressColumn | str, transient: bool = False) -> Pro
                     TimeRemainingColumn(), console=err, transient=transient)
 
 
-THREADS_HELP = ("Torch CPU threads for training and evaluation (0 = torch's default, one per core). "
-                "Results depend on it: resume with the same value.")
+THREADS_HELP = "Torch CPU threads (0 = one per core); results depend on it."
 
 
 def check_threads(threads: int) -> None:

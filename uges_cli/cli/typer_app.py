@@ -30,7 +30,7 @@ app = typer.Typer(
     rich_markup_mode="rich",
 )
 
-RUN_DIR_HELP = "Run directory shared by all commands (datasets, checkpoints, metrics, manifest)."
+RUN_DIR_HELP = "Run directory shared by all commands."
 
 
 def run_dir_param(default: Optional[str] = "runs/default", help: str = RUN_DIR_HELP):

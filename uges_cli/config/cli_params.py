@@ -34,8 +34,7 @@ from uges_cli.config.schema import (
 )
 from uges_cli.errors import UsageError
 
-CONFIG_HELP = ("Read options from this JSON or TOML file (keys: the option names with _ for -, e.g. "
-               "n_critics); options given on the command line override it.")
+CONFIG_HELP = "Options from a JSON or TOML file (keys: the option names with _, e.g. n_critics); flags override."
 _KW = inspect.Parameter.KEYWORD_ONLY
 
 

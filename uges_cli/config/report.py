@@ -85,7 +85,9 @@ class ReportOptions:
     match: str = option("auc", help="How naive 'follows' UGES in the expert-data sweep: auc (whole curve) | final.")
     tolerance: float = option(0.05, help="Naive matches UGES within this share of the optimum.", minimum=0)
     equivalence_margin: float = option(
-        0.05, help="Final scores are equivalent (TOST) when their IQM difference is within this share of the optimum.",
+        0.05, flag="--margin",
+        help="Equivalence margin: final scores are equivalent (TOST) when their IQM difference is within this "
+             "share of the optimum.",
         interval=(0, 1, "(]"), domain="a share of the optimum")
     primary: str | None = option(
         None, help="The primary comparison, SAMPLER-vs-SAMPLER\\[@DATA], tested uncorrected; Holm's correction for "

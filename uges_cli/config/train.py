@@ -183,59 +183,46 @@ class TrainConfig:
     """
 
     dataset: str = option("mix", help="Dataset: its name in --run-dir, its id, or a path.")
-    algo: str = option("auto", help="auto (from the dataset's actions) | discrete-cql (Discrete) | cql-sac (Box) | "
-                                    "bc (behaviour cloning of what the sampler draws, either action space).")
+    algo: str = option("auto", help="auto (by the actions) | discrete-cql | cql-sac | bc (behaviour cloning).")
     sampler: str = option(
-        "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled (UGES's expert batches at random "
-                     "steps) | schedule (UGES's expert batches on --schedule) | failures-removed (uniform over "
-                     "D_SOA's successful episodes and D_H) | return-weighted (Hong et al. 2023, label-free) | "
-                     "uncertainty-weighted (transitions drawn by the ensemble's spread at the policy's action, "
-                     "with --expert-floor).")
+        "uges", help="naive | uges | soa-only | expert-only | ratio | shuffled | schedule | failures-removed | "
+                     "return-weighted | uncertainty-weighted.")
     threshold: str = option(
-        "detrended", help="UGES rule: detrended (relative sigma of the candidate D_SOA batch, less its moving "
-                          "level, against its recent quantile, within an expert budget) | quantile (the same, "
-                          "trend kept) | calibrated (against eps fixed at its --uges-quantile over the first "
-                          "--calibration-steps steps: the share follows the signal) | running-mean (sigma against its "
-                          "running mean; the old 'auto') | a number: Algorithm 1's fixed eps in units of Q (the paper: 16).",
+        "detrended", help="UGES rule: detrended | quantile | calibrated | running-mean | a number, "
+                          "Algorithm 1's eps in units of Q (the paper: 16).",
         file_type=float, parse_file=_threshold_text)
     threshold_scale: float = option(
         1.0, help="With --threshold running-mean: expert batch when sigma > scale x running mean.",
         positive=True)
     uges_quantile: float = option(
-        0.8, help="With --threshold detrended or quantile: eps is this quantile of the recent signal; with "
-                  "calibrated, of the calibration steps' signal.",
+        0.8, help="detrended, quantile: eps is this quantile of the recent signal; calibrated: of the "
+                  "calibration steps' signal.",
         interval=(0, 1, "()"))
-    uges_window: int = option(500, help="With --threshold detrended or quantile: steps of signal (and of "
-                                        "decisions, for the budget) eps is computed over; the moving level of "
-                                        "detrended has a half-life of a tenth of it.", minimum=2,
+    uges_window: int = option(500, help="detrended, quantile: steps of signal eps reads (and of decisions, "
+                                        "for the budget).", minimum=2,
                        maximum=MAX_WINDOW)
     expert_budget: float | None = option(
-        None, help="UGES: most expert share over the last --uges-window decisions \\[default: 0.25 with "
-                   "detrended and quantile, none with calibrated and the literal rules].", interval=(0, 1, "(]"))
+        None, help="Most expert share over the last --uges-window decisions \\[default: 0.25 detrended, "
+                   "quantile; none otherwise].", interval=(0, 1, "(]"))
     calibration_steps: int = option(
-        200, help="With --threshold calibrated: the first steps, whose signal sets eps (each takes D_H with "
-                  "probability 1 - --uges-quantile); eps is held after them.", positive=True, maximum=MAX_WINDOW)
+        200, help="calibrated: the first steps, whose signal sets eps, held after them.", positive=True,
+        maximum=MAX_WINDOW)
     expert_ratio: float | str = option(
         0.5, cli_type=str, parse=_expert_ratio_value, file_type=str, parse_file=_expert_ratio_value,
-        help="With --sampler ratio: expert share of every batch, or match:<sampler> (e.g. match:uges): the share "
-             "that sampler's run of the same dataset and seed used.")
-    match: str = option("uges", help="With --sampler shuffled or schedule: the run (by sampler, same dataset and "
-                                     "seed) whose expert batches are placed at steps of their own.")
+        help="ratio: expert share of every batch, or match:<sampler> (that sampler's run's share).")
+    match: str = option("uges", help="shuffled, schedule: the sampler whose run's expert batches they place "
+                                     "anew.")
     schedule: str = option(
-        "decaying", help="With --sampler schedule: front-loaded (the matched run's expert batches at the first "
-                         "steps) | decaying (their density falls linearly to zero at the last step).")
-    rw_temperature: float = option(0.1, help="With --sampler return-weighted: softmax temperature over the "
-                                             "trajectories' normalised returns.", positive=True)
+        "decaying", help="schedule: front-loaded (the first steps) | decaying (falling linearly to zero).")
+    rw_temperature: float = option(0.1, help="return-weighted: softmax temperature of returns.",
+                                   positive=True)
     uw_temperature: float = option(
-        1.0, help="With --sampler uncertainty-weighted: T of p proportional to exp(z / T), z the spread at the "
-                  "policy's action standardised over D_SOA and D_H; positive prioritises uncertain transitions, "
-                  "negative down-weights them (UWAC's direction); |T| >= 0.001, large |T| is uniform.")
+        1.0, help="uncertainty-weighted: T of p ~ exp(z / T); negative down-weights uncertain ones.")
     expert_floor: float = option(
-        0.1, help="With --sampler uncertainty-weighted: at least this share of every batch is drawn from D_H "
-                  "first (ceil(share x batch size) transitions, uniformly).", interval=(0, 1, "[]"))
+        0.1, help="uncertainty-weighted: least share of each batch drawn from D_H.", interval=(0, 1, "[]"))
     uw_refresh_every: int = option(
-        100, help="With --sampler uncertainty-weighted: steps between two measurements of every transition's "
-                  "spread (uniform before the first).", positive=True, maximum=MAX_STEPS)
+        100, help="uncertainty-weighted: steps between measurements of the spread.", positive=True,
+        maximum=MAX_STEPS)
     steps: int = option(50_000, help="Gradient steps.", positive=True, maximum=MAX_STEPS)
     seed: int = option(0, help="Seeds network init and the sampler.", minimum=0, maximum=MAX_SEED)
     batch_size: int | None = option(None, help="\\[default: 32 discrete-cql, 256 cql-sac]", positive=True,
@@ -255,7 +242,7 @@ class TrainConfig:
                                          maximum=MAX_STEPS)
     hidden: list[int] = option(
         factory=lambda: [256, 256], cli_type=str, cli_default="256,256", parse=parse_widths,
-        help="Hidden layer widths of each critic (and of the cql-sac actor), comma-separated.",
+        help="Hidden widths of each network, comma-separated.",
         positive=True, maximum=MAX_WIDTH, max_items=MAX_LAYERS)
     actor_lr: float | None = option(None, help="Actor learning rate \\[default: 1e-4].", positive=True)
     n_action_samples: int = option(10, flag="--action-samples",
@@ -268,8 +255,8 @@ class TrainConfig:
     actor_reduction: str = option(
         "min", help="The actor maximises the critics' min (pessimistic) or mean.")
     precision: str = option(
-        "auto", help="auto | fp32 | bf16: cql-sac's conservative term's sampled actions, discrete-cql's "
-                     "image encoders (auto: bf16 on CPUs with AVX512-BF16/AMX, else fp32).")
+        "auto", help="auto | fp32 | bf16 for cql-sac's sampled actions and image encoders (auto: bf16 with "
+                     "AVX512-BF16).")
     eval_every: int = option(5000, help="Steps between online evaluations (0: start and end only).", minimum=0,
                              maximum=MAX_STEPS)
     eval_episodes: int = option(20, help="Episodes of each online evaluation (one env copy each).", positive=True,
@@ -278,16 +265,12 @@ class TrainConfig:
     log_every: int = option(500, help="Steps per metrics line.", positive=True, maximum=MAX_STEPS)
     loggers: list[str] = option(
         factory=list, flag="--logger", metavar="NAME", cli_type=list[str], parse=_logger_names,
-        help="Live logs beside metrics.jsonl: tensorboard | wandb (offline unless WANDB_MODE says otherwise) | "
-             "csv; repeat or comma-separate for several (extras: pip install \"uges\\[tensorboard]\", "
-             "\"uges\\[wandb]\").")
+        help="Live logs: tensorboard | wandb | csv, repeatable (extras uges\\[tensorboard], uges\\[wandb]).")
     variant: str | None = option(
-        None, help="A tag for this run's options beyond its sampler (a recipe's [train.sweep] sets it, e.g. "
-                   "alpha0.1): part of the run's name and of its group in reports.")
+        None, help="A tag of this run's options (set by a recipe's sweep), part of its name.")
     name: str | None = option(None, help="Training run name \\[default: <dataset>-<sampler>[-<variant>]-s<seed>].")
     device: str = option("cpu", help="cpu or cuda.")
-    resume: bool = option(False, help="Continue the run from its last checkpoint (train_run may name its "
-                                      "folder, RUN/train/NAME).")
+    resume: bool = option(False, help="Continue from the last checkpoint (train_run may name the run).")
     force: bool = option(False, help="Discard a run of the same name and start again.")
 
     def validate(self) -> None:

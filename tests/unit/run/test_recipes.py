@@ -129,7 +129,7 @@ def test_wrong_types_are_one_line_errors_naming_the_key(override, message):
     ("report.metric=speed", r"\[report\]: unknown metric 'speed'"),
     ('report.primary="naive-vs-uges"', r"\[report\]: --primary compares the measured sampler \(--uges-sampler uges\)"),
     ("report.primary=uges", r"\[report\]: --primary is SAMPLER-vs-SAMPLER or SAMPLER-vs-SAMPLER@DATA"),
-    ("report.equivalence_margin=0", r"\[report\]: --equivalence-margin"),
+    ("report.equivalence_margin=0", r"\[report\]: --margin"),
     ("eval.episodes=0", "eval.episodes must be a positive number"),
 ])
 def test_inconsistent_values_are_refused(override, message):
