@@ -57,6 +57,12 @@ def _composition_rows(c: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def _counts(groups: dict) -> str:
+    """``name: N ep, S successful, T steps; ...`` for per-label counts (sources, operators)."""
+    return "; ".join(f"{k}: {v.episodes} ep, {v.successful} successful, {v.steps} steps"
+                     for k, v in sorted(groups.items()))
+
+
 def _dataset_table(d) -> Table:
     t = Table(title=f"{d.dataset_id}", show_header=False, title_justify="left")
     t.add_column("field", style="bold")
@@ -79,8 +85,8 @@ def _dataset_table(d) -> Table:
         ("mean length", f"{s.mean_length:.1f}"),
         ("observation space", d.observation_space),
         ("action space", d.action_space),
-        ("sources", "; ".join(f"{k}: {v.episodes} ep, {v.successful} successful, {v.steps} steps"
-                              for k, v in sorted(s.sources.items()))),
+        ("sources", _counts(s.sources)),
+        *([("operators", _counts(s.operators))] if s.operators else []),
         ("author", d.author),
         ("content hash", d.content_hash),
     ]

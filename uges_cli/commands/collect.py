@@ -159,6 +159,11 @@ def collect(
             extra_meta, description = prepared.extra_meta, prepared.description
             if not continuous:  # the offline agents are evaluated greedily: report the SOA that way too
                 description = _with_greedy(policy, cfg, prepared, description, notes)
+        elif cfg.policy == "human-model":
+            policy = make_policy(cfg.policy, env, human_model=cfg.human_model, operators=cfg.operator_names())
+            episodes = _rollout(cfg, [env], policy, rule, count)
+            extra_meta, line = _human_model_facts(cfg)
+            description = f"{cfg.policy} policy on {cfg.env}: {line}; collected by uges."
         else:
             episodes = _rollout(cfg, [env], make_policy(cfg.policy, env), rule, count)
             description = f"{cfg.policy} policy on {cfg.env}: {COLLECT_POLICIES[cfg.policy]}; collected by uges."
@@ -211,6 +216,27 @@ def collect(
         **facts,
     )
     return CollectResult(dest, digest, stats, seconds, notes)
+
+
+def _human_model_facts(cfg: CollectConfig) -> tuple[dict[str, Any], str]:
+    """The uges metadata and the description line of a ``human-model`` collection.
+
+    The plan-follower's line is the policy's line of earlier releases; the operators'
+    names each operator with its habits (each episode's ``operator`` label says who drove).
+    """
+    from uges_cli.rollout.policies import PLAN_FOLLOWER
+
+    if cfg.human_model == "plan-follower":
+        return {"human_model": "plan-follower"}, PLAN_FOLLOWER
+    from uges_cli.envs.monolith_operators import OPERATORS
+
+    names = cfg.operator_names()
+    styles = {n: OPERATORS[n].summary for n in names}
+    who = "; ".join(f"{n} ({text})" for n, text in styles.items())
+    line = (f"a modelled human operator, not reading the scripted expert's plan: {who}" if len(names) == 1 else
+            f"modelled human operators, none reading the scripted expert's plan, one drawn per episode from its "
+            f"seed and named in its operator label: {who}")
+    return {"human_model": "operators", "operators": styles}, line
 
 
 def _with_greedy(policy: Any, cfg: CollectConfig, prepared: Any, description: str, notes: list[str]) -> str:

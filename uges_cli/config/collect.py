@@ -29,6 +29,24 @@ KNOWN_CONTINUOUS = {MONOLITH_ID: False, "HalfCheetah-v5": True, "Ant-v5": True}
 #: False: a dense task, where only ``--success-return`` defines success). Others are probed.
 KNOWN_REPORTS_SUCCESS = {MONOLITH_ID: True, "HalfCheetah-v5": False, "Ant-v5": False}
 DEFAULT_TARGET = 0.6
+#: ``--human-model``: the models of a human demonstrator ``--policy human-model`` has
+#: (:mod:`uges_cli.envs.monolith_operators`, :mod:`uges_cli.envs.monolith_human`).
+HUMAN_MODELS = ("operators", "plan-follower")
+#: ``--operators``: the modelled operators (:data:`uges_cli.envs.monolith_operators.OPERATORS`,
+#: which a test holds to these names), named here so that the options need not import the env.
+OPERATOR_NAMES = ("careful", "quick", "hesitant")
+
+
+def recorded_collect_config(saved: dict[str, Any]) -> dict[str, Any]:
+    """A collect config as a run recorded it, with what older releases meant by the keys they did not record.
+
+    Before ``--human-model`` existed the human model was the plan-follower, so a
+    ``human-model`` collection recorded without it was one: it stays current for a
+    recipe that asks for ``human_model = "plan-follower"`` and is refused for the operators.
+    """
+    if saved.get("policy") == "human-model" and "human_model" not in saved:
+        return {**saved, "human_model": "plan-follower", "operators": None}
+    return saved
 
 
 def check_env_options(env_options: dict[str, Any]) -> None:
@@ -77,7 +95,8 @@ class CollectConfig:
     policy: str = option(
         "scripted", help="Who acts: random | scripted | soa (a sub-optimal agent, trained first unless --agent or "
         "a matching one in RUN/agents: QR-DQN on Monolith, a SAC snapshot on MuJoCo) | expert (MuJoCo: the fully "
-        "trained SAC agent) | human (a person at the keyboard, in a window) \\[default: scripted].")
+        "trained SAC agent) | human-model (modelled human operators: --human-model) | human (a person at the "
+        "keyboard, in a window) \\[default: scripted].")
     episodes: int | None = option(None, help="Collect exactly this many episodes.", positive=True,
                                   maximum=MAX_EPISODES)
     successful: int | None = option(None, help="Collect until this many successful trajectories.", positive=True,
@@ -119,6 +138,51 @@ class CollectConfig:
     device: str | None = for_policy(
         "soa|expert on MuJoCo", "torch device of the SAC training, cpu or cuda \\[default: cpu].")
     lockstep_envs: int = option(16, cli=False, positive=True, maximum=MAX_ENVS)
+    human_model: str | None = for_policy(
+        "human-model", "operators (modelled operators, each driving by a plan of its own, 78-89% success) | "
+        "plan-follower (the scripted expert's plan driven with slips, about 95% success: the only model of "
+        "earlier releases) \\[default: operators].")
+    operators: str | None = for_policy(
+        "human-model", f"with --human-model operators: who drives, mix (all of {', '.join(OPERATOR_NAMES)}, one "
+        f"drawn per episode from its seed) or some of them, e.g. careful,quick; each episode's operator label "
+        f"names its driver \\[default: mix].")
+
+    def __post_init__(self) -> None:
+        # The human model's defaults are resolved here, so that the config a run records names
+        # them and a dataset is current only for the model that made it (see recorded_collect_config).
+        if self.policy == "human-model":
+            if self.human_model is None:
+                self.human_model = "operators"
+            if self.human_model == "operators" and self.operators is None:
+                self.operators = "mix"
+
+    def operator_names(self) -> tuple[str, ...] | None:
+        """The operators ``--operators`` names (all for ``mix``), in the order of OPERATOR_NAMES; None without it."""
+        if self.operators is None:
+            return None
+        if self.operators.strip() == "mix":
+            return OPERATOR_NAMES
+        return tuple(n.strip() for n in self.operators.split(","))
+
+    def _validate_human_model(self) -> None:
+        if self.policy != "human-model":
+            for flag, value in (("--human-model", self.human_model), ("--operators", self.operators)):
+                if value is not None:
+                    raise UsageError(f"{flag} is for --policy human-model")
+            return
+        if self.human_model not in HUMAN_MODELS:
+            raise UsageError(f"--human-model must be one of {', '.join(HUMAN_MODELS)}, got {self.human_model!r}")
+        if self.human_model != "operators":
+            if self.operators is not None:
+                raise UsageError(f"--operators is for --human-model operators, not {self.human_model}")
+            return
+        names = self.operator_names()
+        unknown = [n for n in names if n not in OPERATOR_NAMES]
+        if unknown or not names:
+            raise UsageError(f"--operators must be mix or a comma-separated list of {', '.join(OPERATOR_NAMES)}, "
+                             f"got {self.operators!r}")
+        if len(set(names)) != len(names):
+            raise UsageError(f"--operators names an operator twice: {self.operators!r}")
 
     def validate(self) -> None:
         """Raise UsageError on bad or inconsistent options (UgesError: ``human`` without a display).
@@ -137,9 +201,11 @@ class CollectConfig:
         if KNOWN_REPORTS_SUCCESS.get(self.env) is False:
             self.check_success_defined(reports_success=False)
         self._validate_agent()
+        self._validate_human_model()
         if self.policy != "human":
             if self.operator is not None:
-                raise UsageError("--operator is for --policy human (use --author for other policies)")
+                modelled = "; the modelled ones are --operators" if self.policy == "human-model" else ""
+                raise UsageError(f"--operator is for --policy human (use --author for other policies{modelled})")
             if self.window_scale != 1.0:
                 raise UsageError("--window-scale is for --policy human")
             return
@@ -315,8 +381,8 @@ class CollectCommand(CollectConfig):
 
 #: The order ``uges collect --help`` lists the options in (``run_dir`` is the command's own).
 CLI_ORDER = ["env", "policy", "episodes", "successful", "max_episodes", "seed", "obs", "image_size", "name",
-             "success_return", "author", "operator", "window_scale", "import_source", "label", "target", "agent",
-             "agent_steps", "optimal", "agent_name", "device", "force", "run_dir"]
+             "success_return", "author", "operator", "window_scale", "human_model", "operators", "import_source",
+             "label", "target", "agent", "agent_steps", "optimal", "agent_name", "device", "force", "run_dir"]
 
 
 def collect_config(given: dict[str, Any]) -> CollectConfig | ImportConfig:

@@ -1,4 +1,4 @@
-"""The counts of a dataset's episodes (episodes, steps, successes, returns, per source label).
+"""The counts of a dataset's episodes (episodes, steps, successes, returns, per source and operator label).
 
 Kept while :func:`uges_cli.data.minari_write.write_dataset` writes (and stored in
 ``metadata.json``), recomputed by :meth:`uges_cli.data.minari_read.DatasetReader.stats`.
@@ -31,18 +31,25 @@ class DatasetStats:
     #: Episodes whose success is not defined (no label, no ``is_success`` info): counted as
     #: not successful. In :meth:`to_dict` (what is written into metadata.json) only when nonzero.
     success_undefined: int = 0
+    #: The same counts per ``operator`` label (who drove a human or modelled-human episode); in
+    #: :meth:`to_dict` only when some episode has one.
+    operators: dict[str, SourceCount] = field(default_factory=dict)
 
-    def add(self, source: str, success: bool | None, steps: int, episode_return: float) -> None:
+    def add(self, source: str, success: bool | None, steps: int, episode_return: float,
+            operator: str | None = None) -> None:
         """Count one episode (``success`` None: not defined, counted in :attr:`success_undefined`)."""
         self.success_undefined += int(success is None)
         self.episodes += 1
         self.steps += steps
         self.successful += int(bool(success))
         self.returns_sum += episode_return
-        s = self.sources.setdefault(source, SourceCount())
-        s.episodes += 1
-        s.successful += int(bool(success))
-        s.steps += steps
+        groups = [self.sources.setdefault(source, SourceCount())]
+        if operator is not None:
+            groups.append(self.operators.setdefault(operator, SourceCount()))
+        for s in groups:
+            s.episodes += 1
+            s.successful += int(bool(success))
+            s.steps += steps
 
     @property
     def success_rate(self) -> float:
@@ -77,4 +84,5 @@ class DatasetStats:
             "mean_return": self.mean_return,
             "sources": {k: vars(v) for k, v in sorted(self.sources.items())},
             **({"success_undefined": self.success_undefined} if self.success_undefined else {}),
+            **({"operators": {k: vars(v) for k, v in sorted(self.operators.items())}} if self.operators else {}),
         }

@@ -188,6 +188,7 @@ class DatasetReader:
                 bool(m["success"]) if "success" in m else None,
                 int(m.get("total_steps", 0)),
                 float(m.get("return", 0.0)),
+                str(m["operator"]) if m.get("operator") is not None else None,
             )
         return stats
 

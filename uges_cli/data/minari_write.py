@@ -278,7 +278,7 @@ def write_dataset(
 
         for ep in episodes:
             _check_episode(ep, observation_space, action_space)
-            stats.add(ep.source, ep.success, ep.length, ep.episode_return)
+            stats.add(ep.source, ep.success, ep.length, ep.episode_return, (ep.extra or {}).get("operator"))
             digest.add(ep)
             chunk.append(ep)
             chunk_bytes += ep.observations.nbytes

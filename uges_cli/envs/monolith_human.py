@@ -1,5 +1,8 @@
 """A human-like demonstrator for ``uges/Monolith-v0``: the scripted expert's plan, driven imperfectly.
 
+``uges collect --policy human-model --human-model plan-follower``; the default model,
+:mod:`uges_cli.envs.monolith_operators`, plans without the expert.
+
 The paper's D_H holds human teleoperation (arrow keys, one press per step). The
 scripted expert (:mod:`uges_cli.envs.monolith_expert`) is privileged, noiseless
 and always succeeds; real operators are none of these. This model keeps the

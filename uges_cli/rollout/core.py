@@ -323,12 +323,20 @@ def collect_episodes(
     """Yield recorded :class:`Episode` objects of ``policy`` until ``episodes`` ran or ``successful`` succeeded.
 
     ``envs`` is one env or several; a policy with ``act_batch`` (a trained agent)
-    runs in all of them side by side, any other policy in one.
+    runs in all of them side by side, any other policy in one. A policy with
+    ``episode_labels(seed) -> dict`` (the modelled operators) labels each episode:
+    the labels go into its ``extra`` (``operator``: who drove it).
 
     Raises:
         TooFewSuccesses: ``max_episodes`` reached before ``successful`` successes.
     """
     envs = [envs] if isinstance(envs, gym.Env) else list(envs)
-    return run_episodes(envs, actor_for(policy, len(envs)), lambda rec: rec.episode(source, success_rule),
+    labels = getattr(policy, "episode_labels", None)
+
+    def finish(rec: EpisodeRecorder) -> Episode:
+        # From the episode's seed, not the policy's state: a batched policy may have begun the next episodes.
+        return rec.episode(source, success_rule, extra=labels(rec.seed) if labels is not None else None)
+
+    return run_episodes(envs, actor_for(policy, len(envs)), finish,
                         lambda ep: bool(ep.success), seed=seed, episodes=episodes, successful=successful,
                         max_episodes=max_episodes, on_episode=on_episode)

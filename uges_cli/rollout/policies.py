@@ -22,7 +22,7 @@ from a generator seeded per episode by ``reset``.
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import gymnasium as gym
 
@@ -33,14 +33,18 @@ from uges_cli.errors import UsageError
 COLLECT_POLICIES = {
     "random": "uniformly random actions",
     "scripted": "the scripted near-optimal expert (Monolith only): privileged, noiseless, always succeeds",
-    "human-model": ("a human-like demonstrator (Monolith only): the expert's plan with reaction delay, "
-                    "hesitation, wrong turns, overshoot and lapses, about 90-95% success"),
+    "human-model": ("a human-like demonstrator (Monolith only): modelled operators, each driving by a plan of its "
+                    "own with pauses, biases and slips, 78-89% success (--operators); or --human-model "
+                    "plan-follower, the expert's plan with slips"),
     "human": "a person drives with the keyboard in a window (Monolith only; needs a display)",
     "soa": ("a sub-optimal agent trained online to a share of the reference return (--target): QR-DQN on "
             "Monolith, SAC on MuJoCo envs; or --agent PATH"),
     "expert": ("a SAC agent trained online for the whole --agent-steps budget, acting stochastically "
                "(MuJoCo envs only; Monolith's expert is scripted), or --agent PATH"),
 }
+#: ``--human-model plan-follower``'s line (the dataset description of its collections, as it always was).
+PLAN_FOLLOWER = ("a human-like demonstrator (Monolith only): the expert's plan with reaction delay, "
+                 "hesitation, wrong turns, overshoot and lapses, about 90-95% success")
 #: Policies that exist only for Monolith (they read its true pose or drive its four actions).
 MONOLITH_ONLY = ("scripted", "human-model", "human")
 
@@ -196,7 +200,8 @@ class SACPolicy:
         return self.actor.stochastic(obs, noise).astype(self._dtype)
 
 
-def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
+def make_policy(name: str, env: gym.Env, *, agent: Any = None, human_model: str = "operators",
+                operators: Sequence[str] | None = None) -> Policy:
     """Build the collection policy ``name`` for ``env``.
 
     Args:
@@ -205,6 +210,10 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
         agent: ``soa``: the agent file (or folder holding ``agent.pt``), or a
             loaded ``SOAAgent``; ``soa`` or ``expert`` on a MuJoCo env: a
             :class:`uges_cli.agents.sac_agent.SACActor` (the chosen snapshot).
+        human_model: ``human-model``: ``operators`` (an
+            :class:`~uges_cli.envs.monolith_operators.OperatorPool`, whose
+            ``episode_labels`` name each episode's operator) or ``plan-follower``.
+        operators: ``human_model="operators"``: who drives (default all of them).
 
     Raises:
         UsageError: unknown policy, ``human`` (see the module docstring),
@@ -239,8 +248,17 @@ def make_policy(name: str, env: gym.Env, *, agent: Any = None) -> Policy:
         return ScriptedMonolithExpert(env)
     if name == "human-model":
         check_policy_env(name, env)
-        from uges_cli.envs.monolith_human import HumanModelMonolith
+        if human_model == "plan-follower":
+            from uges_cli.envs.monolith_human import HumanModelMonolith
 
-        return HumanModelMonolith(env)
+            return HumanModelMonolith(env)
+        if human_model != "operators":
+            raise UsageError(f"unknown human model {human_model!r} (known: operators, plan-follower)")
+        from uges_cli.envs.monolith_operators import OPERATORS, OperatorPool
+
+        unknown = [n for n in operators or () if n not in OPERATORS]
+        if unknown:
+            raise UsageError(f"unknown operator {unknown[0]!r} (known: {', '.join(OPERATORS)})")
+        return OperatorPool(env, operators)
     known = ", ".join(COLLECT_POLICIES)
     raise UsageError(f"unknown policy {name!r} (known: {known})")

@@ -34,6 +34,7 @@ from uges_cli.commands.eval import (
     result_path,
 )
 from uges_cli.commands.train import TrainConfig, train_group
+from uges_cli.config.collect import recorded_collect_config
 from uges_cli.config.train import read_training_config
 from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.errors import UgesError, UsageError
@@ -440,6 +441,8 @@ def dataset_status(run: RunDir, command: str, name: str, cfg: Any) -> str | None
         return None
     recorded = _manifest_config(run, command, rel)
     want = json_round_trip(asdict(cfg))
+    if recorded is not None and command == "collect":
+        recorded = recorded_collect_config(recorded)
     if recorded is None:
         if command == "mix":
             # Written, then interrupted before the manifest recorded it: mix() keeps it and records it
