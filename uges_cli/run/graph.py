@@ -15,9 +15,8 @@ not started: it fails with a line naming that input (a rerun makes both).
 With a ``grouping`` (``uges run --fuse N``), a ready task with a group key comes
 out together with other ready tasks of the same key, as one group (cells trained
 as one batched ensemble, :mod:`uges_cli.algos.cql_group`): the highest-priority
-ones, at most N, and no more than the ready ones split evenly over the executor's
-slots, so that two workers get two halves rather than one a full group and the
-other the rest. The graph records each member's outcome as if it had run alone.
+ones, at most N, in groups of equal size over the executor's slots, so that two
+workers get two halves rather than one a full group and the other the rest. The graph records each member's outcome as if it had run alone.
 """
 
 from __future__ import annotations
@@ -133,6 +132,7 @@ class TaskGraph:
         heapq.heapify(self._ready)
         self._grouping = grouping if grouping is not None and grouping.size > 1 else None
         self._groups: dict[int, list[Any]] = {}  # a group's index -> its members, while it runs
+        self._planned: dict[Hashable, int] = {}  # a key's group size for the cells ready together
 
     def _reverse_topological(self) -> list[int]:
         order, seen = [], set()
@@ -182,7 +182,16 @@ class TaskGraph:
     def _group_with(self, first: int, key: Hashable) -> Any:
         g = self._grouping
         same = sorted(k for k in self._ready if k[-1] not in self.outcomes and g.key(self.tasks[k[-1]]) == key)
-        size = min(g.size, math.ceil((len(same) + 1) / max(1, g.slots)))
+        # The ready cells in equal groups: as few rounds of `slots` groups as `size` allows, then the
+        # cells spread evenly over them (20 cells, 2 slots, size 8: 4 groups of 5, not 8, 8, 2, 2).
+        # The size is planned once for the cells ready together and kept until they are handed out.
+        n, slots = len(same) + 1, max(1, g.slots)
+        rounds = math.ceil(n / (slots * g.size))
+        size = self._planned.get(key) or min(g.size, math.ceil(n / (slots * rounds)))
+        if n > size:
+            self._planned[key] = size
+        else:
+            self._planned.pop(key, None)
         if size <= 1:
             return self.tasks[first]
         taken = {k[-1] for k in same[:size - 1]}
@@ -221,6 +230,7 @@ class TaskGraph:
                 self._block(r, failed[0][1])
             elif self._waiting_on[r] == 0 and r not in self.outcomes:
                 heapq.heappush(self._ready, self._key[r])
+                self._planned.clear()  # newly ready cells: the next group plans again
 
     def _block(self, index: int, failed_name: str) -> None:
         if index in self.outcomes:

@@ -164,18 +164,28 @@ def _grouped_graph(keys, size, slots, deps=None):
 def test_ready_tasks_of_one_key_come_out_together_split_over_the_slots():
     g = _grouped_graph(["a"] * 7 + ["b", None], size=3, slots=2)
     first = g.next_ready()
-    assert [m.index for m in first.members] == [0, 1, 2]  # highest priority first, at most `size`
+    # 7 of key a, 2 slots, at most 3: two rounds of 2 groups, so groups of 2, highest priority first
+    assert [m.index for m in first.members] == [0, 1]
     second = g.next_ready()
-    assert [m.index for m in second.members] == [3, 4]  # 4 left of key a over 2 slots: 2 each
-    assert g.next_ready().index == 5  # 2 left over 2 slots: one each, alone
+    assert [m.index for m in second.members] == [2, 3]
+    third = g.next_ready()
+    assert [m.index for m in third.members] == [4, 5]  # 3 left over 2 slots: 2 and 1
     assert g.next_ready().index == 6
     assert g.next_ready().index == 7  # the only ready task of key b: handed out alone
     assert g.next_ready().index == 8  # no key: alone
     assert g.next_ready() is None
-    g.finish(first.index, [_outcome(0), _outcome(1), _outcome(2, ok=False)])
-    assert {i: o.ok for i, o in g.outcomes.items()} == {0: True, 1: True, 2: False}
-    g.finish(second.index, _outcome(3, ok=False))  # one outcome for a whole group: its worker died
-    assert g.outcomes[4].cell == 4 and not g.outcomes[4].ok and not g.outcomes[3].ok
+    g.finish(first.index, [_outcome(0), _outcome(1, ok=False)])
+    assert {i: o.ok for i, o in g.outcomes.items()} == {0: True, 1: False}
+    g.finish(second.index, _outcome(2, ok=False))  # one outcome for a whole group: its worker died
+    assert g.outcomes[3].cell == 3 and not g.outcomes[3].ok and not g.outcomes[2].ok
+
+
+def test_twenty_cells_over_two_slots_at_most_eight_come_in_four_groups_of_five():
+    g = _grouped_graph(["a"] * 20, size=8, slots=2)
+    sizes = []
+    while (t := g.next_ready()) is not None:
+        sizes.append(len(t.members) if hasattr(t, "members") else 1)
+    assert sizes == [5, 5, 5, 5]
 
 
 def test_a_task_waits_for_what_it_reads_even_when_grouped():
