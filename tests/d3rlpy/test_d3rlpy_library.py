@@ -6,29 +6,10 @@ main suite (``norecursedirs`` in pyproject.toml). Here a missing d3rlpy is an im
 """
 
 import d3rlpy
-import minari
 import numpy as np
-import pytest
-from typer.testing import CliRunner
+from d3rlpy_fixtures import minari_episodes
 
-from uges_cli.cli import app
 from uges_cli.data.d3rlpy_bridge import to_d3rlpy
-
-
-@pytest.fixture(scope="module")
-def mix_run(tmp_path_factory):
-    """A real ``uges mix`` (random SOA, scripted expert, unsuccessful kept): 9 episodes."""
-    run = tmp_path_factory.mktemp("d3rlpy") / "run"
-    for args in (["collect", "--policy", "random", "--successful", "3", "--seed", "1", "--name", "soa"],
-                 ["collect", "--policy", "scripted", "--successful", "2", "--seed", "2", "--name", "expert"],
-                 ["mix", "--soa", "soa", "--expert", "expert", "--ratio", "2:1", "--include-unsuccessful"]):
-        r = CliRunner().invoke(app, [*args, "--run-dir", str(run)])
-        assert r.exit_code == 0, r.output
-    return run
-
-
-def minari_episodes(path):
-    return list(minari.MinariDataset(path / "data").iterate_episodes())
 
 
 def test_d3rlpy_episodes_are_the_datasets_episodes(mix_run):

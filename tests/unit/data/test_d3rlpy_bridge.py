@@ -6,33 +6,15 @@ the ``test`` extra; ``.ci/run`` runs that folder in a venv of its own).
 
 
 import gymnasium as gym
-import minari
 import numpy as np
 import pytest
 from conftest import make_episode, write_synthetic
-from typer.testing import CliRunner
+from d3rlpy_fixtures import minari_episodes
 
-from uges_cli.cli import app
 from uges_cli.data.d3rlpy_bridge import d3rlpy_arrays, to_d3rlpy
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_write import write_dataset
 from uges_cli.errors import UgesError
-
-
-@pytest.fixture(scope="module")
-def mix_run(tmp_path_factory):
-    """A real ``uges mix`` (random SOA, scripted expert, unsuccessful kept): 9 episodes."""
-    run = tmp_path_factory.mktemp("d3rlpy") / "run"
-    for args in (["collect", "--policy", "random", "--successful", "3", "--seed", "1", "--name", "soa"],
-                 ["collect", "--policy", "scripted", "--successful", "2", "--seed", "2", "--name", "expert"],
-                 ["mix", "--soa", "soa", "--expert", "expert", "--ratio", "2:1", "--include-unsuccessful"]):
-        r = CliRunner().invoke(app, [*args, "--run-dir", str(run)])
-        assert r.exit_code == 0, r.output
-    return run
-
-
-def minari_episodes(path):
-    return list(minari.MinariDataset(path / "data").iterate_episodes())
 
 
 def test_each_row_pairs_an_observation_with_the_action_taken_in_it(mix_run):
