@@ -39,7 +39,7 @@ def matched_sampler(cfg: Any) -> str | None:
 def matched_run(cfg: Any) -> str | None:
     """The name of the training run ``cfg`` reads (same dataset and seed), or None."""
     target = matched_sampler(cfg)
-    return None if target is None else replace(cfg, sampler=target, name=None).run_name(cfg.dataset)
+    return None if target is None else cfg.sibling_run_name(target, cfg.dataset)  # the one name train reads too
 
 
 def waves(configs: Sequence[Any]) -> list[list[int]]:

@@ -245,3 +245,11 @@ def test_a_uges_rule_entry_trains_uges_with_that_rule_beside_the_recipes_own():
     assert labels["uges"].threshold == "detrended"  # the recipe's rule: what the matched controls copy
     with pytest.raises(UsageError, match="uges:<rule> takes one of"):
         loads_recipe(SWEEP.replace('"ratio:0.25"', '"uges:bogus"'), "s.toml")
+
+
+def test_a_behaviour_cloning_control_waits_for_the_cql_run_it_reads():
+    from uges_cli.run.graph import matched_run
+
+    r = loads_recipe(SWEEP.replace('"bc-soa-only"', '"bc-ratio"'), "s.toml")
+    (bc,) = [c for c in r.train_configs() if c.algo == "bc" and c.seed == 0 and c.dataset == r.dataset_names()[0]]
+    assert matched_run(bc) == bc.sibling_run_name("uges", bc.dataset) == f"{bc.dataset}-uges-s0"
