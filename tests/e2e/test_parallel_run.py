@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from run_compare import differences
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
+from uges_cli.errors import UgesError
 from uges_cli.commands.run import run_recipe
 from uges_cli.run.executors import ProcessExecutor, make_executor
 from uges_cli.run.recipes import load_recipe
@@ -210,6 +212,33 @@ def test_a_failing_dataset_stops_the_run_with_its_error(tmp_path):
     entries = json.loads((run.path / "manifest.json").read_text())["entries"]
     assert "run" not in {e["command"] for e in entries}  # what was made is recorded, the run is not complete
     assert not [p for p in (tmp_path / "run").rglob("*") if p.name.endswith((".tmp", ".old"))]
+
+
+class _WorkerKilledMidWrite(ProcessExecutor):
+    """The pool, and a worker process SIGKILLed inside a dataset's atomic writer as the run stops.
+
+    A worker that does not unwind within the grace period after SIGTERM is
+    killed like this: it cannot remove its own temporary folder.
+    """
+
+    def run(self, graph, on_message):
+        super().run(graph, on_message)
+        code = ("import os, signal, sys; from uges_cli.storage.atomic import atomic_dir\n"
+                "with atomic_dir(sys.argv[1]) as tmp:\n"
+                "    (tmp / 'part.hdf5').write_bytes(b'half')\n"
+                "    os.kill(os.getpid(), signal.SIGKILL)\n")
+        killed = subprocess.run([sys.executable, "-c", code, os.path.join(graph.tasks[0].run_path, "datasets",
+                                                                          "mix-e9-v0")])
+        assert killed.returncode == -signal.SIGKILL
+
+
+def test_what_a_killed_worker_left_half_written_is_gone_when_the_run_stops(tmp_path):
+    recipe = load_recipe(SMOKE, ["mix.expert_trajectories=[5]"])
+    run = RunDir(tmp_path / "run")
+    with pytest.raises(UgesError, match="the mix needs 5"):
+        run_recipe(recipe, run, executor=_WorkerKilledMidWrite(2, 1))
+    assert (run.path / "datasets").is_dir()
+    assert not [p for p in run.path.rglob("*") if p.name.endswith((".tmp", ".old"))]
 
 
 @pytest.mark.parametrize("args, code, message", [

@@ -203,7 +203,12 @@ def run_recipe(
                                   grouping=Grouping(fuse_key, CellGroup, fuse, executor.jobs))
                 _finish_without_workers(plan, graph, on_message)
                 if not graph.done:
-                    executor.run(graph, on_message)
+                    try:
+                        executor.run(graph, on_message)
+                    finally:
+                        # A worker stopped mid-write (SIGKILLed after its grace, or killed from outside) is gone
+                        # now: what it left half-written goes at once, not at the next command.
+                        run.clean_dead_writers()
                 _raise_dataset_failure(plan, graph)
         except BaseException:
             if created and run.path.is_dir() and not any(run.path.iterdir()):

@@ -119,6 +119,10 @@ class RunDir:
         if not isinstance(m, dict) or not isinstance(m.get("entries", []), list):
             raise UgesError(f"{self.path / MANIFEST} is not a uges manifest (no list of entries); "
                             f"move it away to start a fresh record")
+        return self.clean_dead_writers()
+
+    def clean_dead_writers(self) -> list[Path]:
+        """Remove the temporary outputs here whose writer process is gone (a live writer's are kept)."""
         return clean_stale_temps(self.path)
 
     def eval_dir(self) -> Path:
