@@ -1,6 +1,7 @@
 """`uges train` on continuous actions (CQL-SAC): outputs, samplers, resume, eval, bad input."""
 
 import json
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -159,6 +160,39 @@ def test_same_seed_same_run_other_seed_differs(pendulum_run):
     la, lb, lc = (torch.load(x.path / "last.pt", weights_only=True)["learner"] for x in (a, b, c))
     _same(la, lb)
     assert not torch.equal(la["actor"]["mlp.layers.0.weight"], lc["actor"]["mlp.layers.0.weight"])
+
+
+def test_cql_sac_runs_trained_as_one_group_leave_the_files_of_runs_trained_alone(pendulum_run, tmp_path):
+    """`uges run --fuse` trains fusable CQL-SAC cells with train_group: every file as alone, also across a stop."""
+    from run_compare import differences
+
+    from uges_cli.commands.train import train_group
+
+    def cfgs(**kw):  # cells that differ in sampler (UGES probes), seed and learning rate
+        return [tiny_config(sampler=s, seed=seed, lr=lr, log_every=5, **kw)
+                for s, seed, lr in (("naive", 0, 3e-4), ("uges", 0, 3e-4), ("uges", 1, 1e-3), ("soa-only", 2, 3e-4))]
+
+    def run_dir(how):
+        shutil.copytree(pendulum_run / "datasets", tmp_path / how / "datasets")
+        return RunDir(tmp_path / how)
+
+    alone, group, stopped = run_dir("alone"), run_dir("group"), run_dir("stopped")
+    for cfg in cfgs():
+        train(cfg, alone)
+    assert not [r for r in train_group(cfgs(), group) if isinstance(r, BaseException)]
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_15(rec):
+        if rec["kind"] == "train" and rec["step"] >= 15:
+            raise Stop  # the whole group stops between its checkpoints at 10 and 20
+
+    assert all(isinstance(r, Stop) for r in train_group(cfgs(), stopped, [None, None, stop_at_15, None]))
+    assert not [r for r in train_group(cfgs(resume=True), stopped) if isinstance(r, BaseException)]
+    assert len(list((group.path / "train").iterdir())) == 4
+    assert differences(alone.path / "train", group.path / "train", drop_rates=True) == []
+    assert differences(alone.path / "train", stopped.path / "train", drop_rates=True) == []
 
 
 # ----------------------------------------------------------------------- bad input

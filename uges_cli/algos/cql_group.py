@@ -38,7 +38,10 @@ from uges_cli.algos.qrdqn import (
 )
 from uges_cli.sampling import Uncertainty
 
-__all__ = ["DiscreteCQLGroup", "fusable", "fuse_key"]
+__all__ = ["DiscreteCQLGroup", "MAX_GROUP", "fusable", "fuse_key"]
+
+#: The most cells in one group: no limit but ``uges run --fuse`` (the bigger, the faster, as measured).
+MAX_GROUP = None
 
 STATS = ("loss", "td_loss", "cql_loss", "q_mean", "sigma")
 
@@ -122,11 +125,15 @@ class DiscreteCQLGroup:
             self._target_of = cells
         return self._run(self._target_stack, obs)
 
+    def first_pass(self, cells: Sequence[int], batches: Sequence[dict[str, Tensor]]) -> Tensor:
+        """:meth:`forward` of ``cells`` on their batches' observations (the pass UGES's probe reads)."""
+        return self.forward([b["obs"] for b in batches], cells)
+
     @torch.no_grad()
-    def uncertainty(self, z: Tensor, actions: Sequence[Tensor]) -> list[Uncertainty]:
-        """UGES's probe per cell from a forward pass ``z [C, M, B, A, N]`` at the data's actions:
+    def uncertainty(self, z: Tensor, batches: Sequence[dict[str, Tensor]]) -> list[Uncertainty]:
+        """UGES's probe per cell from a forward pass ``z [C, M, B, A, N]`` at its batch's actions:
         the batch means of sigma and of |ensemble-mean Q(s, a)| (as :func:`uges_cli.algos.probe.make_probe`)."""
-        acts = torch.stack([a.to(self.device, torch.long) for a in actions]).unsqueeze(1)  # [C, 1, B]
+        acts = torch.stack([b["actions"].to(self.device, torch.long) for b in batches]).unsqueeze(1)  # [C, 1, B]
         q = gather_actions(q_values(z.detach()), acts).float()  # [C, M, B]
         sigma = self._sigma(q)
         q_abs = q.mean(dim=1).abs().mean(dim=-1)

@@ -60,6 +60,7 @@ from uges_cli.run.tasks import (
     complete_outcome,
     dataset_status,
     fuse_key,
+    fuse_limit,
     run_task,
     train_status,
 )
@@ -200,7 +201,7 @@ def run_recipe(
                 graph = TaskGraph(plan.tasks, plan.deps, plan.cost,
                                   lambda task, failed: _blocked(plan, task, failed, total, emit),
                                   in_order=executor.jobs == 1, fatal=[t.index for t in plan.datasets],
-                                  grouping=Grouping(fuse_key, CellGroup, fuse, executor.jobs))
+                                  grouping=Grouping(fuse_key, CellGroup, fuse, executor.jobs, fuse_limit))
                 _finish_without_workers(plan, graph, on_message)
                 if not graph.done:
                     try:

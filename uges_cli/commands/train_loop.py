@@ -3,12 +3,14 @@
 :class:`TrainingRun` is one prepared run (its data, sampler, learner, logs and
 checkpoint writer, made by :func:`uges_cli.commands.train.prepare_run`);
 :func:`train_runs` steps a list of them. Discrete CQL on state vectors always
-trains through :class:`~uges_cli.algos.cql_group.DiscreteCQLGroup`, a single run
-as a group of one, so that a run's files are the same whether it was trained
-alone (``uges train``) or fused with others (``uges run``). Runs in one group may
-start (resume) and end at different steps: a run joins at its first step and
-drops out after its last. Every other learner (images, CQL-SAC) trains one run at
-a time with its own update.
+trains through :class:`~uges_cli.algos.cql_group.DiscreteCQLGroup`, and CQL-SAC
+at the shapes where its passes are batched through
+:class:`~uges_cli.algos.cql_sac_group.CQLSACGroup`, a single run as a group of
+one, so that a run's files are the same whether it was trained alone (``uges
+train``) or fused with others (``uges run``). Runs in one group may start
+(resume) and end at different steps: a run joins at its first step and drops out
+after its last. Every other learner (images, behaviour cloning, CQL-SAC at
+full scale) trains one run at a time with its own update.
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from uges_cli.algos.cql_group import DiscreteCQLGroup, fusable, fuse_key
+from uges_cli.algos import cql_group, cql_sac_group
+from uges_cli.algos.cql_group import DiscreteCQLGroup
+from uges_cli.algos.cql_sac_group import CQLSACGroup
 from uges_cli.rollout.evaluation import evaluate
 from uges_cli.storage.atomic import atomic_save
 
@@ -140,18 +144,42 @@ class TrainingRun:
             self.last_eval = self.run_eval(self.cfg.steps)
 
 
+#: The learners that train in groups, each with the module that groups it (``fusable``, ``fuse_key``).
+GROUPED = (cql_group, cql_sac_group)
+
+
+def _grouping(learner: Any, batch_size: int) -> Any:
+    return next((g for g in GROUPED if g.fusable(learner, batch_size)), None)
+
+
 def trains_in_group(learner: Any, cfg: Any) -> bool:
-    """Whether a run with this learner trains through :class:`DiscreteCQLGroup` (alone or fused)."""
-    return fusable(learner, cfg.batch_size)
+    """Whether a run with this learner trains through a group (:class:`DiscreteCQLGroup`,
+    :class:`CQLSACGroup`), alone or fused."""
+    return _grouping(learner, cfg.batch_size) is not None
 
 
 def partition(runs: list[TrainingRun]) -> list[list[TrainingRun]]:
-    """The runs that train together: one list per fuse key (in first-seen order), every other run by itself."""
+    """The runs that train together: per fuse key (in first-seen order), in groups of at most the
+    learner's ``MAX_GROUP``; every other run by itself."""
     groups: dict[object, list[TrainingRun]] = {}
     for i, r in enumerate(runs):
-        key = fuse_key(r.learner, r.cfg.batch_size) if trains_in_group(r.learner, r.cfg) else ("alone", i)
+        how = _grouping(r.learner, r.cfg.batch_size)
+        key = how.fuse_key(r.learner, r.cfg.batch_size) if how is not None else ("alone", i)
         groups.setdefault(key, []).append(r)
-    return list(groups.values())
+    out = []
+    for together in groups.values():
+        how = _grouping(together[0].learner, together[0].cfg.batch_size)
+        most = (how.MAX_GROUP if how is not None else None) or len(together)
+        out += [together[j:j + most] for j in range(0, len(together), most)]
+    return out
+
+
+def _make_group(runs: list[TrainingRun]) -> Any:
+    """The group that trains ``runs`` (all of one fuse key); each draws from its own generator."""
+    learners, batch = [r.learner for r in runs], runs[0].cfg.batch_size
+    if _grouping(learners[0], batch) is cql_sac_group:
+        return CQLSACGroup(learners, batch, [r.torch_rng for r in runs])
+    return DiscreteCQLGroup(learners, batch)
 
 
 def train_runs(runs: list[TrainingRun]) -> None:
@@ -163,7 +191,7 @@ def train_runs(runs: list[TrainingRun]) -> None:
         if r.start == 0:
             r.first_eval = r.run_eval(0)
         r.t_last = time.perf_counter()
-    group = DiscreteCQLGroup([r.learner for r in runs], runs[0].cfg.batch_size) if grouped else None
+    group = _make_group(runs) if grouped else None
     for step in range(min(r.start for r in runs) + 1, max(r.cfg.steps for r in runs) + 1):
         active = [i for i, r in enumerate(runs) if r.start < step <= r.cfg.steps]
         if group is None:
@@ -182,19 +210,18 @@ def _alone_step(r: TrainingRun, step: int) -> dict[str, float]:
     return r.learner.update(r.data.batch(idx))
 
 
-def _group_step(group: DiscreteCQLGroup, runs: list[TrainingRun], active: list[int],
-                step: int) -> list[dict[str, float]]:
+def _group_step(group: Any, runs: list[TrainingRun], active: list[int], step: int) -> list[dict[str, float]]:
     """One step of the active runs: one forward pass on their first batches (a probing sampler's
     candidate, any other sampler's batch), the probing samplers' decisions, one update."""
     cells = [runs[i] for i in active]
     candidates = [r.sampler.propose() for r in cells]
     first_idx = [c if c is not None else r.sampler.next_batch(probe=r.probe) for r, c in zip(cells, candidates)]
     first = [r.data.batch(idx) for r, idx in zip(cells, first_idx)]
-    z = group.forward([b["obs"] for b in first], active)  # [C, M, B, A, N], with autograd
+    z = group.first_pass(active, first)  # [C, M, B, ...], with autograd
     probing = [j for j, c in enumerate(candidates) if c is not None]
     idx = list(first_idx)
     if probing:
-        measured = group.uncertainty(z[probing], [first[j]["actions"] for j in probing])
+        measured = group.uncertainty(z[probing], [first[j] for j in probing])
         for j, u in zip(probing, measured):
             idx[j] = cells[j].sampler.next_batch(probe=lambda _candidate, u=u: u)
     for r in cells:

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from uges_cli.nets.ensemble import VectorizedMLP
 
-__all__ = ["ActionScaler", "TanhGaussianActor", "EnsembleContinuousCritic", "squashed_log_prob"]
+__all__ = ["ActionScaler", "TanhGaussianActor", "EnsembleContinuousCritic", "softplus", "squashed_log_prob"]
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # d3rlpy's and SAC's clamp of the actor's log std
 _LOG2 = math.log(2.0)
@@ -51,8 +51,19 @@ def squashed_log_prob(u: Tensor, mu: Tensor, log_std: Tensor) -> Tensor:
     """
     z = (u - mu) / log_std.exp()
     gauss = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-    jac = 2.0 * (_LOG2 - u - nn.functional.softplus(-2.0 * u))
+    jac = 2.0 * (_LOG2 - u - softplus(-2.0 * u))
     return (gauss - jac).sum(dim=-1)
+
+
+def softplus(x: Tensor) -> Tensor:
+    """``log(1 + e^x)`` as ``max(x, 0) + log1p(e^-|x|)``, element by element the same whatever the tensor's size.
+
+    ``nn.functional.softplus`` computes the elements past the last full SIMD block with
+    scalar code that rounds differently, so an element's value would depend on how many
+    others share its tensor; cells trained as one stack (:mod:`uges_cli.algos.cql_sac_group`)
+    must not depend on how many cells were stacked.
+    """
+    return torch.relu(x) + torch.log1p(torch.exp(-x.abs()))
 
 
 class TanhGaussianActor(nn.Module):

@@ -84,12 +84,15 @@ class Grouping:
             ``.index`` is its first member's.
         size: the most tasks in a group (1: no groups).
         slots: tasks the executor runs at a time (the ready ones are split over them).
+        limit: optionally, the most tasks in a group of this task's kind (below ``size``
+            where larger groups of that kind are measured to be slower).
     """
 
     key: Callable[[Any], Hashable | None]
     make: Callable[[list[Any]], Any]
     size: int
     slots: int = 1
+    limit: Callable[[Any], int] | None = None
 
 
 class TaskGraph:
@@ -186,8 +189,9 @@ class TaskGraph:
         # cells spread evenly over them (20 cells, 2 slots, size 8: 4 groups of 5, not 8, 8, 2, 2).
         # The size is planned once for the cells ready together and kept until they are handed out.
         n, slots = len(same) + 1, max(1, g.slots)
-        rounds = math.ceil(n / (slots * g.size))
-        size = self._planned.get(key) or min(g.size, math.ceil(n / (slots * rounds)))
+        most = min(g.size, g.limit(self.tasks[first])) if g.limit is not None else g.size
+        rounds = math.ceil(n / (slots * most))
+        size = self._planned.get(key) or min(most, math.ceil(n / (slots * rounds)))
         if n > size:
             self._planned[key] = size
         else:

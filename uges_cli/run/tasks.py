@@ -273,7 +273,16 @@ def fuse_key(task: Any) -> tuple | None:
     c = task.config
     conservative = c.alpha is None or c.alpha > 0  # None: the learner's default weight, never 0
     return (c.algo, c.n_critics, c.n_quantiles, tuple(c.hidden or ()), c.batch_size, conservative, str(c.device),
-            task.threads, task.token, task.run_path)
+            c.n_action_samples, c.actor_reduction, c.precision, task.threads, task.token, task.run_path)
+
+
+def fuse_limit(task: Any) -> int:
+    """The most cells of ``task``'s kind in one group: :data:`uges_cli.algos.cql_sac_group.MAX_GROUP` for
+    CQL-SAC named in the recipe (``algo = "cql-sac"``; cells left at ``auto`` are split by the worker);
+    ``uges run --fuse`` alone limits the others."""
+    from uges_cli.algos.cql_sac_group import MAX_GROUP
+
+    return MAX_GROUP if isinstance(task, CellTask) and task.config.algo == "cql-sac" else 1 << 30
 
 
 def run_cell(task: CellTask, emit: Emit) -> CellOutcome:
@@ -507,6 +516,6 @@ WARM_MODULES = ("uges_cli.run.tasks", "uges_cli.commands.collect", "uges_cli.com
                 "uges_cli.commands.train", "uges_cli.commands.eval", "torch.optim", "torch._dynamo", "minari")
 
 
-__all__ = ["CellTask", "CellGroup", "fuse_key", "run_group", "CellMessage", "CellOutcome", "DatasetTask", "Emit", "one_line", "worker_label", "set_threads",
+__all__ = ["CellTask", "CellGroup", "fuse_key", "fuse_limit", "run_group", "CellMessage", "CellOutcome", "DatasetTask", "Emit", "one_line", "worker_label", "set_threads",
            "train_status", "complete_outcome", "run_cell", "dataset_status", "make_dataset", "run_dataset", "run_task",
            "WARM_MODULES"]

@@ -57,7 +57,7 @@ def _train(group_of: list[int], steps: int, redo_every: int = 0) -> dict[int, tu
             batches.append(_batch(rngs[c]) if redo else cand)
             kept.append(not redo)
         z = group.forward([b["obs"] for b in cands], list(range(len(group_of))))
-        u = group.uncertainty(z, [b["actions"] for b in cands])
+        u = group.uncertainty(z, cands)
         metrics = group.update(list(range(len(group_of))), batches, z, kept)
         for c, m, uu in zip(group_of, metrics, u):
             logs[c].append((m, uu))

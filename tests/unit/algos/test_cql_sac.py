@@ -7,7 +7,13 @@ import pytest
 import torch
 
 from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner, continuous_cql_gap, reduce_ensemble
-from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor, squashed_log_prob
+from uges_cli.nets.continuous import (
+    ActionScaler,
+    EnsembleContinuousCritic,
+    TanhGaussianActor,
+    softplus,
+    squashed_log_prob,
+)
 from uges_cli.nets.ensemble import VectorizedMLP
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -56,6 +62,15 @@ def test_reduce_ensemble():
     assert torch.equal(reduce_ensemble(q, "mean"), torch.tensor([2.0, 3.5]))
     with pytest.raises(ValueError):
         reduce_ensemble(q, "max")
+
+
+def test_softplus_is_torchs_and_an_elements_value_does_not_depend_on_the_tensors_size(one_thread):
+    x = torch.randn(64, generator=torch.Generator().manual_seed(0)) * 5
+    assert torch.allclose(softplus(x), torch.nn.functional.softplus(x), rtol=1e-6, atol=1e-7)
+    # torch's own rounds the elements after the last full SIMD block otherwise (scalar code)
+    for n in (1, 7, 16, 31, 33):
+        assert torch.equal(softplus(x[:n].clone()), softplus(x)[:n]), n
+    assert torch.isfinite(softplus(torch.tensor([-1e4, 1e4]))).all()
 
 
 def test_squashed_log_prob_matches_torch_distributions():

@@ -141,7 +141,7 @@ def _outcome(index, ok=True):
     return CellOutcome(index, None if ok else "failed")
 
 
-def _grouped_graph(keys, size, slots, deps=None):
+def _grouped_graph(keys, size, slots, deps=None, limit=None):
     from dataclasses import dataclass
 
     from uges_cli.run.graph import Grouping
@@ -156,7 +156,7 @@ def _grouped_graph(keys, size, slots, deps=None):
         def index(self):
             return self.members[0].index
 
-    grouping = Grouping(key=lambda t: t.key, make=Group, size=size, slots=slots)
+    grouping = Grouping(key=lambda t: t.key, make=Group, size=size, slots=slots, limit=limit)
     return TaskGraph(tasks, deps or {}, {i: 10.0 - i for i in range(len(keys))}, lambda t, f: _outcome(t.index, False),
                      grouping=grouping)
 
@@ -186,6 +186,15 @@ def test_twenty_cells_over_two_slots_at_most_eight_come_in_four_groups_of_five()
     while (t := g.next_ready()) is not None:
         sizes.append(len(t.members) if hasattr(t, "members") else 1)
     assert sizes == [5, 5, 5, 5]
+
+
+def test_a_kind_with_a_group_limit_comes_in_groups_of_at_most_that_limit():
+    # 20 cells of a kind limited to 4 (CQL-SAC), 2 slots, --fuse 8: five groups of 4; the other kind keeps 8.
+    g = _grouped_graph(["sac"] * 20 + ["q"] * 16, size=8, slots=2, limit=lambda t: 4 if t.key == "sac" else 99)
+    sizes = {"sac": [], "q": []}
+    while (t := g.next_ready()) is not None:
+        sizes[t.members[0].key].append(len(t.members))
+    assert sizes == {"sac": [4, 4, 4, 4, 4], "q": [8, 8]}
 
 
 def test_a_task_waits_for_what_it_reads_even_when_grouped():
