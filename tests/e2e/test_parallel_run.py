@@ -23,8 +23,8 @@ from run_compare import differences
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
-from uges_cli.errors import UgesError
 from uges_cli.commands.run import run_recipe
+from uges_cli.errors import UgesError
 from uges_cli.run.executors import ProcessExecutor, make_executor
 from uges_cli.run.recipes import load_recipe
 from uges_cli.run.run_dir import RunDir
