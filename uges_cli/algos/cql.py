@@ -255,15 +255,13 @@ class DiscreteCQLLearner:
     def probe_q_values(self, obs: Tensor) -> Tensor:
         """``q_values(obs)`` for UGES's probe of a candidate batch: ``[B, *obs_shape] -> [M, B, A]``.
 
-        On state observations the forward pass is kept, with its autograd graph,
-        and ``update`` uses it instead of its own when it trains on exactly these
-        observations with the parameters unchanged (the candidate became the
-        batch): the probe then costs no extra forward pass. The numbers are the
-        same either way; it is the same computation, done once.
+        The forward pass is kept, with its autograd graph, and ``update`` uses it
+        instead of its own when it trains on exactly these observations with the
+        parameters unchanged (the candidate became the batch): the probe then
+        costs no extra forward pass, which on images is most of a step. The
+        numbers are the same either way; it is the same computation, done once.
         """
         obs = obs.to(self.device)
-        if self.critic.encoder is not None:
-            return self.q_values(obs)
         with torch.enable_grad():
             z_all = self.critic(obs)  # [M, B, A, N]
         self._probed = (obs, z_all, self._param_versions())

@@ -27,6 +27,7 @@ from torch import Tensor
 
 from uges_cli.algos.cql_sac import CQLSACLearner
 from uges_cli.nets.continuous import LOG_STD_MAX, LOG_STD_MIN, squashed_log_prob
+from uges_cli.nets.stacked import Params, stack_layers, stacked_mlp
 from uges_cli.sampling import Uncertainty
 
 __all__ = ["CQLSACGroup", "MAX_GROUP", "fusable", "fuse_key"]
@@ -37,8 +38,6 @@ __all__ = ["CQLSACGroup", "MAX_GROUP", "fusable", "fuse_key"]
 MAX_GROUP = 4
 
 STATS = ("loss", "td_loss", "cql_loss", "q_mean", "sigma", "actor_loss", "temperature", "alpha")
-
-Params = list[tuple[Tensor, Tensor]]
 
 
 def fusable(learner: Any, batch_size: int) -> bool:
@@ -93,43 +92,13 @@ class CQLSACGroup:
         self.actor_min = cfg.actor_reduction == "min"
 
     # ----------------------------------------------------------- stacked passes
-    @staticmethod
-    def _stack(mlps: Sequence[torch.nn.Module]) -> Params:
-        """Per layer, ``(weight [C*M, in, out], bias [C*M, 1, out])`` of the ensembles ``mlps`` in order."""
-        return [(torch.cat([lay.weight for lay in per_cell]), torch.cat([lay.bias for lay in per_cell]))
-                for per_cell in zip(*(m.layers for m in mlps))]
-
-    def _run(self, params: Params, x: Tensor, members: int, low: torch.dtype | None = None) -> Tensor:
-        """Stacked MLPs: ``x [C, R, in]`` (the same rows for each cell's ``members``) -> ``[C, members, R, out]``.
-
-        ``low``: the hidden layers in that dtype, the last layer in float32 (as ``VectorizedMLP.forward``).
-        """
-        c, r, d = x.shape
-        # A contiguous copy for any C, so that the matmuls always see one memory layout.
-        x = x.unsqueeze(1).expand(c, members, r, d).contiguous().view(c * members, r, d)
-        if low is not None:
-            x = x.to(low)
-        last = len(params) - 1
-        for i, (w, bias) in enumerate(params):
-            if i == last and w.shape[-1] == 1:
-                # A critic's Q head: a dot product per row, several times faster than a batched
-                # matmul with one output column (which CPU BLAS computes as a slow general case).
-                x = torch.linalg.vecdot(x.float(), w.transpose(1, 2)).unsqueeze(-1) + bias
-            elif i == last:
-                x = torch.baddbmm(bias, x.float(), w)
-            else:
-                if low is not None:
-                    w, bias = w.to(low), bias.to(low)
-                x = torch.relu_(torch.baddbmm(bias, x, w))
-        return x.view(c, members, r, -1)
-
     def _critics(self, params: Params, obs: Tensor, actions: Tensor, low: torch.dtype | None = None) -> Tensor:
         """Every cell's critics: ``obs [C, R, D]``, ``actions [C, R, A]`` -> ``[C, M, R]``."""
-        return self._run(params, torch.cat([obs, actions], dim=-1), self.n_members, low)[..., 0]
+        return stacked_mlp(params, torch.cat([obs, actions], dim=-1), self.n_members, low)[..., 0]
 
     def _actors(self, params: Params, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Every cell's ``(mu, log_std)``, each ``[C, B, A]``, as ``TanhGaussianActor.distribution``."""
-        mu, log_std = self._run(params, obs, 1)[:, 0].split(self.act_dim, dim=-1)
+        mu, log_std = stacked_mlp(params, obs, 1)[:, 0].split(self.act_dim, dim=-1)
         return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def _normal(self, cells: Sequence[int], shape: tuple[int, ...]) -> Tensor:
@@ -150,7 +119,7 @@ class CQLSACGroup:
         The update's ``Q(s, a_data)`` when a cell trains on this batch; UGES's probe reads it too.
         """
         obs, actions = self._inputs(cells, batches)
-        return self._critics(self._stack([self.learners[i].critic.mlp for i in cells]), obs, actions)
+        return self._critics(stack_layers([self.learners[i].critic.mlp for i in cells]), obs, actions)
 
     @torch.no_grad()
     def uncertainty(self, q: Tensor, batches: Sequence[dict[str, Tensor]]) -> list[Uncertainty]:
@@ -195,8 +164,8 @@ class CQLSACGroup:
         c, b_rows = obs.shape[:2]
         per_cell = lambda values: torch.tensor(values, dtype=torch.float32, device=dev)  # noqa: E731
 
-        actor_params = self._stack([lr.actor.mlp for lr in learners])
-        critic_params = self._stack([lr.critic.mlp for lr in learners])
+        actor_params = stack_layers([lr.actor.mlp for lr in learners])
+        critic_params = stack_layers([lr.critic.mlp for lr in learners])
 
         # ---- critic
         with torch.no_grad():
@@ -243,7 +212,7 @@ class CQLSACGroup:
         mu, log_std = self._actors(actor_params, obs)
         a_pi, logp = self._sample(cells, mu, log_std)  # [C, B, A], [C, B]
         temp = torch.stack([lr.log_temp for lr in learners]).exp()  # [C]
-        q_pi = self._critics(self._stack([lr.critic.mlp for lr in learners]), obs, a_pi)  # [C, M, B]
+        q_pi = self._critics(stack_layers([lr.critic.mlp for lr in learners]), obs, a_pi)  # [C, M, B]
         q_pi = q_pi.min(dim=1).values if self.actor_min else q_pi.mean(dim=1)
         actor_loss = (temp.detach().unsqueeze(1) * logp - q_pi).mean(dim=-1)  # [C]
         leaves = [list(lr.actor.parameters()) for lr in learners]
@@ -281,7 +250,7 @@ class CQLSACGroup:
             a_next, logp_next = self._sample(cells, mu_tp1, log_std_tp1)
         else:
             a_next, logp_next = torch.tanh(mu_tp1), None
-        q_next = self._critics(self._stack([lr.target.mlp for lr in learners]), next_obs, a_next)  # [C, M, B]
+        q_next = self._critics(stack_layers([lr.target.mlp for lr in learners]), next_obs, a_next)  # [C, M, B]
         if not self.member_targets:
             q_next = q_next.min(dim=1).values
         if logp_next is not None:
@@ -300,7 +269,7 @@ class CQLSACGroup:
         redo = [i for i, k in enumerate(kept) if not k]
         if not redo:
             return first
-        own = self._critics(self._stack([self.learners[cells[i]].critic.mlp for i in redo]), obs[redo], actions[redo])
+        own = self._critics(stack_layers([self.learners[cells[i]].critic.mlp for i in redo]), obs[redo], actions[redo])
         if len(redo) == len(cells):
             return own
         where = {i: j for j, i in enumerate(redo)}

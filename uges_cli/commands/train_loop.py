@@ -2,15 +2,15 @@
 
 :class:`TrainingRun` is one prepared run (its data, sampler, learner, logs and
 checkpoint writer, made by :func:`uges_cli.commands.train.prepare_run`);
-:func:`train_runs` steps a list of them. Discrete CQL on state vectors always
-trains through :class:`~uges_cli.algos.cql_group.DiscreteCQLGroup`, and CQL-SAC
-at the shapes where its passes are batched through
-:class:`~uges_cli.algos.cql_sac_group.CQLSACGroup`, a single run as a group of
-one, so that a run's files are the same whether it was trained alone (``uges
-train``) or fused with others (``uges run``). Runs in one group may start
-(resume) and end at different steps: a run joins at its first step and drops out
-after its last. Every other learner (images, behaviour cloning, CQL-SAC at
-full scale) trains one run at a time with its own update.
+:func:`train_runs` steps a list of them. Discrete CQL on state vectors
+(:class:`~uges_cli.algos.cql_group.DiscreteCQLGroup`), CQL-SAC at the shapes
+where its passes are batched (:class:`~uges_cli.algos.cql_sac_group.CQLSACGroup`)
+and behaviour cloning (:class:`~uges_cli.algos.bc_group.BCGroup`) always train
+as a group, a single run as a group of one, so that a run's files are the same
+whether it was trained alone (``uges train``) or fused with others (``uges run``).
+Runs in one group may start (resume) and end at different steps: a run joins at
+its first step and drops out after its last. Every other learner (images, CQL-SAC
+at full scale) trains one run at a time with its own update.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from uges_cli.algos import cql_group, cql_sac_group
+from uges_cli.algos import bc_group, cql_group, cql_sac_group
+from uges_cli.algos.bc_group import BCGroup
 from uges_cli.algos.cql_group import DiscreteCQLGroup
 from uges_cli.algos.cql_sac_group import CQLSACGroup
 from uges_cli.rollout.evaluation import evaluate
@@ -145,7 +146,7 @@ class TrainingRun:
 
 
 #: The learners that train in groups, each with the module that groups it (``fusable``, ``fuse_key``).
-GROUPED = (cql_group, cql_sac_group)
+GROUPED = (cql_group, cql_sac_group, bc_group)
 
 
 def _grouping(learner: Any, batch_size: int) -> Any:
@@ -154,7 +155,7 @@ def _grouping(learner: Any, batch_size: int) -> Any:
 
 def trains_in_group(learner: Any, cfg: Any) -> bool:
     """Whether a run with this learner trains through a group (:class:`DiscreteCQLGroup`,
-    :class:`CQLSACGroup`), alone or fused."""
+    :class:`CQLSACGroup`, :class:`BCGroup`), alone or fused."""
     return _grouping(learner, cfg.batch_size) is not None
 
 
@@ -177,9 +178,10 @@ def partition(runs: list[TrainingRun]) -> list[list[TrainingRun]]:
 def _make_group(runs: list[TrainingRun]) -> Any:
     """The group that trains ``runs`` (all of one fuse key); each draws from its own generator."""
     learners, batch = [r.learner for r in runs], runs[0].cfg.batch_size
-    if _grouping(learners[0], batch) is cql_sac_group:
+    how = _grouping(learners[0], batch)
+    if how is cql_sac_group:
         return CQLSACGroup(learners, batch, [r.torch_rng for r in runs])
-    return DiscreteCQLGroup(learners, batch)
+    return BCGroup(learners, batch) if how is bc_group else DiscreteCQLGroup(learners, batch)
 
 
 def train_runs(runs: list[TrainingRun]) -> None:

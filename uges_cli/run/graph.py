@@ -14,9 +14,11 @@ not started: it fails with a line naming that input (a rerun makes both).
 
 With a ``grouping`` (``uges run --fuse N``), a ready task with a group key comes
 out together with other ready tasks of the same key, as one group (cells trained
-as one batched ensemble, :mod:`uges_cli.algos.cql_group`): the highest-priority
-ones, at most N, in groups of equal size over the executor's slots, so that two
-workers get two halves rather than one a full group and the other the rest. The graph records each member's outcome as if it had run alone.
+as one batched ensemble, :mod:`uges_cli.algos.cql_group` and
+:mod:`uges_cli.algos.cql_sac_group`): the highest-priority ones, at most N (or
+the kind's own limit, ``Grouping.limit``), in groups of equal size over the
+executor's slots, so that two workers get two halves rather than one a full
+group and the other the rest. The graph records each member's outcome as if it had run alone.
 """
 
 from __future__ import annotations

@@ -283,16 +283,18 @@ def test_bf16_image_learner_is_deterministic():
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_probed_forward_is_reused_with_identical_training():
+@pytest.mark.parametrize("obs_shape, precision", [((7,), "auto"), ((1, 48, 48), "fp32"), ((1, 48, 48), "bf16")])
+def test_probed_forward_is_reused_with_identical_training(obs_shape, precision):
     """UGES's probe on the batch about to be trained on spares the update its forward pass,
-    and training stays bit-identical (also when the probed candidate is not the batch)."""
-    cfg = DiscreteCQLConfig(n_critics=3, seed=0, target_update_interval=2, **SMALL)
-    plain, probed = DiscreteCQLLearner((7,), 4, cfg), DiscreteCQLLearner((7,), 4, cfg)
+    and training stays bit-identical (also when the probed candidate is not the batch); on images too,
+    where the forward pass is most of a step."""
+    cfg = DiscreteCQLConfig(n_critics=3, seed=0, target_update_interval=2, precision=precision, **SMALL)
+    plain, probed = DiscreteCQLLearner(obs_shape, 4, cfg), DiscreteCQLLearner(obs_shape, 4, cfg)
     calls = []
     probed.critic.register_forward_hook(lambda *_: calls.append(1))
     for step in range(6):
-        batch = random_batch(seed=step)
-        candidate = batch["obs"] if step % 3 else random_batch(seed=100 + step)["obs"]
+        batch = random_batch(obs_shape, seed=step)
+        candidate = batch["obs"] if step % 3 else random_batch(obs_shape, seed=100 + step)["obs"]
         assert torch.equal(probed.probe_q_values(candidate), plain.q_values(candidate))
         calls.clear()
         assert plain.update(batch) == probed.update(batch)

@@ -20,8 +20,10 @@ import os, signal, sys, time
 class DropsIt:
     def __del__(self):
         os.kill(os.getpid(), SIGNUM)
-        t = time.monotonic()
-        while time.monotonic() - t < 0.3:  # the handler runs at one of these instructions
+        # The handler runs at the first backward jump of this loop. A count, not a time: on a busy
+        # machine a time window can pass before the loop jumps back once, and the handler would run
+        # after __del__ instead.
+        for _ in range(1_000_000):
             pass
 """
 
