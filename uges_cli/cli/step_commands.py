@@ -27,6 +27,7 @@ from uges_cli.config import (
     CollectCommand,
     EvalConfig,
     ExportConfig,
+    ExportDatasetConfig,
     InfoConfig,
     MixConfig,
     ReportCommand,
@@ -207,3 +208,23 @@ def export_command(ctx: typer.Context, given: dict) -> None:
     path = export_policy(Path(cfg.target), cfg.format, out=cfg.out, step=cfg.checkpoint, force=cfg.force)
     say(f"exported {cfg.target} as {cfg.format}")
     typer.echo(str(path))
+
+
+@app.command("export-dataset")
+@handle_errors
+@config_command(ExportDatasetConfig, run_dir_param(), order=["dataset"])
+def export_dataset_command(ctx: typer.Context, given: dict, run_dir: Path) -> None:
+    """Write a dataset in another library's format: LeRobot v3.0 (--format lerobot).
+
+    State observations, Discrete or Box actions, rewards (next.reward), ends
+    (next.done, next.success); meta/uges.json keeps the labels, so `uges collect
+    --import OUT --label L` reads it back as it was. Prints the folder on stdout.
+    """
+    from uges_cli.commands.export_dataset import export_dataset
+    from uges_cli.run.run_dir import RunDir
+
+    cfg = ExportDatasetConfig(**given)
+    cfg.validate()
+    res = export_dataset(cfg, RunDir(run_dir) if run_dir.is_dir() else None)
+    say(f"exported {res.episodes} episodes ({res.frames} frames) as {cfg.format}: {', '.join(res.features[:5])}")
+    typer.echo(str(res.path))

@@ -313,6 +313,13 @@ def import_dataset(
     run.prepare_to_write()
     if dest.exists() and not cfg.force:
         raise UgesError(f"dataset {dest} already exists (use --force to replace it, or --name)")
+    from uges_cli.data import lerobot_format
+
+    if lerobot_format.is_lerobot_dir(Path(cfg.source).expanduser()):
+        return _import_lerobot(cfg, run, dest, on_start, on_episode)
+    if cfg.reward is not None:
+        raise UgesError(f"--reward is for LeRobot datasets (a folder with meta/info.json); {cfg.source} is a "
+                        "Minari dataset, whose rewards are its own")
     src = importing.resolve_source(cfg.source)
     reader = src.reader
     if reader.total_episodes == 0:
@@ -355,7 +362,8 @@ def import_dataset(
         dest,
         # Checked at the door: every episode, before it is written (the copy appears only if all pass).
         checked(importing.cast_episodes(
-                    importing.relabelled_episodes(reader, cfg.label, rule, tally=tally, on_episode=count),
+                    _with_operator(importing.relabelled_episodes(reader, cfg.label, rule, tally=tally,
+                                                                 on_episode=count), cfg.operator),
                     obs_space, act_space, cast),
                 obs_space, act_space, f"dataset {cfg.source}"),
         observation_space=obs_space,
@@ -386,3 +394,101 @@ def import_dataset(
         success_decided_by=tally.to_dict(),
     )
     return CollectResult(dest, digest, stats, seconds)
+
+
+def _with_operator(episodes: Iterator[Any], operator: str | None) -> Iterator[Any]:
+    """``episodes`` with ``operator`` as their operator label (``--operator``), else as they are."""
+    for ep in episodes:
+        if operator is not None:
+            ep.extra = {**(ep.extra or {}), "operator": operator}
+        yield ep
+
+
+def _import_lerobot(
+    cfg: ImportConfig,
+    run: RunDir,
+    dest: Path,
+    on_start: Callable[[int], None] | None,
+    on_episode: Callable[[int, int, int], None] | None,
+) -> CollectResult:
+    """``import_dataset`` of a LeRobot v3 folder (:mod:`uges_cli.data.lerobot_format`).
+
+    The spaces are the env's (``cfg.env``), else the ones uges recorded when it
+    exported the dataset, else unbounded Boxes of the frames' shapes; rewards are
+    ``next.reward``, or ``cfg.reward``'s rule (one of them is required).
+    """
+    from uges_cli.data import importing
+    from uges_cli.data import lerobot_format as lr
+
+    path = Path(cfg.source).expanduser()
+    src = lr.open_lerobot(path)
+    if not src.has(lr.REWARD) and cfg.reward is None:
+        raise UgesError(f"{path} has no rewards (no next.reward feature): say what they are with --reward "
+                        f"success-at-end ({lr.REWARD_RULES['success-at-end']}) or --reward zero")
+    env_spec = src.recorded_env_spec()
+    if cfg.env is not None or cfg.env_options:
+        env = make_env(cfg.env or (env_spec.id if env_spec is not None else "uges/Monolith-v0"), **cfg.env_options)
+        try:
+            obs_space, act_space, env_spec = env.observation_space, env.action_space, env.spec
+        finally:
+            env.close()
+        env_from = "--env"
+    elif (recorded := src.recorded_spaces()) is not None:
+        (obs_space, act_space), env_from = recorded, "the spaces uges recorded in meta/uges.json"
+    else:
+        (obs_space, act_space), env_from = lr.data_spaces(src), "none (unbounded spaces of the frames' shapes)"
+    env_id = env_spec.id if env_spec is not None else None
+    refs = reference_scores(env_id) if env_id else None
+    origin = relativize({**src.describe(), "ref": cfg.source, "env_checked_against": env_from,
+                         **({"reward_rule": f"{cfg.reward}: {lr.REWARD_RULES[cfg.reward]}"} if cfg.reward else {})},
+                        run.path)
+    notes = [] if src.sidecar is not None else [
+        "the observation after each episode's last frame is not in a LeRobot dataset: it repeats the last one"]
+    if src.ignored:
+        notes.append(f"left out (uges imports state observations): {', '.join(src.ignored)}")
+    if on_start is not None:
+        on_start(src.total_episodes)
+    tally = importing.SuccessTally()
+    count = _EpisodeCounter(on_episode)
+    episodes = lr.lerobot_episodes(src, obs_space, act_space, label=cfg.label, operator=cfg.operator,
+                                   reward_rule=cfg.reward, success_return=cfg.success_return, tally=tally,
+                                   on_episode=count)
+    description = (f"LeRobot dataset {src.dataset_id} ({src.info.get('codebase_version')}, "
+                   f"{src.info.get('fps')} fps) imported by uges from {cfg.source}, every episode labelled "
+                   f"source={cfg.label}" + (f", operator={cfg.operator}" if cfg.operator else "") + ".")
+    t0 = time.perf_counter()
+    digest, stats = write_dataset(
+        dest,
+        checked(episodes, obs_space, act_space, f"dataset {cfg.source}"),
+        observation_space=obs_space,
+        action_space=act_space,
+        env_spec=env_spec,
+        algorithm_name=cfg.label,
+        description=description,
+        author=cfg.author or cfg.operator or default_author(),
+        ref_min_score=refs.min_score if refs else None,
+        ref_max_score=refs.max_score if refs else None,
+        uges_metadata={
+            "source_policy": cfg.label,
+            "imported_from": origin,
+            "success_rule": "uges label (meta/uges.json), else next.success at the last frame, else "
+                            + ("every episode (--reward success-at-end)" if cfg.reward == "success-at-end" else
+                               f"return >= {cfg.success_return:g}" if cfg.success_return is not None else
+                               "not defined"),
+            "env_options": dict(env_spec.kwargs) if env_spec is not None else {},
+            "reference_scores": refs.describe() if refs else None,
+            **({"operator": cfg.operator} if cfg.operator else {}),
+        },
+        force=cfg.force,
+        dataset_id=run.dataset_id_of(dest),
+    )
+    seconds = time.perf_counter() - t0
+    run.record(
+        "collect",
+        config={"import": asdict(cfg)},
+        inputs={"imported_from": origin},
+        outputs={"dataset": str(dest.relative_to(run.path)), "content_hash": digest},
+        stats=stats.to_dict(),
+        success_decided_by=tally.to_dict(),
+    )
+    return CollectResult(dest, digest, stats, seconds, notes)

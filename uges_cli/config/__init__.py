@@ -7,11 +7,11 @@ this package loads neither torch nor the commands.
 
 from uges_cli.config.collect import CollectCommand, CollectConfig, ImportConfig
 from uges_cli.config.eval import EvalConfig
-from uges_cli.config.export import ExportConfig
+from uges_cli.config.export import ExportConfig, ExportDatasetConfig
 from uges_cli.config.info import InfoConfig
 from uges_cli.config.mix import MixConfig
 from uges_cli.config.report import ReportCommand, ReportOptions
 from uges_cli.config.train import TrainConfig
 
-__all__ = ["CollectCommand", "CollectConfig", "ImportConfig", "EvalConfig", "ExportConfig", "InfoConfig", "MixConfig",
+__all__ = ["CollectCommand", "CollectConfig", "ImportConfig", "EvalConfig", "ExportConfig", "ExportDatasetConfig", "InfoConfig", "MixConfig",
            "ReportCommand", "ReportOptions", "TrainConfig"]

@@ -124,7 +124,8 @@ class CollectConfig:
     author: str | None = option(None, help="Recorded in the dataset \\[default: your login; --import: the "
                                 "source's author].")
     operator: str | None = for_policy(
-        "human", "who drives; stored with every episode and as the dataset's author \\[default: your login].")
+        "human", "who drives; stored with every episode and as the dataset's author \\[default: your login]. "
+        "With --import: the operator label of every imported episode.")
     window_scale: float = for_policy("human", "size of the window's views, 1 = 256 pixels \\[default: 1].", 1.0,
                                      interval=(0, 4, "(]"))
     target: float | None = for_policy(
@@ -365,6 +366,9 @@ class ImportConfig:
         success_return: an episode succeeds when its return reaches this
             (otherwise see :mod:`uges_cli.data.importing`).
         author: recorded in the copy; default the source's author, else the login name.
+        operator: the ``operator`` label of every imported episode (default: the source's own, if any).
+        reward: a LeRobot dataset's rewards, by a rule of
+            :data:`uges_cli.data.lerobot_format.REWARD_RULES` (needed where it has no ``next.reward``).
     """
 
     source: str
@@ -375,6 +379,8 @@ class ImportConfig:
     force: bool = False
     success_return: float | None = None
     author: str | None = None
+    operator: str | None = None
+    reward: str | None = None
 
     def validate(self) -> None:
         """Raise UsageError on bad options."""
@@ -384,6 +390,13 @@ class ImportConfig:
             raise UsageError(
                 f"--label must be a word of letters, digits, '-' or '_' (e.g. human, soa), got {self.label!r}"
             )
+        if self.operator is not None and not self.operator.strip():
+            raise UsageError("--operator must not be empty")
+        if self.reward is not None:
+            from uges_cli.data.lerobot_format import REWARD_RULES
+
+            if self.reward not in REWARD_RULES:
+                raise UsageError(f"--reward must be one of {', '.join(REWARD_RULES)}, got {self.reward!r}")
         check_env_options(self.env_options)
         check_dataset_name(self.name)
         check_bounds(self)
@@ -397,15 +410,19 @@ class CollectCommand(CollectConfig):
     image_size: int | None = option(None, help="Monolith camera image side in pixels \\[default: 48].",
                                     interval=(1, MAX_IMAGE_SIZE, "[]"))
     import_source: str | None = option(
-        None, flag="--import", help="Import this Minari dataset instead of collecting: a dataset folder, or an id "
-        "under MINARI_DATASETS_PATH (else ~/.minari/datasets). Nothing is downloaded.")
+        None, flag="--import", help="Import this dataset instead of collecting: a Minari dataset folder or an id "
+        "under MINARI_DATASETS_PATH (else ~/.minari/datasets), or a LeRobot v3 dataset folder (state "
+        "observations). Nothing is downloaded.")
     label: str | None = option(None, help="With --import: the source label every episode gets (human, soa, ...).")
+    reward: str | None = option(
+        None, help="With --import of a LeRobot dataset without next.reward: success-at-end (1 at the last frame "
+        "of each successful episode, every episode unless next.success says otherwise) | zero.")
 
 
 #: The order ``uges collect --help`` lists the options in (``run_dir`` is the command's own).
 CLI_ORDER = ["env", "policy", "episodes", "successful", "max_episodes", "seed", "obs", "image_size", "name",
              "success_return", "author", "operator", "window_scale", "hold", "human_model", "operators",
-             "import_source", "label", "target", "agent", "agent_steps", "optimal", "agent_name", "device", "force",
+             "import_source", "label", "reward", "target", "agent", "agent_steps", "optimal", "agent_name", "device", "force",
              "run_dir"]
 
 
@@ -423,11 +440,14 @@ def collect_config(given: dict[str, Any]) -> CollectConfig | ImportConfig:
     given = dict(given)
     obs, image_size = given.pop("obs", None), given.pop("image_size", None)
     import_source, label = given.pop("import_source", None), given.pop("label", None)
+    reward = given.pop("reward", None)
     env_options = {**given.pop("env_options", {}),
                    **{k: v for k, v in (("obs", obs), ("image_size", image_size)) if v is not None}}
     if import_source is None:
         if label is not None:
             raise UsageError("--label is for --import (collected episodes are labelled with their policy)")
+        if reward is not None:
+            raise UsageError("--reward is for --import of a LeRobot dataset (collected episodes have the env's rewards)")
         return CollectConfig(env_options=env_options, **given)
     from uges_cli.config.schema import flag_of
 
@@ -437,4 +457,4 @@ def collect_config(given: dict[str, Any]) -> CollectConfig | ImportConfig:
         raise UsageError(f"{', '.join(not_for_import)}: not with --import (it copies every episode of the dataset)")
     if label is None:
         raise UsageError("--import needs --label, the source label of its episodes (e.g. human or soa)")
-    return ImportConfig(source=import_source, label=label, env_options=env_options, **given)
+    return ImportConfig(source=import_source, label=label, env_options=env_options, reward=reward, **given)

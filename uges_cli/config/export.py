@@ -31,3 +31,34 @@ class ExportConfig:
     def validate(self) -> None:
         """Raise UsageError on bad values (the format and the checkpoint itself: export_policy)."""
         check_bounds(self)
+
+
+#: Dataset formats ``uges export-dataset --format`` writes.
+DATASET_FORMATS = ("lerobot",)
+
+
+@dataclass
+class ExportDatasetConfig:
+    """Options of ``uges export-dataset`` (each field's help says what it is)."""
+
+    dataset: str = option(argument=True, help="The dataset: its name in --run-dir, its id, or a path.")
+    format: str = option("lerobot", help="lerobot (the LeRobot v3.0 layout: parquet frames, meta/info.json, "
+                         "stats, tasks, episodes) \\[default: lerobot].")
+    out: str | None = option(None, cli_type=Path, help="The folder to write (required; it must not exist "
+                             "unless --force).")
+    fps: int | None = option(None, help="Frames per second of the timestamps \\[default: the env's render_fps, "
+                             "else 10].", positive=True, maximum=10_000)
+    task: str | None = option(None, help="The task string of every episode \\[default: the env id].")
+    force: bool = option(False, help="Replace an existing output folder.")
+
+    def validate(self) -> None:
+        """Raise UsageError on bad values."""
+        from uges_cli.errors import UsageError
+
+        if self.out is None:
+            raise UsageError("--out DIR is required: the folder to write the dataset to")
+        if self.format not in DATASET_FORMATS:
+            raise UsageError(f"--format must be one of {', '.join(DATASET_FORMATS)}, got {self.format!r}")
+        if self.task is not None and not self.task.strip():
+            raise UsageError("--task must not be empty")
+        check_bounds(self)
