@@ -12,8 +12,9 @@ import uges_cli  # noqa: F401  (registers uges/Monolith-v0)
 from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_write import write_dataset
 
-#: The d3rlpy bridge's real mix (``mix_run``), shared by tests/unit/data and tests/d3rlpy.
-pytest_plugins = ["d3rlpy_fixtures"]
+#: The d3rlpy bridge's real mix (``mix_run``), shared by tests/unit/data and tests/d3rlpy; the LeRobot
+#: export of a labelled run (``exported``), shared by tests/cli and tests/lerobot.
+pytest_plugins = ["d3rlpy_fixtures", "lerobot_fixtures"]
 
 
 def make_episode(rng, length, obs_shape=(7,), source="scripted", success=True, terminated=True,
