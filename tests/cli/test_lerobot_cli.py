@@ -7,11 +7,14 @@ Here with pyarrow only; tests/lerobot loads the same folders with the ``lerobot`
 import json
 import shutil
 
+import gymnasium as gym
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import write_synthetic
 from lerobot_fixtures import same_episodes, strip_feature, uges
 
+from uges_cli.data.episodes import Episode
 from uges_cli.data.minari_read import open_dataset
 
 
@@ -166,3 +169,38 @@ def test_export_refuses_what_it_cannot_write(labelled_run, exported, tmp_path):
     r = uges("export-dataset", "random", "--out", tmp_path / "img", "--run-dir", rd)
     assert r.exit_code == 1 and "1-D state observations" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "img").exists()
+
+
+def test_box_actions_and_float64_states_round_trip(tmp_path):
+    """HalfCheetah-v5: float64 observations, 6 float32 actions, truncated episodes, success not defined."""
+    env = gym.make("HalfCheetah-v5")
+    rng = np.random.default_rng(0)
+    eps = []
+    for T in (5, 3):
+        truncs = np.zeros(T, bool)
+        truncs[-1] = True
+        eps.append(Episode(rng.normal(size=(T + 1, 17)), rng.uniform(-1, 1, (T, 6)).astype(np.float32),
+                           rng.normal(size=T), np.zeros(T, bool), truncs, "soa", None, seed=T))
+    src = tmp_path / "cheetah-v0"
+    write_synthetic(src, eps, obs_space=env.observation_space, env_id="HalfCheetah-v5")
+    env.close()
+    out = tmp_path / "cheetah-lerobot"
+    r = uges("export-dataset", src, "--out", out, "--fps", "20")
+    assert r.exit_code == 0, r.output
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["fps"] == 20 and info["features"]["observation.state"]["dtype"] == "float64"
+    assert info["features"]["action"] == {"dtype": "float32", "shape": [6], "names": None}
+    r = uges("collect", "--import", out, "--label", "soa", "--operator", "bot", "--run-dir", tmp_path / "run")
+    assert r.exit_code == 0, r.output
+    back = episodes(tmp_path / "run" / "datasets" / "soa-v0")
+    same_episodes(eps, back)
+    assert all(b.success is None and b.truncations[-1] and not b.terminations.any() for b in back)
+    assert [b.extra["operator"] for b in back] == ["bot", "bot"] and [b.seed for b in back] == [5, 3]
+    assert open_dataset(tmp_path / "run" / "datasets" / "soa-v0").env_id == "HalfCheetah-v5"
+
+
+def test_operator_labels_a_minari_import_too(labelled_run, tmp_path):
+    r = uges("collect", "--import", labelled_run / "datasets" / "ops-v0", "--label", "human", "--operator", "bob",
+             "--run-dir", tmp_path / "run")
+    assert r.exit_code == 0, r.output
+    assert {e.extra["operator"] for e in episodes(tmp_path / "run" / "datasets" / "human-v0")} == {"bob"}

@@ -17,7 +17,15 @@ from option_cases import bounded, number_kind
 from typer.testing import CliRunner
 
 from uges_cli.cli import app
-from uges_cli.config import CollectCommand, EvalConfig, ExportConfig, MixConfig, ReportCommand, TrainConfig
+from uges_cli.config import (
+    CollectCommand,
+    EvalConfig,
+    ExportConfig,
+    ExportDatasetConfig,
+    MixConfig,
+    ReportCommand,
+    TrainConfig,
+)
 from uges_cli.config.schema import flag_of, meta_of
 
 SMOKE = Path(__file__).resolve().parents[2] / "recipes" / "smoke.toml"
@@ -25,9 +33,9 @@ HUGE = str(10**12)
 runner = CliRunner()
 #: What each command needs to reach its checks (its required arguments).
 BASE = {"collect": [], "mix": ["--soa", "a", "--expert", "b"], "train": [], "eval": ["x.pt"], "report": ["x"],
-        "export": ["x"], "run": [str(SMOKE)], "demo": [], "info": ["x"]}
+        "export": ["x"], "run": [str(SMOKE)], "demo": [], "info": ["x"], "export-dataset": ["x", "--out", "y"]}
 CONFIGS = {"collect": CollectCommand, "mix": MixConfig, "train": TrainConfig, "eval": EvalConfig,
-           "report": ReportCommand, "export": ExportConfig}
+           "report": ReportCommand, "export": ExportConfig, "export-dataset": ExportDatasetConfig}
 
 
 def _is_int(p) -> bool:
@@ -53,7 +61,8 @@ def _int_options():
 
 
 def _invoke(tmp_path, command, *args):
-    run_dir = ["--run-dir", str(tmp_path / "run")] if command in ("collect", "mix", "train", "run", "demo") else []
+    run_dir = ["--run-dir", str(tmp_path / "run")] if command in ("collect", "mix", "train", "run", "demo",
+                                                                          "export-dataset") else []
     return runner.invoke(app, [command, *BASE[command], *map(str, args), *run_dir])
 
 

@@ -214,9 +214,9 @@ def export_command(ctx: typer.Context, given: dict) -> None:
 @handle_errors
 @config_command(ExportDatasetConfig, run_dir_param(), order=["dataset"])
 def export_dataset_command(ctx: typer.Context, given: dict, run_dir: Path) -> None:
-    """Write a dataset in another library's format: LeRobot v3.0 (--format lerobot).
+    """Write a dataset as a LeRobot v3.0 folder (lerobot loads it).
 
-    State observations, Discrete or Box actions, rewards (next.reward), ends
+    --format lerobot: state observations, Discrete or Box actions, rewards (next.reward), ends
     (next.done, next.success); meta/uges.json keeps the labels, so `uges collect
     --import OUT --label L` reads it back as it was. Prints the folder on stdout.
     """

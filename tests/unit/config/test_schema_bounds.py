@@ -20,6 +20,7 @@ from uges_cli.config import (
     CollectConfig,
     EvalConfig,
     ExportConfig,
+    ExportDatasetConfig,
     MixConfig,
     ReportOptions,
     TrainConfig,
@@ -31,7 +32,7 @@ from uges_cli.sampling import SAMPLERS as ALL_SAMPLERS
 
 SMOKE = Path(__file__).resolve().parents[3] / "recipes" / "smoke.toml"
 CLASSES = [CollectConfig, CollectCommand, MixConfig, TrainConfig, EvalConfig, ReportOptions, ExportConfig,
-           EvalSection, TrainMatrix]
+           ExportDatasetConfig, EvalSection, TrainMatrix]
 HUGE = 10**12
 
 
