@@ -108,6 +108,10 @@ def test_a_lerobot_dataset_round_trips_through_uges(made_by_lerobot, tmp_path):
                 "timestamp"):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     assert ta == tb
+    for key in ("observation.state", "action", "next.reward"):  # uges' statistics are lerobot's (quantiles aside)
+        for stat in ("min", "max", "mean", "std", "count"):
+            np.testing.assert_allclose(back.meta.stats[key][stat], original.meta.stats[key][stat], rtol=1e-5,
+                                       err_msg=f"{key} {stat}")
 
 
 def test_a_lerobot_dataset_without_rewards_needs_a_rule(tmp_path):
