@@ -204,3 +204,20 @@ def test_operator_labels_a_minari_import_too(labelled_run, tmp_path):
              "--run-dir", tmp_path / "run")
     assert r.exit_code == 0, r.output
     assert {e.extra["operator"] for e in episodes(tmp_path / "run" / "datasets" / "human-v0")} == {"bob"}
+
+
+def test_a_one_dimensional_box_action_keeps_its_shape(tmp_path):
+    """A Box action of shape (1,) is a plain column in the parquet (LeRobot's shape-(1,) feature): read back as (T, 1)."""
+    from uges_cli.data.lerobot_format import open_lerobot, write_lerobot
+
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+    act_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+    rng = np.random.default_rng(2)
+    eps = [Episode(rng.normal(size=(5, 3)).astype(np.float32), rng.uniform(-2, 2, (4, 1)).astype(np.float32),
+                   np.ones(4), np.r_[False, False, False, True], np.zeros(4, bool), "soa", True)]
+    write_lerobot(tmp_path / "p", eps, observation_space=obs_space, action_space=act_space, fps=10, task="t",
+                  env_spec=None, source={})
+    schema = pq.read_table(tmp_path / "p" / "data" / "chunk-000" / "file-000.parquet").schema
+    assert schema.field("action").type == "float"
+    src = open_lerobot(tmp_path / "p")
+    np.testing.assert_array_equal(src.episodes[0]["action"], eps[0].actions)

@@ -205,6 +205,8 @@ def open_lerobot(path: Path) -> LeRobotSource:
         raise UgesError(f"{path}: cannot read its frames ({type(exc).__name__}: {exc})") from None
     try:
         cols = {k: _column(pa, table, k) for k in wanted}
+        for key in (STATE, ACTION):  # a shape-(1,) feature is a plain column: one value per frame
+            cols[key] = cols[key].reshape(len(cols[key]), *[int(d) for d in feats[key]["shape"]])
     except (UgesError, ValueError) as exc:
         raise UgesError(f"{path}: cannot read its frames ({exc})") from None
     ep_index, frame_index = cols.pop("episode_index").astype(np.int64), cols.pop("frame_index").astype(np.int64)
