@@ -207,7 +207,7 @@ def test_operator_labels_a_minari_import_too(labelled_run, tmp_path):
 
 
 def test_a_one_dimensional_box_action_keeps_its_shape(tmp_path):
-    """A Box action of shape (1,) is a plain column in the parquet (LeRobot's shape-(1,) feature): read back as (T, 1)."""
+    """A Box action of shape (1,) is a plain parquet column (a shape-(1,) LeRobot feature): read back as (T, 1)."""
     from uges_cli.data.lerobot_format import open_lerobot, write_lerobot
 
     obs_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
