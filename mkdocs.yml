@@ -46,6 +46,7 @@ nav:
   - Datasets: datasets.md
   - Environments: environments.md
   - Training with d3rlpy: d3rlpy.md
+  - LeRobot datasets: lerobot.md
   - CLI reference: cli.md
   - Architecture: architecture.md
   - Development: development.md

@@ -11,7 +11,8 @@ as a reader following that page would. An HTML comment on the line just before a
 * ``<!-- readme-test: skip REASON -->``: not run; REASON says why, one of
   ``long`` (minutes of CPU or more), ``display`` (a window), ``install`` (makes a
   virtual environment), ``download`` (needs data from the network), ``gpu``,
-  ``cluster``, ``not a command`` (e.g. a folder layout);
+  ``cluster``, ``not a command`` (e.g. a folder layout), ``lerobot`` (needs the ``lerobot``
+  library: ``tests/lerobot/test_docs_page.py`` runs that page, every snippet, in its venv);
 * ``<!-- readme-test: setup COMMAND -->``: COMMAND runs first, hidden from the reader
   (e.g. a small collection that makes the run a snippet reads); several allowed.
 
@@ -25,124 +26,20 @@ Anything else runs and must exit 0.
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
-README = ROOT / "README.md"
-#: README.md, recipes/README.md (included by docs/recipes.md), then the site's pages.
-DOCUMENTS = [README, ROOT / "recipes" / "README.md",
-             *sorted(p for p in (ROOT / "docs").rglob("*.md") if "hooks" not in p.relative_to(ROOT / "docs").parts)]
-SKIP_REASONS = ("long", "display", "install", "download", "gpu", "cluster", "not a command")
-#: The classification of a kept report's own ``uges report`` command (see the module's docstring).
-REPORT_REASON = "report (the command that made this kept report; it reads the run directory, which is not kept)"
-_MARK = re.compile(r"^<!--\s*readme-test:\s*(skip|setup)\s*(.*?)\s*-->\s*$")
-_FENCE = re.compile(r"^```\s*(\w*)\s*$")
-
-
-@dataclass
-class Snippet:
-    """One runnable block of a document."""
-
-    line: int  # 1-based line of its first code line
-    kind: str  # "python" or "shell"
-    code: str
-    skip: str | None = None
-    setup: list[str] = field(default_factory=list)
-    doc: str = "README.md"  # the document, relative to the repository root
-
-    def __str__(self) -> str:
-        return f"{self.doc}:{self.line} ({self.kind})"
-
-
-def extract(text: str, doc: str = "README.md") -> list[Snippet]:
-    """The snippets of a markdown text, with the markers just above each."""
-    lines = text.splitlines()
-    out: list[Snippet] = []
-    marks: list[tuple[str, str]] = []
-    i = 0
-
-    def take_marks(snippet: Snippet) -> None:
-        for what, arg in marks:
-            if what == "skip":
-                reason = arg.split("(")[0].strip()
-                assert reason in SKIP_REASONS, f"{doc}: unknown skip reason {arg!r} (known: {SKIP_REASONS})"
-                snippet.skip = arg
-            else:
-                snippet.setup.append(arg)
-        marks.clear()
-
-    while i < len(lines):
-        line = lines[i]
-        mark = _MARK.match(line)
-        if mark:
-            marks.append((mark.group(1), mark.group(2)))
-            i += 1
-            continue
-        fence = _FENCE.match(line)
-        if fence:
-            lang = fence.group(1).lower()
-            j = i + 1
-            while j < len(lines) and not lines[j].startswith("```"):
-                j += 1
-            if lang in ("python", "py", "bash", "sh", "shell", "console"):
-                snippet = Snippet(i + 2, "python" if lang in ("python", "py") else "shell", "\n".join(lines[i + 1 : j]), doc=doc)
-                take_marks(snippet)
-                out.append(snippet)
-            else:
-                marks.clear()
-            i = j + 1
-            continue
-        prev_blank = i == 0 or not lines[i - 1].strip() or _MARK.match(lines[i - 1])
-        if line.startswith("    ") and line.strip() and prev_blank and not _in_list(lines, i):
-            j = i
-            while j < len(lines) and (lines[j].startswith("    ") or not lines[j].strip()):
-                j += 1
-            body = [ln[4:] for ln in lines[i:j]]
-            while body and not body[-1].strip():
-                body.pop()
-            snippet = Snippet(i + 1, "shell", "\n".join(body), doc=doc)
-            take_marks(snippet)
-            out.append(snippet)
-            i = j
-            continue
-        if line.strip():
-            marks.clear()  # a marker belongs to the snippet right after it
-        i += 1
-    return out
-
-
-def _in_list(lines: list[str], i: int) -> bool:
-    """Whether line ``i`` continues a list item (indented text under ``- ...``), not a code block."""
-    k = i - 1
-    while k >= 0 and (not lines[k].strip() or _MARK.match(lines[k])):
-        k -= 1
-    return k >= 0 and bool(re.match(r"^\s*([-*+]|\d+\.)\s", lines[k])) and not lines[k].startswith("    ")
-
-
-def _is_report_summary(path: Path) -> bool:
-    """A kept report's summary.md, written by ``uges report`` (docs/results/NAME/summary.md)."""
-    rel = path.relative_to(ROOT).parts
-    return rel[:2] == ("docs", "results") and len(rel) == 4 and rel[3] == "summary.md"
-
-
-def document_snippets(path: Path) -> list[Snippet]:
-    """The snippets of one document; a kept report's ``uges report`` command is classified ``report``."""
-    doc = path.relative_to(ROOT).as_posix()
-    snippets = extract(path.read_text(encoding="utf-8"), doc)
-    if _is_report_summary(path):
-        for s in snippets:
-            assert s.kind == "shell" and s.code.startswith("uges report ") and "\n" not in s.code, (
-                f"{s}: a report summary shows only the `uges report` command that made it, not:\n{s.code}")
-            s.skip = REPORT_REASON
-    return snippets
-
+from doc_snippets import (
+    DOCUMENTS,
+    REPORT_REASON,
+    ROOT,
+    SKIP_REASONS,
+    document_snippets,
+    extract,
+    run_snippet,
+    snippet_env,
+)
 
 SNIPPETS = [s for path in DOCUMENTS for s in document_snippets(path)]
 
@@ -165,9 +62,7 @@ def test_extraction_finds_the_readme_snippets():
 @pytest.fixture(scope="module")
 def scratch(tmp_path_factory):
     """One folder per document for its snippets, in order, with recipes/ beside them, and a clean environment."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("MINARI_", "UGES_"))}
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    env["MUJOCO_GL"] = env.get("MUJOCO_GL", "egl")
+    env = snippet_env()
     folders: dict[str, Path] = {}
 
     def folder(doc: str) -> tuple[Path, dict[str, str]]:
@@ -198,13 +93,4 @@ def test_snippets_that_are_not_run_say_why():
 @pytest.mark.parametrize("snippet", RUNNABLE, ids=str)
 def test_snippet_runs_as_printed(snippet, scratch):
     work, env = scratch(snippet.doc)
-    for command in snippet.setup:
-        r = subprocess.run(["bash", "-euo", "pipefail", "-c", command], cwd=work, env=env, capture_output=True,
-                           text=True, timeout=300)
-        assert r.returncode == 0, f"{snippet}: setup {command!r} failed:\n{r.stderr[-2000:]}"
-    if snippet.kind == "python":
-        cmd = [sys.executable, "-c", snippet.code]
-    else:
-        cmd = ["bash", "-euo", "pipefail", "-c", snippet.code]
-    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, f"{snippet} failed as printed:\n{snippet.code}\n--- stderr:\n{r.stderr[-3000:]}"
+    run_snippet(snippet, work, env)
