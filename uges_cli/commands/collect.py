@@ -385,6 +385,12 @@ def import_dataset(
         dataset_id=run.dataset_id_of(dest),
     )
     seconds = time.perf_counter() - t0
+    _record_import(run, cfg, origin, dest, digest, stats, tally)
+    return CollectResult(dest, digest, stats, seconds)
+
+
+def _record_import(run: RunDir, cfg: Any, origin: str, dest: Path, digest: str, stats: Any, tally: Any) -> None:
+    """The manifest entry of an import (Minari or LeRobot)."""
     run.record(
         "collect",
         config={"import": asdict(cfg)},
@@ -393,7 +399,6 @@ def import_dataset(
         stats=stats.to_dict(),
         success_decided_by=tally.to_dict(),
     )
-    return CollectResult(dest, digest, stats, seconds)
 
 
 def _with_operator(episodes: Iterator[Any], operator: str | None) -> Iterator[Any]:
@@ -483,12 +488,5 @@ def _import_lerobot(
         dataset_id=run.dataset_id_of(dest),
     )
     seconds = time.perf_counter() - t0
-    run.record(
-        "collect",
-        config={"import": asdict(cfg)},
-        inputs={"imported_from": origin},
-        outputs={"dataset": str(dest.relative_to(run.path)), "content_hash": digest},
-        stats=stats.to_dict(),
-        success_decided_by=tally.to_dict(),
-    )
+    _record_import(run, cfg, origin, dest, digest, stats, tally)
     return CollectResult(dest, digest, stats, seconds, notes)
