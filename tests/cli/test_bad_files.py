@@ -261,7 +261,8 @@ def _wrong_value(kinds) -> object:
 def _declared(kind: str) -> dict:
     from dataclasses import fields
 
-    from uges_cli.config.train import TrainConfig, _json_types
+    from uges_cli.config.saved_runs import _json_types
+    from uges_cli.config.train import TrainConfig
     from uges_cli.data.minari_read import METADATA_FIELDS
     from uges_cli.rollout.evaluation import EVAL_RESULT_FIELDS
 

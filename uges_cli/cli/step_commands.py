@@ -136,7 +136,7 @@ def train(ctx: typer.Context, given: dict, train_run: Optional[str], threads: in
     training run's folder on stdout.
     """
     from uges_cli.commands.train import train as run_train
-    from uges_cli.config.train import resume_hint, train_config
+    from uges_cli.config.saved_runs import resume_hint, train_config
     from uges_cli.run.run_dir import RunDir
 
     check_threads(threads)  # at the door, before a resumed run's config is read

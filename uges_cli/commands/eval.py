@@ -124,7 +124,7 @@ def load_policy(path: Path, device: str = "cpu", expect_env: str | None = None):
 
     hint = "evaluate another checkpoint, or train that run again with --force"
     state = load_checkpoint(path, required=("config", "step", "learner"), map_location=device, hint=hint)
-    from uges_cli.config.train import checkpoint_config
+    from uges_cli.config.saved_runs import checkpoint_config
 
     saved = checkpoint_config(state, path, hint)  # a torch file with uges' keys, but not their values: refused
     step = int(state["step"])

@@ -156,7 +156,8 @@ def load_policy_module(path: Path) -> LoadedPolicy:
         UgesError: unreadable checkpoint, one without an env, or one that does not fit its env.
     """
     from uges_cli.algos.factory import algo_for, make_learner
-    from uges_cli.config.train import TrainConfig, checkpoint_config
+    from uges_cli.config.saved_runs import checkpoint_config
+    from uges_cli.config.train import TrainConfig
     from uges_cli.envs.make import make_env
     from uges_cli.storage.checkpoints import load_checkpoint
 

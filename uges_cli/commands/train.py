@@ -49,7 +49,8 @@ from uges_cli.commands.train_loop import (
     train_runs,
     trains_in_group,
 )
-from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults, checkpoint_config
+from uges_cli.config.saved_runs import checkpoint_config
+from uges_cli.config.train import ALGOS, TrainConfig, algo_defaults
 from uges_cli.data.env_fit import check_dataset_fits_env
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.replay import ReplayData

@@ -74,7 +74,7 @@ def _dataset_meta(cfg: dict[str, Any], train_dir: Path) -> dict[str, Any]:
 
 def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     """One training run as a :class:`RunRecord`, and its dataset's ``ref_max_score`` (or None)."""
-    from uges_cli.config.train import read_training_config
+    from uges_cli.config.saved_runs import read_training_config
 
     cfg = read_training_config(train_dir / "config.json")  # a JSON object of the right types, or one line
     if not cfg.get("env_id"):

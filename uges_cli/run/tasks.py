@@ -35,7 +35,7 @@ from uges_cli.commands.eval import (
 )
 from uges_cli.commands.train import TrainConfig, train_group
 from uges_cli.config.collect import recorded_collect_config
-from uges_cli.config.train import read_training_config
+from uges_cli.config.saved_runs import read_training_config
 from uges_cli.data.minari_ids import dataset_id_for
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.report.metrics_log import read_metrics
