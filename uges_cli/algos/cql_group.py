@@ -36,6 +36,7 @@ from uges_cli.algos.qrdqn import (
     q_values,
     qr_targets,
 )
+from uges_cli.nets.stacked import Params, stack_layers
 from uges_cli.sampling import Uncertainty
 
 __all__ = ["DiscreteCQLGroup", "MAX_GROUP", "fusable", "fuse_key"]
@@ -85,18 +86,16 @@ class DiscreteCQLGroup:
         self.tau_hat = first.tau_hat
         self.conservative = first.config.alpha > 0
         self.double_q = bool(first.config.double_q)
-        self._target_stack: list[tuple[Tensor, Tensor]] | None = None
+        self._target_stack: Params | None = None
         self._target_of: tuple[int, ...] = ()
 
     # ----------------------------------------------------------- stacked passes
     @staticmethod
-    def _stack(critics: Sequence[torch.nn.Module]) -> list[tuple[Tensor, Tensor]]:
+    def _stack(critics: Sequence[torch.nn.Module]) -> Params:
         """Per layer, ``(weight [C*M, in, out], bias [C*M, 1, out])`` of ``critics`` in order."""
-        layers = zip(*(c.mlp.layers for c in critics))
-        return [(torch.cat([lay.weight for lay in per_cell]), torch.cat([lay.bias for lay in per_cell]))
-                for per_cell in layers]
+        return stack_layers([c.mlp for c in critics])
 
-    def _run(self, params: list[tuple[Tensor, Tensor]], obs: Sequence[Tensor]) -> Tensor:
+    def _run(self, params: Params, obs: Sequence[Tensor]) -> Tensor:
         """The member MLPs of ``len(obs)`` cells: ``[B, D]`` each -> ``[C, M, B, A, N]``."""
         c, m = len(obs), self.n_members
         x = torch.stack([o.to(self.device).float() for o in obs])  # [C, B, D]

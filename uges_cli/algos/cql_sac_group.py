@@ -254,9 +254,8 @@ class CQLSACGroup:
         if not self.member_targets:
             q_next = q_next.min(dim=1).values
         if logp_next is not None:
-            temp = torch.stack([lr.log_temp for lr in learners]).exp()
-            q_next = q_next - (temp.unsqueeze(1) * logp_next).unsqueeze(1) if self.member_targets \
-                else q_next - temp.unsqueeze(1) * logp_next
+            entropy = torch.stack([lr.log_temp for lr in learners]).exp().unsqueeze(1) * logp_next  # [C, B]
+            q_next = q_next - (entropy.unsqueeze(1) if self.member_targets else entropy)
         if self.member_targets:
             return rewards.unsqueeze(1) + (discount * (1.0 - terminated)).unsqueeze(1) * q_next
         return rewards + discount * (1.0 - terminated) * q_next
