@@ -9,13 +9,18 @@ A learner plugs in by subclassing :class:`OnlineTrainer` and giving
 * ``train_record(metrics)``: its fields of the periodic ``train`` metrics line;
 * ``after_step()``: evaluations, snapshots and band selection; a non-None return
   ends training with that result;
-* ``save()``: its resumable training state (written every ``checkpoint_every``
-  env steps, on Ctrl-C and at the end), where it has one.
+* ``save()``: its resumable training state, where it has one: written every
+  ``checkpoint_every`` env steps, on Ctrl-C and at the end; or, with
+  ``checkpoint_at_episode_end``, only at the first episode end after each
+  multiple of ``checkpoint_every`` (between episodes the env holds nothing
+  that its next seeded reset does not recreate, so a resume from there is
+  exact; Ctrl-C then keeps the last such save).
 
 The loop owns what they share: the env and its seeded episodes, the replay
 buffer and its update schedule, step and episode counters, wall time, the
-``metrics.jsonl`` log and the progress callback. The band rule both agents use
-to pick a snapshot is :func:`first_confirmed`.
+``metrics.jsonl`` log (:func:`trim_metrics` cuts it back to a resumed state)
+and the progress callback. The band rule both agents use to pick a snapshot is
+:func:`first_confirmed`.
 """
 
 from __future__ import annotations
@@ -31,7 +36,9 @@ import numpy as np
 import torch
 
 from uges_cli.agents.replay import ReplayBuffer
+from uges_cli.errors import UgesError
 from uges_cli.rollout.core import episode_seed
+from uges_cli.storage.textfiles import keep_jsonl_records
 
 C = TypeVar("C")
 METRICS_FILE = "metrics.jsonl"
@@ -55,6 +62,7 @@ class OnlineTrainer:
     update_every: int = 1
     log_every: int
     checkpoint_every: int | None = None
+    checkpoint_at_episode_end: bool = False
     budget: int
     episode_base: int
 
@@ -82,6 +90,18 @@ class OnlineTrainer:
 
     def save(self) -> None:
         pass
+
+    def restore(self, state: dict) -> None:
+        """Continue from what :meth:`save` wrote (where a learner saves anything)."""
+        raise NotImplementedError
+
+    def resume_from(self, state: dict, path: Path, what: str) -> None:
+        """:meth:`restore`, or a one-line error naming ``path`` when the state does not fit this trainer."""
+        try:
+            self.restore(state)
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+            raise UgesError(f"{what} {path} does not restore ({type(exc).__name__}: {str(exc)[:150]}); remove it "
+                            f"to train from scratch") from None
 
     # ---- shared
     def log(self, rec: dict) -> None:
@@ -113,6 +133,8 @@ class OnlineTrainer:
         t_log, step_log = self._t_start, self.step
         metrics: dict[str, float] = {}
         ep_return = 0.0
+        every = self.checkpoint_every
+        next_save = None if every is None else (self.step // every + 1) * every
         try:
             while self.step < self.budget:
                 action = self.explore(obs)
@@ -120,7 +142,8 @@ class OnlineTrainer:
                 buf.add(obs, action, reward, next_obs, terminated, truncated)
                 self.step += 1
                 ep_return += reward
-                if terminated or truncated:
+                ended = terminated or truncated
+                if ended:
                     self.episode += 1
                     self.last_return, ep_return = ep_return, 0.0
                     obs, _ = env.reset(seed=episode_seed(self.episode_base, self.episode))
@@ -138,13 +161,29 @@ class OnlineTrainer:
                 if result is not None:
                     self._bank_time()
                     return result
-                if self.checkpoint_every is not None and self.step % self.checkpoint_every == 0:
+                if next_save is not None and self.step >= next_save and (ended or not self.checkpoint_at_episode_end):
                     self.checkpoint()
+                    next_save = (self.step // every + 1) * every
         except KeyboardInterrupt:
-            self.checkpoint()  # atomic: a second Ctrl-C leaves the previous checkpoint
+            if not self.checkpoint_at_episode_end:  # else the last save between episodes stands
+                self.checkpoint()  # atomic: a second Ctrl-C leaves the previous checkpoint
             raise
-        self.checkpoint()
+        if self.checkpoint_at_episode_end:
+            self._bank_time()
+        else:
+            self.checkpoint()
         return None
+
+
+def trim_metrics(path: Path, step: int, what: str) -> None:
+    """Keep the metrics lines up to ``step`` (those a resumed state has seen); none for a fresh start (0)."""
+    if path.exists():
+        keep_jsonl_records(path, lambda rec: step > 0 and _number(rec.get("at_step", rec.get("step", 0))) <= step,
+                           what)
+
+
+def _number(x: Any) -> float:
+    return x if isinstance(x, (int, float)) and not isinstance(x, bool) else float("inf")
 
 
 def first_confirmed(candidates: Sequence[C], score: Callable[[C], float], confirm: Callable[[C], float],

@@ -243,6 +243,7 @@ def prepare_sac_agent(cfg: CollectConfig, run: RunDir, env: Any, on_train: Calla
         "confirm_share": chosen["confirm_share"],
         "confirm_episodes": selection["confirm_episodes"],
         "reference": reference.describe(),
+        "still_return": (m.get("still") or {}).get("return_mean"),
         "acting": "stochastic: tanh(mu + std * noise), the noise drawn from a generator seeded per episode",
     }
     if cfg.policy == "soa":
@@ -252,8 +253,11 @@ def prepare_sac_agent(cfg: CollectConfig, run: RunDir, env: Any, on_train: Calla
                      f"{chosen['confirm_share']:.3f} on fresh episodes (band {selection['band'][0]:.2f}.."
                      f"{selection['band'][1]:.2f}; {reference.short()})")
     else:
+        still = m.get("still")
+        beside = (f"; zero actions return {still['return_mean']:.1f} on the same episodes" if still else "")
         notes.append(f"expert = the final snapshot (step {chosen['step']:,}): mean return "
-                     f"{chosen['confirm_return']:.1f}, share {chosen['confirm_share']:.3f} ({reference.short()})")
+                     f"{chosen['confirm_return']:.1f}, share {chosen['confirm_share']:.3f} ({reference.short()})"
+                     f"{beside}")
     return agent.actor(chosen["step"]), facts, reference, notes
 
 

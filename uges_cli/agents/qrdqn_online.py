@@ -91,7 +91,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads
+from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads, trim_metrics
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
@@ -103,7 +103,7 @@ from uges_cli.rollout.core import episode_seed
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
 from uges_cli.storage.atomic import atomic_write_json, to_json
 from uges_cli.storage.checkpoints import atomic_torch_save, torch_load
-from uges_cli.storage.textfiles import check_fields, keep_jsonl_records
+from uges_cli.storage.textfiles import check_fields
 
 TRAINING_FORMAT = "uges-soa-training"
 TRAINING_FILE = "training.pt"
@@ -440,14 +440,9 @@ def train_soa(cfg: SOAConfig, agent_dir: Path | str,
     with torch_threads(cfg.threads):
         trainer = _SOATrainer(cfg, agent_dir, on_progress)
         try:
-            _trim_metrics(agent_dir / METRICS_FILE, int(saved["step"]) if saved is not None else 0)
+            trim_metrics(agent_dir / METRICS_FILE, int(saved["step"]) if saved is not None else 0, "SOA metrics log")
             if saved is not None:
-                try:
-                    trainer.restore(saved)
-                except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
-                    raise UgesError(f"SOA training state {agent_dir / TRAINING_FILE} does not restore "
-                                    f"({type(exc).__name__}: {str(exc)[:150]}); remove it to train from "
-                                    f"scratch") from None
+                trainer.resume_from(saved, agent_dir / TRAINING_FILE, "SOA training state")
                 if trainer.step >= cfg.agent_steps:
                     raise UgesError(_budget_message(trainer, cfg, resumed_over=True))
             if on_progress is not None:
@@ -462,17 +457,6 @@ def train_soa(cfg: SOAConfig, agent_dir: Path | str,
             return trainer.finish(*accepted)
         finally:
             trainer.close()
-
-
-def _trim_metrics(path: Path, step: int) -> None:
-    """Keep the metrics lines up to ``step`` (those the resumed state has seen); none for a fresh start."""
-    if path.exists():
-        keep_jsonl_records(path, lambda rec: step > 0 and _number(rec.get("at_step", rec.get("step", 0))) <= step,
-                           "SOA metrics log")
-
-
-def _number(x: Any) -> float:
-    return x if isinstance(x, (int, float)) and not isinstance(x, bool) else math.inf
 
 
 def _budget_message(trainer: _SOATrainer, cfg: SOAConfig, resumed_over: bool = False) -> str:

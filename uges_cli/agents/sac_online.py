@@ -22,17 +22,34 @@ same with one training run:
   training: see :mod:`uges_cli.agents.sac_agent`. ``R_random`` is measured here,
   on ``random_episodes`` seeded episodes, before training starts.
 
-Files, in ``RUN/agents/<name>/`` (default name ``sac``), written into a temporary
-folder that is renamed when training is complete (an interrupted training
-leaves nothing behind; it is not resumable)::
+Files, in ``RUN/agents/<name>/`` (default name ``sac``)::
 
     agent.json       env, env options, seed, budget, the SAC and training config,
                      the random policy's return, every snapshot (step, return,
-                     file), the expert's confirmed return, the selections made
+                     file), the expert's confirmed return, the return of zero
+                     actions on the same episodes (``still``: on Ant the
+                     healthy reward of a body that only stands), the selections made;
+                     written last: its presence marks a finished agent
     snapshots/       NNNNNNN.pt: {"format", "step", "return_mean", "episodes",
                      "policy": CQLSACLearner.save_policy()} (torch.load with
                      weights_only=True reads them)
+    training.pt      the training state while training: learner (networks,
+                     targets, optimizers, temperature), the whole replay buffer,
+                     numpy's and torch's generator states, counters, snapshot
+                     history, R_random; saved at the first episode end after
+                     every ``checkpoint_every`` env steps, removed once
+                     agent.json is written
     metrics.jsonl    one JSON line per log interval and evaluation
+
+**Resuming.** A training stopped for any reason (Ctrl-C, a killed worker, a
+machine that went away) continues from its last ``training.pt`` when it is
+started again with the same options (only ``threads``, ``log_every`` and
+``checkpoint_every`` may change): the metrics past the saved step are dropped,
+and the run goes on from the next seeded episode, so that on the same machine and
+thread count it ends with the same snapshots, the same agent and the same
+metrics (timings aside) as a run that was never stopped. A save holds the whole
+replay buffer (for Ant-v5 at 300k steps about 250 MB), which is why saves are
+thousands of env steps apart; what was trained since the last one is done again.
 
 Cost: training is dominated by the gradient steps (a critic, an actor and a
 temperature step per env step), so the default budget of 1M env steps is a GPU
@@ -46,6 +63,8 @@ same snapshots on the same machine and thread count.
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,7 +74,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.agents.online import OnlineTrainer, torch_threads
+from uges_cli.agents.online import METRICS_FILE, OnlineTrainer, torch_threads, trim_metrics
 from uges_cli.agents.replay import ReplayBuffer
 from uges_cli.agents.sac_agent import (
     AGENT_FORMAT,
@@ -74,10 +93,17 @@ from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 from uges_cli.envs.make import make_env
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.rollout.evaluation import EVAL_SEED, evaluate
-from uges_cli.storage.atomic import atomic_dir, atomic_write_json
-from uges_cli.storage.checkpoints import atomic_torch_save
+from uges_cli.storage.atomic import atomic_write_json, to_json
+from uges_cli.storage.checkpoints import atomic_torch_save, torch_load
+from uges_cli.storage.textfiles import check_fields
 
 SNAPSHOTS_DIR = "snapshots"
+TRAINING_FILE = "training.pt"
+TRAINING_FORMAT = "uges-sac-training"
+#: Options that may change between a training and its resume (they change no number of the agent).
+RESUMABLE_CHANGES = ("threads", "log_every", "checkpoint_every")
+#: What an unfinished training leaves in its folder (a resume, or a fresh start, takes them over).
+OWN_FILES = (METRICS_FILE, SNAPSHOTS_DIR, TRAINING_FILE)
 #: Base seed of training episodes (apart from collection seeds, which start at 0).
 TRAIN_SEED = 3_000_017
 #: Base seed of the random policy's reference episodes.
@@ -122,6 +148,8 @@ class SACAgentConfig:
     """Seeded episodes of the random policy that measure R_random."""
     log_every: int = 1_000
     """Env steps per progress report and metrics line."""
+    checkpoint_every: int = 10_000
+    """Env steps between saves of the training state (each at the next episode end)."""
     device: str = "cpu"
     """Torch device of the learner (snapshots are evaluated there during training, on the CPU after)."""
     threads: int | None = 1
@@ -140,7 +168,7 @@ class SACAgentConfig:
     def validate(self) -> None:
         """Raise UsageError on out-of-range options."""
         for key in ("agent_steps", "buffer_size", "batch_size", "eval_episodes", "confirm_episodes",
-                    "random_episodes", "log_every"):
+                    "random_episodes", "log_every", "checkpoint_every"):
             v = getattr(self, key)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 flag = "--agent-steps" if key == "agent_steps" else key
@@ -197,17 +225,17 @@ def measure_random_return(env_id: str, env_options: dict[str, Any], episodes: in
 
 def train_sac(cfg: SACAgentConfig, agent_dir: Path | str, on_progress: Callable[[dict], None] | None = None,
               optimal: float | None = None) -> SACAgent:
-    """Train SAC for ``cfg.agent_steps`` env steps into ``agent_dir`` (see the module docstring).
+    """Train SAC for ``cfg.agent_steps`` env steps into ``agent_dir``, resuming its training state if it has one.
 
     Args:
         cfg: the options.
-        agent_dir: ``RUN/agents/<name>/``; must not exist (it appears complete, or not at all).
+        agent_dir: ``RUN/agents/<name>/``: absent, or holding an unfinished training of these options.
         on_progress: called with each ``metrics.jsonl`` record: ``{"kind": "start",
-            "step", "agent_steps", "resumed", "band": None, "optimal", "agent": "sac"}`` first,
-            ``{"kind": "random", "return_mean"}``, ``{"kind": "train", "step", "episodes",
-            "updates", "episode_return", "td_loss", "q_mean", "temperature", "env_steps_per_s"}``
-            every ``log_every`` steps and ``{"kind": "eval", "step", "return_mean", "file", ...}``
-            at each snapshot.
+            "step", "agent_steps", "resumed", "band": None, "optimal", "agent": "sac"}`` first
+            (not logged again on a resume), ``{"kind": "random", "return_mean"}``,
+            ``{"kind": "train", "step", "episodes", "updates", "episode_return", "td_loss",
+            "q_mean", "temperature", "env_steps_per_s"}`` every ``log_every`` steps and
+            ``{"kind": "eval", "step", "return_mean", "file", ...}`` at each snapshot.
         optimal: a reference return the caller will normalise with: checked against
             R_random before training starts (a training of hours is not wasted on it).
 
@@ -216,22 +244,57 @@ def train_sac(cfg: SACAgentConfig, agent_dir: Path | str, on_progress: Callable[
 
     Raises:
         UsageError: bad options, an env SAC cannot act in, or ``optimal`` not above R_random.
-        UgesError: ``agent_dir`` exists.
+        UgesError: ``agent_dir`` holds a finished agent, other files, or an unfinished
+            training of other options.
     """
     cfg.validate()
     agent_dir = Path(agent_dir)
     if (agent_dir / AGENT_JSON).exists():
         raise UgesError(f"{agent_dir / AGENT_JSON} exists already; load it instead of training")
-    if agent_dir.exists():
-        raise UgesError(f"{agent_dir} exists but holds no SAC agent ({AGENT_JSON}); remove it or use another "
-                        f"--agent-name")
-    with torch_threads(cfg.threads), atomic_dir(agent_dir, what="agent folder") as tmp:
-        trainer = _SACTrainer(cfg, tmp, on_progress)
+    saved = _saved_training(cfg, agent_dir)
+    with torch_threads(cfg.threads):
+        trainer = _SACTrainer(cfg, agent_dir, on_progress)
         try:
-            trainer.train(optimal)
+            trainer.train(optimal, saved)
         finally:
             trainer.close()
     return load_sac_agent(agent_dir)
+
+
+def _config_dict(cfg: SACAgentConfig) -> dict[str, Any]:
+    """The options as plain JSON data, as a training state stores them."""
+    return json.loads(to_json(plain(asdict(cfg))))
+
+
+def _saved_training(cfg: SACAgentConfig, agent_dir: Path) -> dict | None:
+    """The training state to resume in ``agent_dir`` (None: train from the start).
+
+    Raises:
+        UgesError: the folder holds files an unfinished training does not leave, or a
+            state that is not one, or one of other options.
+    """
+    if not agent_dir.exists():
+        return None
+    foreign = sorted(p.name for p in agent_dir.iterdir() if p.name not in OWN_FILES and not p.name.startswith("."))
+    if foreign:
+        raise UgesError(f"{agent_dir} exists but holds no SAC agent ({AGENT_JSON}) and other files "
+                        f"({', '.join(foreign[:3])}); remove it or use another --agent-name")
+    path = agent_dir / TRAINING_FILE
+    if not path.exists():
+        return None  # stopped before its first save: start again
+    saved = torch_load(path, "SAC training state", "cpu", hint="; remove it to train from scratch")
+    if not isinstance(saved, dict) or saved.get("format") != TRAINING_FORMAT:
+        raise UgesError(f"{path} is not a uges SAC training state; remove it to train from scratch")
+    check_fields(saved, path, "SAC training state", config=dict, step=int, episode=int, history=str, rng=str,
+                 random=str, learner=dict, buffer=dict, torch_rng=torch.Tensor)
+    now = _config_dict(cfg)
+    diff = [f"{k}: {saved['config'].get(k)!r} there, {now.get(k)!r} now"
+            for k in sorted(set(saved["config"]) | set(now))
+            if k not in RESUMABLE_CHANGES and saved["config"].get(k) != now.get(k)]
+    if diff:
+        raise UgesError(f"{agent_dir} holds an unfinished SAC training of other options ({'; '.join(diff[:3])}); "
+                        f"use another --agent-name, or remove {path} to start over")
+    return saved
 
 
 class _SACTrainer(OnlineTrainer):
@@ -253,6 +316,8 @@ class _SACTrainer(OnlineTrainer):
         self.start_steps, self.eval_every = cfg.resolved_start_steps(), cfg.resolved_eval_every()
         self.batch_size, self.learning_starts, self.update_every = cfg.batch_size, self.start_steps, 1
         self.log_every, self.budget = cfg.log_every, cfg.agent_steps
+        self.checkpoint_every, self.checkpoint_at_episode_end = cfg.checkpoint_every, True
+        self.random_rec: dict[str, Any] = {}
         self.episode_base = int(np.random.SeedSequence([TRAIN_SEED, cfg.seed]).generate_state(1)[0])
 
     def close(self) -> None:
@@ -281,6 +346,39 @@ class _SACTrainer(OnlineTrainer):
         if self.step == self.budget or (self.step % self.eval_every == 0 and self.step > self.start_steps):
             self._snapshot()
 
+    def save(self) -> None:
+        dev = torch.device(self.cfg.device)
+        state = {
+            "format": TRAINING_FORMAT,
+            "config": _config_dict(self.cfg),
+            "learner": self.learner.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "rng": json.dumps(self.rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
+            "step": self.step,
+            "episode": self.episode,
+            "last_return": None if self.last_return is None else float(self.last_return),
+            "seconds": self.seconds,
+            "history": json.dumps(self.history),
+            "random": json.dumps(self.random_rec),
+        }
+        if dev.type == "cuda":
+            state["cuda_rng"] = torch.cuda.get_rng_state(dev)
+        atomic_torch_save(state, self.dir / TRAINING_FILE)
+
+    def restore(self, state: dict) -> None:
+        """Continue from a saved state (the learner and buffer exist; the generators are the ones in use)."""
+        self.learner.load_state_dict(state["learner"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.rng.bit_generator.state = json.loads(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        if "cuda_rng" in state:
+            torch.cuda.set_rng_state(state["cuda_rng"], torch.device(self.cfg.device))
+        self.step, self.episode = int(state["step"]), int(state["episode"])
+        self.last_return = None if state["last_return"] is None else float(state["last_return"])
+        self.seconds = float(state["seconds"])
+        self.history = json.loads(state["history"])
+
     def _snapshot(self) -> None:
         cfg, learner = self.cfg, self.learner
         mean = self.evaluate(self._actor(learner), cfg.eval_episodes, EVAL_SEED)
@@ -300,19 +398,30 @@ class _SACTrainer(OnlineTrainer):
         return act
 
     # ---- the whole run
-    def train(self, optimal: float | None) -> None:
-        """R_random, the training loop and its snapshots, the expert's confirmation, ``agent.json``."""
+    def train(self, optimal: float | None, saved: dict | None) -> None:
+        """R_random, the training loop and its snapshots (from ``saved`` on, if given), the expert, ``agent.json``."""
         cfg = self.cfg
-        self.log({"kind": "start", "step": 0, "agent_steps": cfg.agent_steps, "resumed": False, "band": None,
-                  "optimal": optimal, "agent": "sac"})
         t0 = time.perf_counter()
-        r_random = measure_random_return(cfg.env, cfg.env_options, cfg.random_episodes, RANDOM_SEED, self.eval_envs)
-        random_rec = {"return_mean": r_random, "episodes": cfg.random_episodes, "seed": RANDOM_SEED,
-                      "means": (f"mean return of uniformly random actions over {cfg.random_episodes} seeded "
-                                f"episodes (reset seeds from {RANDOM_SEED})")}
-        self.log({"kind": "random", "return_mean": r_random})
+        start = {"kind": "start", "step": 0 if saved is None else int(saved["step"]), "agent_steps": cfg.agent_steps,
+                 "resumed": saved is not None, "band": None, "optimal": optimal, "agent": "sac"}
+        if saved is None:
+            r_random = measure_random_return(cfg.env, cfg.env_options, cfg.random_episodes, RANDOM_SEED,
+                                             self.eval_envs)
+            self.random_rec = {"return_mean": r_random, "episodes": cfg.random_episodes, "seed": RANDOM_SEED,
+                               "means": (f"mean return of uniformly random actions over {cfg.random_episodes} "
+                                         f"seeded episodes (reset seeds from {RANDOM_SEED})")}
+        else:
+            self.random_rec = json.loads(saved["random"])
         if optimal is not None:
-            resolve_reference(random_rec, None, optimal)  # fail now rather than after the training
+            resolve_reference(self.random_rec, None, optimal)  # fail now rather than after the training
+        if saved is None:
+            _start_afresh(self.dir)
+            self.log(start)
+            self.log({"kind": "random", "return_mean": self.random_rec["return_mean"]})
+        else:
+            trim_metrics(self.dir / METRICS_FILE, int(saved["step"]), "SAC metrics log")
+            if self.on_progress is not None:
+                self.on_progress(start)
 
         dev = torch.device(cfg.device)
         with torch.random.fork_rng(devices=[dev.index or 0] if dev.type == "cuda" else []):
@@ -321,6 +430,8 @@ class _SACTrainer(OnlineTrainer):
             self.buffer = ReplayBuffer(min(cfg.buffer_size, cfg.agent_steps), (self.obs_dim,), np.float32,
                                        action_shape=(self.act_dim,), action_dtype=np.float32)
             self.rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 23]))
+            if saved is not None:
+                self.resume_from(saved, self.dir / TRAINING_FILE, "SAC training state")
             self.run()
 
         expert_snap = self.history[-1]
@@ -329,6 +440,15 @@ class _SACTrainer(OnlineTrainer):
                   "confirm_return": confirm, "confirm_episodes": cfg.confirm_episodes, "confirm_seed": CONFIRM_SEED,
                   "means": "the final snapshot's deterministic policy on fresh seeded episodes"}
         self.log({"kind": "expert", "step": expert["step"], "return_mean": confirm})
+        centre = (self.low + self.high) / 2
+
+        def keep_still(obs: np.ndarray) -> np.ndarray:
+            return np.broadcast_to(centre, (len(obs), len(centre))).astype(np.float32)
+
+        still = {"return_mean": self.evaluate(keep_still, cfg.confirm_episodes, CONFIRM_SEED),
+                 "episodes": cfg.confirm_episodes, "seed": CONFIRM_SEED,
+                 "means": ("the mean return of the middle of the action box at every step (zero torques: a body "
+                           "that stands or lies still) on the expert's confirmation episodes")}
         lcfg = asdict(cfg.learner_config())
         lcfg["hidden_sizes"] = list(lcfg["hidden_sizes"])
         train_cfg = asdict(cfg)
@@ -347,18 +467,27 @@ class _SACTrainer(OnlineTrainer):
             "train_seconds": self.seconds,
             "env_steps_per_s": cfg.agent_steps / self.seconds if self.seconds > 0 else None,
             "total_seconds": time.perf_counter() - t0,
-            "random": random_rec,
+            "random": self.random_rec,
             "snapshots": self.history,
             "snapshot_rule": ("the deterministic policy tanh(mu) evaluated every eval_every env steps once learning "
                               "has started, and at the end of the budget, on eval_episodes episodes with reset "
                               f"seeds from {EVAL_SEED}"),
             "expert": expert,
+            "still": still,
             "soa_rule": ("the earliest snapshot whose share (R - R_random) / (R_ref - R_random) lies in "
                          "[target, target + tolerance] and whose share on confirm_episodes fresh episodes "
                          f"(reset seeds from {CONFIRM_SEED}) does too"),
             "selections": [],
         }
         atomic_write_json(self.dir / AGENT_JSON, plain(meta))
+        (self.dir / TRAINING_FILE).unlink(missing_ok=True)
+
+
+def _start_afresh(folder: Path) -> None:
+    """An empty ``folder`` for a training from the start: what a run stopped before its first save left goes."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / METRICS_FILE).unlink(missing_ok=True)
+    shutil.rmtree(folder / SNAPSHOTS_DIR, ignore_errors=True)
 
 
 def _to_cpu(obj: Any) -> Any:

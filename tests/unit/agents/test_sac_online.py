@@ -156,6 +156,9 @@ def test_training_writes_snapshots_history_and_expert(trained):
         assert state["return_mean"] == s["return_mean"] and state["policy"]["obs_dim"] == 17
     assert m["expert"]["step"] == 600 and m["expert"]["confirm_episodes"] == 2
     assert m["random"]["episodes"] == 2 and m["random"]["return_mean"] < m["expert"]["confirm_return"]
+    # doing nothing on the same confirmation episodes: HalfCheetah's reward is its forward speed, about 0 standing
+    assert m["still"]["episodes"] == 2 and m["still"]["seed"] == m["expert"]["confirm_seed"]
+    assert abs(m["still"]["return_mean"]) < 5.0
     kinds = [r["kind"] for r in records]
     assert kinds[0] == "start" and records[0]["agent"] == "sac" and records[0]["band"] is None
     assert kinds.count("eval") == 2 and kinds.count("train") == 3 and "random" in kinds
@@ -229,3 +232,72 @@ def test_refusals(trained, tmp_path):
         train_sac(tiny(agent_steps=200), tmp_path / "short")
     with pytest.raises(UgesError, match="no SAC agent at"):
         load_sac_agent(tmp_path)
+
+
+# --------------------------------------------------------------------------- resuming
+
+TIMINGS = ("env_steps_per_s", "seconds")
+
+
+def _untimed(path) -> list[dict]:
+    return [{k: v for k, v in json.loads(line).items() if k not in TIMINGS}
+            for line in path.read_text().splitlines()]
+
+
+def test_a_stopped_training_resumes_to_the_same_agent(trained, tmp_path, monkeypatch):
+    """Saved at the first episode end after 250 env steps (step 300), stopped mid-episode at 450, resumed."""
+    agent, _, _ = trained
+    real_after_step = sac_online._SACTrainer.after_step
+
+    def stop_at_450(self):
+        if self.step == 450:
+            raise KeyboardInterrupt
+        return real_after_step(self)
+
+    monkeypatch.setattr(sac_online._SACTrainer, "after_step", stop_at_450)
+    folder = tmp_path / "sac"
+    with pytest.raises(KeyboardInterrupt):
+        train_sac(tiny(seed=5, checkpoint_every=250), folder)
+    saved = torch.load(folder / sac_online.TRAINING_FILE, weights_only=True)
+    assert saved["step"] == 300 and saved["buffer"]["size"] == 300 and saved["episode"] == 3
+    assert not (folder / AGENT_JSON).exists()
+    monkeypatch.setattr(sac_online._SACTrainer, "after_step", real_after_step)
+    records = []
+    again = train_sac(tiny(seed=5, checkpoint_every=500, threads=1), folder,
+                      on_progress=records.append)
+    assert records[0]["kind"] == "start" and records[0]["resumed"] is True and records[0]["step"] == 300
+    assert not (folder / sac_online.TRAINING_FILE).exists()
+    for a, b in zip(agent.snapshots, again.snapshots, strict=True):
+        assert a["step"] == b["step"] and a["return_mean"] == b["return_mean"]
+        pa = torch.load(agent.dir / a["file"], weights_only=True)["policy"]["actor"]
+        pb = torch.load(again.dir / b["file"], weights_only=True)["policy"]["actor"]
+        assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert again.meta["expert"] == agent.meta["expert"] and again.meta["random"] == agent.meta["random"]
+    assert _untimed(folder / "metrics.jsonl") == _untimed(agent.dir / "metrics.jsonl")
+
+
+def test_a_training_of_other_options_or_a_foreign_folder_is_not_taken_over(tmp_path, monkeypatch):
+    monkeypatch.setattr(sac_online._SACTrainer, "after_step",
+                        lambda self: (_ for _ in ()).throw(KeyboardInterrupt) if self.step == 350 else None)
+    folder = tmp_path / "sac"
+    with pytest.raises(KeyboardInterrupt):
+        train_sac(tiny(seed=5, checkpoint_every=100), folder)
+    assert (folder / sac_online.TRAINING_FILE).exists()
+    before = (folder / sac_online.TRAINING_FILE).read_bytes()
+    with pytest.raises(UgesError, match=r"unfinished SAC training of other options \(seed: 5 there, 6 now\)"):
+        train_sac(tiny(seed=6, checkpoint_every=100), folder)
+    assert (folder / sac_online.TRAINING_FILE).read_bytes() == before  # nothing lost
+    state = torch.load(folder / sac_online.TRAINING_FILE, weights_only=True)
+    del state["learner"]["critic"]
+    torch.save(state, folder / sac_online.TRAINING_FILE)
+    with pytest.raises(UgesError, match=r"SAC training state .* does not restore \(KeyError"):
+        train_sac(tiny(seed=5, checkpoint_every=100), folder)
+    (folder / sac_online.TRAINING_FILE).write_bytes(b"not a checkpoint")
+    with pytest.raises(UgesError, match="SAC training state"):
+        train_sac(tiny(seed=5), folder)
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "mine.txt").write_text("keep")
+    with pytest.raises(UgesError, match=r"holds no SAC agent .* other files \(mine.txt\)"):
+        train_sac(tiny(), other)
+    assert (other / "mine.txt").read_text() == "keep"

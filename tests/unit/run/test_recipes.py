@@ -174,6 +174,19 @@ def test_shipped_recipes_validate(name):
     assert r.train_configs()
 
 
+@pytest.mark.parametrize("task", ["monolith", "halfcheetah", "ant"])
+def test_regime_recipes_train_no_sampler_and_draw_the_headlines_pools(task):
+    """The regime is chosen on soa-only and BC alone, from the very pools its headline draws from."""
+    headline = "monolith-headline" if task == "monolith" else f"{task}-cpu"
+    regime, main = load_recipe(RECIPES / f"{task}-regime.toml"), load_recipe(RECIPES / f"{headline}.toml")
+    assert set(regime.matrix.samplers) == {"soa-only", "bc-soa-only"}
+    assert regime.collect == main.collect and regime.mix_per_seed and main.mix_per_seed
+    assert regime.mix.soa_trajectories == main.mix.soa_trajectories
+    assert set(regime.mix.expert_trajectories) <= set(main.mix.expert_trajectories)
+    swept = regime.train_configs()
+    assert len({c.alpha for c in swept}) >= 4 and {c.steps for c in swept} == {main.train_configs()[0].steps}
+
+
 @pytest.mark.parametrize("name", ["halfcheetah", "ant"])
 def test_full_scale_mujoco_recipes_validate_and_ask_for_a_gpu(name):
     if not torch.cuda.is_available():
