@@ -39,6 +39,7 @@ nav:
       - MuJoCo at CPU scale: results/mujoco-cpu.md
       - Every report kept: results/README.md
       - The regime sweep: results/monolith-regime/README.md
+      - HalfCheetah's regime sweep: results/halfcheetah-regime/README.md
   - Recipes: recipes.md
   - Parallel runs and Ray clusters: cluster.md
   - Speed: speed.md

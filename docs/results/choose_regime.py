@@ -6,8 +6,14 @@
 The rule, as ``recipes/monolith-regime.toml``, ``recipes/halfcheetah-regime.toml`` and
 ``recipes/ant-regime.toml`` state it: the regime with the highest soa-only score; of those within
 the tolerance of it (0.05 of success, 5 points of normalised score), the largest alpha, then the
-smaller lr, then the longer target period (whichever of them the sweep varies); it must reach
-behaviour cloning of D_SOA and the score of the policy that made D_SOA.
+smaller lr, then the longer target period, then the longer training (whichever of them the sweep
+varies); it must reach behaviour cloning of D_SOA (at its best length of training) and the score
+of the policy that made D_SOA.
+
+The length of training is a dimension of the regime where a run's checkpoints were evaluated too
+(``uges eval RUN/train/NAME/checkpoints/NNNNNNN.pt``, which writes ``RUN/eval/NAME-STEP.json``): a
+checkpoint at step k is the final state of a k-step run of the same seed, since nothing these
+samplers and learners do depends on the planned length. Run groups are then labelled ``...-stepsK``.
 
 Scores are each run's held-out final evaluation (``RUN/eval/<run>.json``, on starts no training
 run saw): held-out success on Monolith, the normalised return (0 = random, 100 = the expert) on the
@@ -30,12 +36,12 @@ from uges_cli.report import stats
 #: The tolerance of "within" by metric: a share of success, or points of normalised score.
 TOLERANCE = {"success_rate": 0.05, "normalized_score": 5.0}
 #: The swept options in tie-break order, with the direction that wins: larger alpha, smaller lr, longer target.
-TIE_BREAK = (("alpha", -1), ("lr", 1), ("target-update", -1))
+TIE_BREAK = (("alpha", -1), ("lr", 1), ("target-update", -1), ("steps", -1))
 
 
 def sweep_values(label: str) -> dict[str, float]:
     """The swept options named in a run group's label, e.g. ``soa-only-alpha0.1-lr0.0003-target-update250``."""
-    return {k: float(v) for k, v in re.findall(r"-(alpha|lr|target-update)([\d.e-]+?)(?=-|$)", label)}
+    return {k: float(v) for k, v in re.findall(r"-(alpha|lr|target-update|steps)([\d.e-]+?)(?=-|$)", label)}
 
 
 def behaviour_score(run: Path, metric: str) -> tuple[float, str]:
@@ -53,10 +59,12 @@ def main(run: Path) -> None:
     files = [json.loads(f.read_text()) for f in sorted((run / "eval").glob("*.json"))]
     metric = "success_rate" if files[0].get("normalized_score") is None or "Monolith" in files[0]["env_id"] \
         else "normalized_score"
-    scores: dict[str, list[float]] = {}
+    by_step: dict[tuple[str, int], list[float]] = {}
     for r in files:
         label = re.sub(r"^mix-s\d+-|-s\d+$", "", r["train_run"].split("/")[-1])
-        scores.setdefault(label, []).append(float(r[metric]))
+        by_step.setdefault((label, int(r["step"])), []).append(float(r[metric]))
+    several = len({step for _, step in by_step}) > 1
+    scores = {(f"{label}-steps{step}" if several else label): v for (label, step), v in sorted(by_step.items())}
     est = {k: stats.aggregate(np.array(v), reps=2000, seed=0) for k, v in scores.items()}
     behaviour, means = behaviour_score(run, metric)
     tolerance = TOLERANCE[metric]

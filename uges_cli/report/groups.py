@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -53,6 +53,17 @@ def metric_optimum(metric: str, ref_max_score: float | None) -> float | None:
 
 
 # --------------------------------------------------------------------------- inputs
+
+
+class Pool(NamedTuple):
+    """The pool one side of a mix was drawn from, as the mix recorded it."""
+
+    dataset: str
+    successful: int
+    episodes: int
+    #: its mean episode return (and that normalised), where success is not defined (a dense task)
+    mean_return: float | None = None
+    normalized: float | None = None
 
 
 @dataclass
@@ -83,9 +94,9 @@ class RunRecord:
     evals: list[dict[str, Any]]
     planned_steps: int
     final_eval: dict[str, Any] | None = None
-    #: role -> (dataset id, successful episodes, episodes) of the pool each side of the mix was drawn
-    #: from: the behaviour policy's own success on its collection starts (empty for other datasets).
-    pools: dict[str, tuple[str, int, int]] = field(default_factory=dict)
+    #: role -> the pool each side of the mix was drawn from: the behaviour policy's own score on its
+    #: collection starts (empty for other datasets).
+    pools: dict[str, Pool] = field(default_factory=dict)
     #: the share of expert transitions in its batches, over the whole run (None where it logged none)
     expert_share: float | None = None
 
@@ -488,12 +499,24 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
 
 
 def behaviour_lines(runs: Sequence[RunRecord]) -> list[str]:
-    """The data's own score beside the learners': each pool's success rate over the episodes it holds,
-    i.e. its behaviour policy on its collection starts (D_SOA: the sub-optimal agent as it collected)."""
-    seen: dict[tuple[str, str], tuple[int, int]] = {}
+    """The data's own score beside the learners': each pool's success rate over the episodes it holds
+    (on a dense task, where success is not defined, its mean return, normalised where the dataset has
+    reference scores), i.e. its behaviour policy on its collection starts (D_SOA: the sub-optimal agent
+    as it collected)."""
+    seen: dict[tuple[str, str], Pool] = {}
     for r in runs:
-        for role, (ds, ok, n) in sorted(r.pools.items(), key=lambda kv: kv[0] != "soa"):  # D_SOA first
-            seen.setdefault((role, ds), (ok, n))
+        for role, pool in sorted(r.pools.items(), key=lambda kv: kv[0] != "soa"):  # D_SOA first
+            seen.setdefault((role, pool.dataset), pool)
     names = {"soa": "D_SOA", "expert": "D_H"}
-    return [f"{names.get(role, role)} {ds}: success {ok / n:.3f} ({ok} of {n} episodes): the behaviour policy "
-            f"that made it, on its own collection starts" for (role, ds), (ok, n) in seen.items() if n]
+    lines = []
+    for (role, ds), pool in seen.items():
+        if not pool.episodes:
+            continue
+        if pool.mean_return is None:
+            score = f"success {pool.successful / pool.episodes:.3f} ({pool.successful} of {pool.episodes} episodes)"
+        else:
+            norm = "" if pool.normalized is None else f", normalised {pool.normalized:.1f}"
+            score = f"mean return {pool.mean_return:.1f}{norm} over {pool.episodes} episodes"
+        lines.append(f"{names.get(role, role)} {ds}: {score}: the behaviour policy that made it, on its own "
+                     f"collection starts")
+    return lines

@@ -14,7 +14,7 @@ from uges_cli.config.train import cell_label
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.report.groups import RunRecord
+from uges_cli.report.groups import Pool, RunRecord
 from uges_cli.rollout.evaluation import read_eval_result
 from uges_cli.run.run_dir import DATASETS, EVAL, TRAIN
 from uges_cli.storage.run_paths import resolve_in_run
@@ -72,6 +72,17 @@ def _dataset_meta(cfg: dict[str, Any], train_dir: Path) -> dict[str, Any]:
     return {}
 
 
+def _with_mean_return(pool: Pool, meta: dict[str, Any]) -> Pool:
+    """``pool`` with its mean return (normalised by the dataset's reference scores, where it has them)."""
+    mean = ((meta.get("uges") or {}).get("stats") or {}).get("mean_return")
+    if not isinstance(mean, (int, float)):
+        return pool
+    lo, hi = meta.get("ref_min_score"), meta.get("ref_max_score")
+    norm = 100.0 * (mean - lo) / (hi - lo) if isinstance(lo, (int, float)) and isinstance(hi, (int, float)) \
+        and hi != lo else None
+    return pool._replace(mean_return=float(mean), normalized=norm)
+
+
 def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     """One training run as a :class:`RunRecord`, and its dataset's ``ref_max_score`` (or None)."""
     from uges_cli.config.saved_runs import read_training_config
@@ -80,14 +91,19 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     if not cfg.get("env_id"):
         raise UgesError(f"{train_dir / 'config.json'} records no env_id")
     meta = _dataset_meta(cfg, train_dir)
+    root = run_root(train_dir)
     comp = (meta.get("uges") or {}).get("composition") or {}
     sources = comp.get("sources") or {}
 
-    def pool(role: str) -> tuple[str, int, int] | None:
+    def pool(role: str) -> Pool | None:
         src = sources.get(role)
         if not isinstance(src, dict) or not isinstance(src.get("available_episodes"), int):
             return None
-        return str(src.get("dataset_id", role)), int(src.get("available_successful", 0)), int(src["available_episodes"])
+        found = Pool(str(src.get("dataset_id", role)), int(src.get("available_successful", 0)),
+                     int(src["available_episodes"]))
+        if src.get("success_defined", True) is False and root is not None and isinstance(src.get("path"), str):
+            found = _with_mean_return(found, read_raw_metadata(resolve_in_run(src["path"], root)))
+        return found
 
     def count(role: str) -> int | None:
         src = sources.get(role)
@@ -108,7 +124,6 @@ def load_run(train_dir: Path) -> tuple[RunRecord, float | None]:
     weight = sum(w for _, w in shares)
     expert_share = sum(x * w for x, w in shares) / weight if weight > 0 else None
     final_eval = None
-    root = run_root(train_dir)
     if root is not None and (root / EVAL / f"{train_dir.name}.json").is_file():
         final_eval = read_eval_result(root / EVAL / f"{train_dir.name}.json")
     ref = meta.get("ref_max_score")

@@ -497,14 +497,20 @@ def test_a_bad_primary_is_a_one_line_error(primary, message):
 
 
 def test_the_report_shows_each_pools_own_behaviour_once_d_soa_first():
-    from uges_cli.report.groups import RunRecord, behaviour_lines
+    from uges_cli.report.groups import Pool, RunRecord, behaviour_lines
 
     def rec(name, pools):
         return RunRecord(name=name, path=name, sampler="naive", seed=0, dataset="mix", env_id="e",
                          expert_trajectories=10, soa_trajectories=50, evals=[], planned_steps=1, pools=pools)
 
-    pools = {"expert": ("expert-v0", 60, 63), "soa": ("soa-v0", 150, 251)}
+    pools = {"expert": Pool("expert-v0", 60, 63), "soa": Pool("soa-v0", 150, 251)}
     lines = behaviour_lines([rec("a", pools), rec("b", pools), rec("c", {})])
     assert len(lines) == 2
     assert lines[0].startswith("D_SOA soa-v0: success 0.598 (150 of 251 episodes)")
     assert lines[1].startswith("D_H expert-v0: success 0.952 (60 of 63 episodes)")
+    # a dense task: no success, the pool's mean return (normalised by its reference scores where it has them)
+    dense = {"soa": Pool("soa-v0", 75, 75, mean_return=1602.81, normalized=53.06), "expert": Pool("expert-v0", 12, 12,
+                                                                                                   mean_return=2738.7)}
+    lines = behaviour_lines([rec("d", dense)])
+    assert lines[0].startswith("D_SOA soa-v0: mean return 1602.8, normalised 53.1 over 75 episodes: the behaviour")
+    assert lines[1].startswith("D_H expert-v0: mean return 2738.7 over 12 episodes")

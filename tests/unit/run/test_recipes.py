@@ -184,7 +184,11 @@ def test_regime_recipes_train_no_sampler_and_draw_the_headlines_pools(task):
     assert regime.mix.soa_trajectories == main.mix.soa_trajectories
     assert set(regime.mix.expert_trajectories) <= set(main.mix.expert_trajectories)
     swept = regime.train_configs()
-    assert len({c.alpha for c in swept}) >= 4 and {c.steps for c in swept} == {main.train_configs()[0].steps}
+    assert len({c.alpha for c in swept}) >= 4
+    # the headline trains as long as the regime's runs, or as one of their evaluated checkpoints
+    (steps,) = {c.steps for c in swept}
+    assert main.train_configs()[0].steps in {steps, *range(1000, steps, 1000)}
+    assert {c.alpha for c in main.train_configs() if c.algo != "bc"} <= {c.alpha for c in swept}
 
 
 @pytest.mark.parametrize("name", ["halfcheetah", "ant"])
