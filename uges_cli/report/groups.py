@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from uges_cli.config.report import METRICS, ReportOptions  # declared with the other commands' options
 from uges_cli.errors import UsageError
 from uges_cli.report import stats
+from uges_cli.report.behaviour import Pool, behaviour_lines
 from uges_cli.report.stats import Estimate, align_curves, area_under_curve, bootstrap_band, bootstrap_mean_ci
 
 #: The fields of a separate ``uges eval`` record that hold each metric.
@@ -53,17 +54,6 @@ def metric_optimum(metric: str, ref_max_score: float | None) -> float | None:
 
 
 # --------------------------------------------------------------------------- inputs
-
-
-class Pool(NamedTuple):
-    """The pool one side of a mix was drawn from, as the mix recorded it."""
-
-    dataset: str
-    successful: int
-    episodes: int
-    #: its mean episode return (and that normalised), where success is not defined (a dense task)
-    mean_return: float | None = None
-    normalized: float | None = None
 
 
 @dataclass
@@ -259,7 +249,7 @@ class Report:
     speed: list[SpeedComparison]
     multipliers: list[MultiplierResult]
     notes: list[str] = field(default_factory=list)
-    #: One line per data pool: how often its behaviour policy succeeded (see :func:`behaviour_lines`).
+    #: One line per data pool: the score of its behaviour policy (:mod:`uges_cli.report.behaviour`).
     behaviour: list[str] = field(default_factory=list)
 
     @property
@@ -496,27 +486,3 @@ def build_report(runs: list[RunRecord], opts: ReportOptions, ref_max_score: floa
     # Headline data: the smallest expert amount compared in the speed table.
     speed.sort(key=lambda s: next((g.expert_trajectories or 0) for g in groups if g.data == s.data))
     return Report(envs[0], opts, optimum, threshold, groups, speed, multipliers, notes, behaviour_lines(runs))
-
-
-def behaviour_lines(runs: Sequence[RunRecord]) -> list[str]:
-    """The data's own score beside the learners': each pool's success rate over the episodes it holds
-    (on a dense task, where success is not defined, its mean return, normalised where the dataset has
-    reference scores), i.e. its behaviour policy on its collection starts (D_SOA: the sub-optimal agent
-    as it collected)."""
-    seen: dict[tuple[str, str], Pool] = {}
-    for r in runs:
-        for role, pool in sorted(r.pools.items(), key=lambda kv: kv[0] != "soa"):  # D_SOA first
-            seen.setdefault((role, pool.dataset), pool)
-    names = {"soa": "D_SOA", "expert": "D_H"}
-    lines = []
-    for (role, ds), pool in seen.items():
-        if not pool.episodes:
-            continue
-        if pool.mean_return is None:
-            score = f"success {pool.successful / pool.episodes:.3f} ({pool.successful} of {pool.episodes} episodes)"
-        else:
-            norm = "" if pool.normalized is None else f", normalised {pool.normalized:.1f}"
-            score = f"mean return {pool.mean_return:.1f}{norm} over {pool.episodes} episodes"
-        lines.append(f"{names.get(role, role)} {ds}: {score}: the behaviour policy that made it, on its own "
-                     f"collection starts")
-    return lines

@@ -14,7 +14,8 @@ from uges_cli.config.train import cell_label
 from uges_cli.data.minari_ids import base_name
 from uges_cli.data.minari_read import read_raw_metadata
 from uges_cli.errors import UgesError, UsageError
-from uges_cli.report.groups import Pool, RunRecord
+from uges_cli.report.behaviour import Pool
+from uges_cli.report.groups import RunRecord
 from uges_cli.rollout.evaluation import read_eval_result
 from uges_cli.run.run_dir import DATASETS, EVAL, TRAIN
 from uges_cli.storage.run_paths import resolve_in_run

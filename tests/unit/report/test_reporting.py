@@ -497,7 +497,8 @@ def test_a_bad_primary_is_a_one_line_error(primary, message):
 
 
 def test_the_report_shows_each_pools_own_behaviour_once_d_soa_first():
-    from uges_cli.report.groups import Pool, RunRecord, behaviour_lines
+    from uges_cli.report.behaviour import Pool, behaviour_lines
+    from uges_cli.report.groups import RunRecord
 
     def rec(name, pools):
         return RunRecord(name=name, path=name, sampler="naive", seed=0, dataset="mix", env_id="e",
