@@ -175,6 +175,12 @@ class OnlineTrainer:
         return None
 
 
+def config_diff(saved: dict[str, Any], now: dict[str, Any], ignore: Sequence[str] = ()) -> list[str]:
+    """How a saved training's options differ from the ones given now, one phrase per option (empty: none)."""
+    return [f"{k}: {saved.get(k)!r} there, {now.get(k)!r} now" for k in sorted(set(saved) | set(now))
+            if k not in ignore and saved.get(k) != now.get(k)]
+
+
 def trim_metrics(path: Path, step: int, what: str) -> None:
     """Keep the metrics lines up to ``step`` (those a resumed state has seen); none for a fresh start (0)."""
     if path.exists():

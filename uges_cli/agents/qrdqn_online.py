@@ -85,13 +85,13 @@ import json
 import math
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.agents.online import OnlineTrainer, first_confirmed, torch_threads, trim_metrics
+from uges_cli.agents.online import OnlineTrainer, config_diff, first_confirmed, torch_threads, trim_metrics
 from uges_cli.agents.qrdqn_agent import AGENT_FILE, AGENT_FORMAT, AGENT_VERSION, CONFIG_FILE, SOAAgent, env_facts
 from uges_cli.agents.qrdqn_config import LinearEpsilon, SOAConfig, SOAResult, resolve_optimal
 from uges_cli.agents.replay import ReplayBuffer
@@ -122,11 +122,6 @@ def _config_dict(cfg: SOAConfig) -> dict[str, Any]:
     d = asdict(cfg)
     d["hidden_sizes"] = list(cfg.hidden_sizes) if cfg.hidden_sizes is not None else None
     return json.loads(to_json(d))  # plain JSON types, as config.json stores them
-
-
-def _config_diff(a: dict[str, Any], b: dict[str, Any], ignore: Sequence[str] = ()) -> list[str]:
-    return [f"{k}: {a.get(k)!r} there, {b.get(k)!r} now" for k in sorted(set(a) | set(b))
-            if k not in ignore and a.get(k) != b.get(k)]
 
 
 class _SOATrainer(OnlineTrainer):
@@ -433,7 +428,7 @@ def train_soa(cfg: SOAConfig, agent_dir: Path | str,
             raise UgesError(f"{agent_dir / TRAINING_FILE} is not a uges SOA training state; remove it")
         check_fields(saved, agent_dir / TRAINING_FILE, "SOA training state", config=dict, step=int, history=str,
                      rng=str, learner=dict, buffer=dict)
-        diff = _config_diff(saved["config"], _config_dict(cfg), ignore=RESUMABLE_CHANGES)
+        diff = config_diff(saved["config"], _config_dict(cfg), ignore=RESUMABLE_CHANGES)
         if diff:
             raise UgesError(f"{agent_dir} holds an unfinished training for another setup ({'; '.join(diff)}); "
                             f"use another agent name, or remove {agent_dir / TRAINING_FILE} to start over")

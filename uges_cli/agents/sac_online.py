@@ -74,7 +74,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from uges_cli.agents.online import METRICS_FILE, OnlineTrainer, torch_threads, trim_metrics
+from uges_cli.agents.online import METRICS_FILE, OnlineTrainer, config_diff, torch_threads, trim_metrics
 from uges_cli.agents.replay import ReplayBuffer
 from uges_cli.agents.sac_agent import (
     AGENT_FORMAT,
@@ -287,10 +287,7 @@ def _saved_training(cfg: SACAgentConfig, agent_dir: Path) -> dict | None:
         raise UgesError(f"{path} is not a uges SAC training state; remove it to train from scratch")
     check_fields(saved, path, "SAC training state", config=dict, step=int, episode=int, history=str, rng=str,
                  random=str, learner=dict, buffer=dict, torch_rng=torch.Tensor)
-    now = _config_dict(cfg)
-    diff = [f"{k}: {saved['config'].get(k)!r} there, {now.get(k)!r} now"
-            for k in sorted(set(saved["config"]) | set(now))
-            if k not in RESUMABLE_CHANGES and saved["config"].get(k) != now.get(k)]
+    diff = config_diff(saved["config"], _config_dict(cfg), ignore=RESUMABLE_CHANGES)
     if diff:
         raise UgesError(f"{agent_dir} holds an unfinished SAC training of other options ({'; '.join(diff[:3])}); "
                         f"use another --agent-name, or remove {path} to start over")
