@@ -19,6 +19,9 @@ the key (``recipes/x.toml: unknown key train.stpes``). Schema::
     [train]                  TrainConfig (steps, n_critics, n_quantiles, threshold, ...)
                              plus the matrix: samplers = [...], seeds = [...] and
                              optionally datasets = [...] (default: every [mix] output)
+    [train.sweep]            option = [values, ...]: the grid once per combination
+    [train.bc]               options of the behaviour-cloning cells (bc-<sampler>) only,
+                             over [train]'s (steps = 5000: BC plateaus later than CQL peaks)
     [eval]                   episodes (final evaluation of each training run), video (GIFs)
     [report]                 ReportOptions (metric, target, match, tolerance, equivalence_margin, primary, ...)
 
@@ -52,7 +55,7 @@ from uges_cli.config.schema import (
     option,
     parse_value,
 )
-from uges_cli.config.train import reads_option, sampler_entry, variant_part
+from uges_cli.config.train import BC_IGNORES, NO_ENSEMBLE, reads_option, sampler_entry, variant_part
 from uges_cli.errors import UgesError, UsageError
 from uges_cli.storage.names import check_name
 
@@ -142,6 +145,28 @@ def _parse_sweep(table: Any, source: str) -> dict[str, list[Any]]:
     return out
 
 
+def _parse_learner_options(table: Any, algo: str, sweep: dict[str, list[Any]], source: str) -> dict[str, Any]:
+    """``[train.<algo>]`` (``[train.bc]``): train options that only that learner's cells take, over ``[train]``'s.
+
+    The other cells of the grid keep ``[train]``'s values, so the table holds what one learner needs
+    of its own (behaviour cloning's length of training, its learning rate).
+
+    Raises:
+        UsageError: one line naming the key: not a table, an option the learner does not read, or
+            one that ``[train.sweep]`` also sets.
+    """
+    where = f"train.{algo}"
+    if not isinstance(table, dict):
+        raise UsageError(f"{source}: {where} must be a table of option = value, got {describe(table)}")
+    kw = check_table(table, TrainConfig, where, source, exclude=TRAIN_MANAGED + ("variant", "algo"))
+    for key in kw:
+        if key in BC_IGNORES:
+            raise UsageError(f"{source}: {where}.{key}: {algo} cells do not read {key}")
+        if key in sweep:
+            raise UsageError(f"{source}: {where}.{key} is also swept in train.sweep; set it in one of them")
+    return kw
+
+
 #: Keys a recipe may not set: the table key names the dataset, and ``uges run`` decides the rest.
 COLLECT_MANAGED = ("env", "env_options", "name", "force")
 MIX_MANAGED = ("force",)
@@ -172,6 +197,8 @@ class Recipe:
     #: ``[train.sweep]``: option -> values; the grid repeats for every combination, each cell tagged
     #: with its values (``TrainConfig.variant``: ``alpha0.1-lr0.0003``).
     sweep: dict[str, list[Any]] = field(default_factory=dict)
+    #: ``[train.<algo>]``: learner -> the options its cells take over ``train`` (``{"bc": {"steps": 5000}}``).
+    learner_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -232,7 +259,8 @@ class Recipe:
                     read = {k: v for k, v in values.items() if reads_option(sets.get("algo"), sets["sampler"], k)}
                     variant = "-".join([variant_part(k, v) for k, v in read.items()] + ([tag] if tag else [])) or None
                     for ds, seed in group:
-                        cfg = TrainConfig(**{**self.train, **read, **sets, "variant": variant, "dataset": ds,
+                        own = self.learner_options.get(sets.get("algo"), {})
+                        cfg = TrainConfig(**{**self.train, **own, **read, **sets, "variant": variant, "dataset": ds,
                                              "seed": seed})
                         if cfg.run_name(ds) not in seen:
                             seen.add(cfg.run_name(ds))
@@ -252,7 +280,8 @@ class Recipe:
             "env": asdict(self.env),
             "collect": {k: asdict(v) for k, v in self.collect.items()},
             "mix": {**asdict(self.mix), "per_seed": self.mix_per_seed} if self.mix else None,
-            "train": {**asdict(TrainConfig(**self.train)), **asdict(self.matrix)},
+            "train": {**asdict(TrainConfig(**self.train)), **asdict(self.matrix),
+                      **({"sweep": self.sweep} if self.sweep else {}), **self.learner_options},
             "eval": asdict(self.eval),
             "report": asdict(self.report),
         }
@@ -309,10 +338,13 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         if mix.name in collect:
             raise UsageError(f"{source}: mix.name = {mix.name!r} is also a [collect] dataset")
 
-    matrix_hints = {"samplers": list[str], "seeds": list[int], "datasets": list[str], "sweep": dict}
+    matrix_hints = {"samplers": list[str], "seeds": list[int], "datasets": list[str], "sweep": dict,
+                    **{algo: dict for algo in NO_ENSEMBLE}}
     kw = check_table(data.get("train", {}), TrainConfig, "train", source, exclude=TRAIN_MANAGED + ("variant",),
                      extra=matrix_hints)
     sweep = _parse_sweep(kw.pop("sweep", {}), source)
+    learner_options = {algo: _parse_learner_options(kw.pop(algo), algo, sweep, source)
+                       for algo in NO_ENSEMBLE if algo in kw}
     matrix = TrainMatrix(**{k: kw.pop(k) for k in list(kw) if k in matrix_hints})
     _prefixed(source, "train", lambda: check_bounds(matrix))
     for key in ("samplers", "seeds"):
@@ -322,7 +354,7 @@ def parse_recipe(data: dict[str, Any], source: str, default_name: str = "recipe"
         if len(set(vals)) != len(vals):
             raise UsageError(f"{source}: train.{key} has repeated values: {vals}")
     recipe = Recipe(info, env, collect, mix, kw, matrix, EvalSection(), ReportOptions(), source, data, per_seed,
-                    sweep)
+                    sweep, learner_options)
     if per_seed and matrix.datasets:
         raise UsageError(f"{source}: mix.per_seed draws one mix per training seed; it cannot be combined "
                          f"with train.datasets")

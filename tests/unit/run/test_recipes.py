@@ -249,6 +249,34 @@ def test_a_bad_sweep_is_one_line(sweep, message):
         loads_recipe(SWEEP + "\n[train.sweep]\n" + sweep + "\n", "s.toml")
 
 
+def test_train_bc_gives_the_behaviour_cloning_cells_their_own_options_and_no_other_cell():
+    r = loads_recipe(SWEEP + "\n[train.bc]\nsteps = 700\nlr = 0.001\n", "s.toml")
+    cfgs = r.train_configs()
+    bc = [c for c in cfgs if c.algo == "bc"]
+    assert bc and all(c.steps == 700 and c.lr == 0.001 for c in bc)
+    others = [c for c in cfgs if c.algo != "bc"]
+    assert others and all(c.steps == 100 and c.lr == 1.0 for c in others)
+    assert r.resolved()["train"]["bc"] == {"steps": 700, "lr": 0.001}
+    # --set reaches it too, and the names of the runs do not change (steps may grow on a resume)
+    r2 = loads_recipe(SWEEP, "s.toml", "s", ["train.bc.steps=900"])
+    assert {c.run_name(c.dataset) for c in r2.train_configs()} == {c.run_name(c.dataset) for c in cfgs}
+    assert all(c.steps == 900 for c in r2.train_configs() if c.algo == "bc")
+
+
+@pytest.mark.parametrize("table, message", [
+    ("alpha = 2.0", "train.bc.alpha: bc cells do not read alpha"),
+    ("n_critics = 3", "train.bc.n_critics: bc cells do not read n_critics"),
+    ("sampler = \"naive\"", r"unknown key train.bc.sampler \(set by uges run\)"),
+    ("stpes = 10", "unknown key train.bc.stpes"),
+    ("steps = \"long\"", "train.bc.steps must be an integer"),
+    ("lr = 0.01\n[train.sweep]\nlr = [0.1, 0.2]", "train.bc.lr is also swept"),
+])
+def test_a_bad_train_bc_table_is_one_line(table, message):
+    with pytest.raises(UsageError, match=message) as e:
+        loads_recipe(SWEEP + "\n[train.bc]\n" + table + "\n", "s.toml")
+    assert "\n" not in str(e.value)
+
+
 def test_a_ratio_entry_needs_a_share_in_0_1():
     with pytest.raises(UsageError, match=r"ratio:<share> takes an expert share in \[0, 1\]"):
         loads_recipe(SWEEP.replace('"ratio:0.25"', '"ratio:1.5"'), "s.toml")
