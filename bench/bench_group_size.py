@@ -1,13 +1,15 @@
-"""Training-step time per cell by group size, for CQL-SAC at CPU scale (by hand, not CI).
+"""Training-step time per cell by group size, for CQL-SAC at CPU scale or discrete CQL on images (by hand, not CI).
 
-    python bench/bench_group_size.py [--sizes 1 2 4 8 16] [--rounds 6] [--threads 1]
+    python bench/bench_group_size.py [--cell cql-sac|depth] [--sizes 1 2 4 8 16] [--rounds 6] [--threads 1]
 
-The cell of ``recipes/halfcheetah-cpu.toml`` (17-D states, 6-D actions, M = 5 critics
-[128, 128], batch 128, 4 sampled actions, ``--precision auto``): one learner trained
-alone with :meth:`CQLSACLearner.update` (as online SAC and the paper-scale cells train)
-against :class:`CQLSACGroup` of each size, in rounds that alternate between them, on
-fixed random batches (no data loading, no evaluation). Reported: the median over rounds
-of milliseconds per cell-step, and the spread. This is what ``MAX_GROUP`` is set from.
+``cql-sac``: the cell of ``recipes/halfcheetah-cpu.toml`` (17-D states, 6-D actions, M = 5
+critics [128, 128], batch 128, 4 sampled actions, ``--precision auto``); ``depth``: the cell
+of ``recipes/monolith-depth.toml`` (48x48 depth images, M = 10 QR-DQN critics with a CNN each,
+50 quantiles, hidden [256], batch 32, ``--precision auto``). One learner trained alone with
+its own ``update`` against a group (:class:`CQLSACGroup`, :class:`DiscreteCQLGroup`) of each
+size, in rounds that alternate between them, on fixed random batches (no data loading, no
+evaluation). Reported: the median over rounds of milliseconds per cell-step (wall clock),
+and the spread. This is what the groups' ``MAX_GROUP`` is set from.
 """
 
 from __future__ import annotations
@@ -20,18 +22,40 @@ import time
 
 import torch
 
+from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
+from uges_cli.algos.cql_group import DiscreteCQLGroup
 from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 from uges_cli.algos.cql_sac_group import CQLSACGroup
 
 OBS, ACT, BATCH = 17, 6, 128
+IMAGE, ACTIONS, IMAGE_BATCH = (1, 48, 48), 4, 32
+DESCRIBE = {"cql-sac": "CQL-SAC, M = 5, [128, 128], batch 128, 4 sampled actions",
+            "depth": "discrete CQL on 48x48 depth, M = 10 CNNs, 50 quantiles, hidden [256], batch 32"}
 
 
-def learner(seed: int) -> CQLSACLearner:
+def learner(cell: str, seed: int) -> CQLSACLearner | DiscreteCQLLearner:
+    if cell == "depth":
+        return DiscreteCQLLearner(IMAGE, ACTIONS, DiscreteCQLConfig(n_critics=10, n_quantiles=50, hidden_sizes=(256,),
+                                                                    seed=seed))
     cfg = CQLSACConfig(n_critics=5, hidden_sizes=(128, 128), n_action_samples=4, seed=seed)
     return CQLSACLearner(OBS, [-1.0] * ACT, [1.0] * ACT, cfg)
 
 
-def batch(gen: torch.Generator) -> dict[str, torch.Tensor]:
+def group(cell: str, size: int) -> CQLSACGroup | DiscreteCQLGroup:
+    learners = [learner(cell, s) for s in range(size)]
+    if cell == "depth":
+        return DiscreteCQLGroup(learners, IMAGE_BATCH)
+    return CQLSACGroup(learners, BATCH, [torch.Generator().manual_seed(s) for s in range(size)])
+
+
+def batch(cell: str, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    if cell == "depth":
+        def images() -> torch.Tensor:
+            return torch.randint(0, 256, (IMAGE_BATCH, *IMAGE), generator=gen, dtype=torch.uint8)
+
+        return {"obs": images(), "actions": torch.randint(0, ACTIONS, (IMAGE_BATCH,), generator=gen),
+                "rewards": torch.rand(IMAGE_BATCH, generator=gen), "next_obs": images(),
+                "terminated": torch.zeros(IMAGE_BATCH)}
     return {"obs": torch.randn(BATCH, OBS, generator=gen), "actions": torch.rand(BATCH, ACT, generator=gen) * 2 - 1,
             "rewards": torch.randn(BATCH, generator=gen), "next_obs": torch.randn(BATCH, OBS, generator=gen),
             "terminated": torch.zeros(BATCH)}
@@ -39,16 +63,16 @@ def batch(gen: torch.Generator) -> dict[str, torch.Tensor]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cell", choices=sorted(DESCRIBE), default="cql-sac")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
-    batches = [batch(gen) for _ in range(max(16, max(args.sizes)))]
-    alone = learner(0)
-    groups = {c: CQLSACGroup([learner(s) for s in range(c)], BATCH, [torch.Generator().manual_seed(s) for s in range(c)])
-              for c in args.sizes}
+    batches = [batch(args.cell, gen) for _ in range(max(16, max(args.sizes)))]
+    alone = learner(args.cell, 0)
+    groups = {c: group(args.cell, c) for c in args.sizes}
     for _ in range(2):  # warm-up: allocations, first-call dispatch
         alone.update(batches[0])
         for c, g in groups.items():
@@ -65,7 +89,7 @@ def main() -> None:
             for _ in range(steps):
                 g.update(list(range(c)), batches[:c])
             ms[c].append((time.perf_counter() - t) / steps / c * 1e3)
-    print(f"CQL-SAC, M = 5, [128, 128], batch 128, 4 sampled actions, --threads {args.threads}, {args.rounds} rounds; "
+    print(f"{DESCRIBE[args.cell]}, --threads {args.threads}, {args.rounds} rounds; "
           f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), "
           f"load average {os.getloadavg()[0]:.1f}")
     ref = statistics.median(ms["alone"])

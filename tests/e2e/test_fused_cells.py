@@ -44,3 +44,15 @@ def test_fused_cells_match_cells_trained_alone_and_resume_exactly(tmp_path):
     _run(killed_run, "--fuse", "12", "--jobs", "1")
     assert _temps(killed_run) == []
     assert differences(alone, killed_run, drop_rates=True) == []
+
+
+def test_fused_image_cells_match_image_cells_trained_alone(tmp_path):
+    """The same on depth images: each cell's CNNs run by themselves, heads, losses and Adam steps fused."""
+    images = ["--set", 'env.options={obs = "depth", image_size = 48}', "--set", 'train.samplers=["naive", "uges"]',
+              "--set", "train.seeds=[0, 1]", "--set", "train.steps=40", "--set", "train.checkpoint_every=20",
+              "--set", "train.eval_every=20", "--set", "report.n_boot=20", "--set", "mix.expert_trajectories=[1]"]
+    alone, fused = tmp_path / "alone", tmp_path / "fused"
+    uges("run", str(SMOKE), *images, "--run-dir", str(alone), "--fuse", "1", "--jobs", "1")
+    uges("run", str(SMOKE), *images, "--run-dir", str(fused), "--fuse", "4", "--jobs", "1")
+    assert len(list((alone / "train").iterdir())) == 4
+    assert differences(alone, fused, drop_rates=True) == []

@@ -16,6 +16,11 @@ a cell's numbers do not depend on which cells it was trained with, and a group o
 one is the same computation as a group of twenty (``tests/unit/algos/test_cql_group.py``
 checks this bit for bit; ``uges train`` trains a single run as a group of one).
 
+On images each cell's CNNs (its M members' convolutions, :mod:`uges_cli.nets.encoders`) run
+as the same calls a run alone makes, one cell after another; their features are stacked for the
+heads, the loss and the optimizer steps, which are fused as on state vectors. A profile bounds what
+that buys (``bench/profile_image_step.py``: the convolutions and matmuls are most of an image step).
+
 UGES's probe runs on the same forward pass: :meth:`DiscreteCQLGroup.forward` on
 the cells' *first* batches (a probing sampler's candidate, any other sampler's
 batch) gives each probing cell its uncertainty; cells whose sampler then chose
@@ -48,18 +53,24 @@ STATS = ("loss", "td_loss", "cql_loss", "q_mean", "sigma")
 
 
 def fusable(learner: Any, batch_size: int) -> bool:
-    """Whether ``learner`` trains in a group: discrete CQL on state vectors whose member
-    MLPs take the batched path (below ``CPU_LOOP_MIN_ROWS`` rows, see :mod:`uges_cli.nets.ensemble`)."""
-    if not isinstance(learner, DiscreteCQLLearner) or learner.critic.encoder is not None:
+    """Whether ``learner`` trains in a group: discrete CQL on state vectors or on images with a CNN
+    per member, whose member MLPs take the batched path (below ``CPU_LOOP_MIN_ROWS`` rows, see
+    :mod:`uges_cli.nets.ensemble`). A shared image CNN (one for all members) trains alone."""
+    if not isinstance(learner, DiscreteCQLLearner):
         return False
-    return learner.critic.mlp.resolve_impl(batch_size, learner.device) == "batched"
+    critic = learner.critic
+    if critic.encoder is not None and critic.image_encoder != "per_member":
+        return False
+    return critic.mlp.resolve_impl(batch_size, learner.device) == "batched"
 
 
 def fuse_key(learner: DiscreteCQLLearner, batch_size: int) -> tuple:
-    """What cells of one group must share: the shapes of every stacked tensor and the loss's form."""
+    """What cells of one group must share: the shapes of every stacked tensor and the loss's form
+    (on images also the CNNs' path and arithmetic, so that every cell's features are made alike)."""
     c, cfg = learner.critic, learner.config
+    cnn = None if c.encoder is None else (c.encoder.resolve_impl(learner.device), str(c.encoder.compute_dtype))
     return (c.obs_shape, c.n_actions, c.n_quantiles, c.n_members, tuple(cfg.hidden_sizes), int(batch_size),
-            str(learner.device), cfg.alpha > 0, bool(cfg.double_q), float(cfg.kappa))
+            str(learner.device), cfg.alpha > 0, bool(cfg.double_q), float(cfg.kappa), cnn)
 
 
 class DiscreteCQLGroup:
@@ -95,14 +106,25 @@ class DiscreteCQLGroup:
         """Per layer, ``(weight [C*M, in, out], bias [C*M, 1, out])`` of ``critics`` in order."""
         return stack_layers([c.mlp for c in critics])
 
-    def _run(self, params: Params, obs: Sequence[Tensor]) -> Tensor:
-        """The member MLPs of ``len(obs)`` cells: ``[B, D]`` each -> ``[C, M, B, A, N]``."""
+    def _inputs(self, critics: Sequence[torch.nn.Module], obs: Sequence[Tensor]) -> Tensor:
+        """What the member MLPs of ``critics`` read: ``[B, *obs_shape]`` per cell -> ``[C*M, B, D]``."""
         c, m = len(obs), self.n_members
+        if critics[0].encoder is not None:
+            # Each cell's M CNNs by themselves (the calls a run alone makes), then stacked; a
+            # contiguous copy for any C, so that the heads always see the same memory layout.
+            return torch.cat([critic.encoder(o.to(self.device)) for critic, o in zip(critics, obs)]).contiguous()
         x = torch.stack([o.to(self.device).float() for o in obs])  # [C, B, D]
         b, d = x.shape[1:]
         # Every member of a cell sees its cell's batch. A contiguous copy for any C, so that
         # the matmuls always see the same memory layout (a view for C = 1 would differ).
-        x = x.unsqueeze(1).expand(c, m, b, d).contiguous().view(c * m, b, d)
+        return x.unsqueeze(1).expand(c, m, b, d).contiguous().view(c * m, b, d)
+
+    def _run(self, params: Params, critics: Sequence[torch.nn.Module], obs: Sequence[Tensor]) -> Tensor:
+        """The critics of ``len(obs)`` cells: ``[B, *obs_shape]`` each -> ``[C, M, B, A, N]``
+        (``params``: their member MLPs stacked)."""
+        c, m = len(obs), self.n_members
+        x = self._inputs(critics, obs)
+        b = x.shape[1]
         last = len(params) - 1
         for i, (w, bias) in enumerate(params):
             x = torch.baddbmm(bias, x, w)  # [C*M, B, out]
@@ -114,7 +136,7 @@ class DiscreteCQLGroup:
         """The critics of ``cells`` (default all) on their observations, with autograd:
         ``[B, D]`` per cell -> ``[C', M, B, A, N]``."""
         critics = [self.learners[i].critic for i in (cells if cells is not None else range(len(self.learners)))]
-        return self._run(self._stack(critics), obs)
+        return self._run(self._stack(critics), critics, obs)
 
     @torch.no_grad()
     def _target_forward(self, obs: Sequence[Tensor], cells: tuple[int, ...]) -> Tensor:
@@ -122,7 +144,7 @@ class DiscreteCQLGroup:
         if self._target_stack is None or self._target_of != cells:
             self._target_stack = self._stack([self.learners[i].target for i in cells])
             self._target_of = cells
-        return self._run(self._target_stack, obs)
+        return self._run(self._target_stack, [self.learners[i].target for i in cells], obs)
 
     def first_pass(self, cells: Sequence[int], batches: Sequence[dict[str, Tensor]]) -> Tensor:
         """:meth:`forward` of ``cells`` on their batches' observations (the pass UGES's probe reads)."""
