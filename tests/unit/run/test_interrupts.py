@@ -41,7 +41,7 @@ if {redeliver}:
     resend_when_dropped(KeyboardInterrupt, signal.SIGINT)
 try:
     DropsIt()  # dropped at once: its __del__ runs here
-    time.sleep(3)
+    time.sleep({10 if redeliver else 3})  # the resend comes within 0.05 s; a busy machine may take longer
     print("went on")
 except KeyboardInterrupt:
     print("stopped")

@@ -7,12 +7,12 @@ propagate: Python prints "Exception ignored in ..." with a traceback and drops
 it. Ctrl-C (KeyboardInterrupt) would be lost and the command would go on; a
 worker's SIGTERM (SystemExit) too, and the worker would run on.
 :func:`resend_when_dropped` makes such a drop quiet and sends the signal again
-a moment later, from another thread, so that it lands after the callback.
+a moment later to the main thread, from another thread, so that it lands after the callback.
 """
 
 from __future__ import annotations
 
-import os
+import signal
 import sys
 import threading
 from typing import Any
@@ -41,12 +41,27 @@ def _hook(unraisable: Any) -> None:
     if threading.current_thread() is threading.main_thread():
         for exc_type, signum in _signal_of.items():
             if isinstance(unraisable.exc_value, exc_type):
-                # Not from here: delivered now, it would be raised inside this hook, and dropped again.
-                later = threading.Timer(RESEND_AFTER_S, os.kill, (os.getpid(), signum))
-                later.daemon = True
-                later.start()
+                _send_later(exc_type, signum)
                 return
     (_previous_hook or sys.__unraisablehook__)(unraisable)
+
+
+def _send_later(exc_type: type[BaseException], signum: int) -> None:
+    """``signum`` to the main thread in ``RESEND_AFTER_S``, from a timer thread.
+
+    Not from here: delivered now, it would be raised inside this hook and dropped again. Starting
+    the timer runs Python code that waits for the new thread; on a busy machine the resent signal
+    can come back while it still waits, and be raised there: then it is scheduled once more.
+    """
+    main = threading.main_thread().ident
+    while True:
+        try:
+            later = threading.Timer(RESEND_AFTER_S, signal.pthread_kill, (main, signum))
+            later.daemon = True
+            later.start()
+            return
+        except exc_type:
+            continue
 
 
 __all__ = ["RESEND_AFTER_S", "resend_when_dropped"]
