@@ -40,6 +40,7 @@ nav:
       - Every report kept: results/README.md
       - The regime sweep: results/monolith-regime/README.md
       - HalfCheetah's regime sweep: results/halfcheetah-regime/README.md
+      - Ant's regime sweep: results/ant-regime/README.md
   - Recipes: recipes.md
   - Parallel runs and Ray clusters: cluster.md
   - Speed: speed.md
