@@ -21,6 +21,8 @@ import statistics
 import time
 
 import torch
+from bench_probe import N_ACTIONS as ACTIONS  # bench/ is on sys.path when run as a script
+from bench_probe import batch as image_batch
 
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
 from uges_cli.algos.cql_group import DiscreteCQLGroup
@@ -28,7 +30,7 @@ from uges_cli.algos.cql_sac import CQLSACConfig, CQLSACLearner
 from uges_cli.algos.cql_sac_group import CQLSACGroup
 
 OBS, ACT, BATCH = 17, 6, 128
-IMAGE, ACTIONS, IMAGE_BATCH = (1, 48, 48), 4, 32
+IMAGE, IMAGE_BATCH = (1, 48, 48), 32
 DESCRIBE = {"cql-sac": "CQL-SAC, M = 5, [128, 128], batch 128, 4 sampled actions",
             "depth": "discrete CQL on 48x48 depth, M = 10 CNNs, 50 quantiles, hidden [256], batch 32"}
 
@@ -50,12 +52,7 @@ def group(cell: str, size: int) -> CQLSACGroup | DiscreteCQLGroup:
 
 def batch(cell: str, gen: torch.Generator) -> dict[str, torch.Tensor]:
     if cell == "depth":
-        def images() -> torch.Tensor:
-            return torch.randint(0, 256, (IMAGE_BATCH, *IMAGE), generator=gen, dtype=torch.uint8)
-
-        return {"obs": images(), "actions": torch.randint(0, ACTIONS, (IMAGE_BATCH,), generator=gen),
-                "rewards": torch.rand(IMAGE_BATCH, generator=gen), "next_obs": images(),
-                "terminated": torch.zeros(IMAGE_BATCH)}
+        return image_batch(IMAGE, IMAGE_BATCH, gen)
     return {"obs": torch.randn(BATCH, OBS, generator=gen), "actions": torch.rand(BATCH, ACT, generator=gen) * 2 - 1,
             "rewards": torch.randn(BATCH, generator=gen), "next_obs": torch.randn(BATCH, OBS, generator=gen),
             "terminated": torch.zeros(BATCH)}

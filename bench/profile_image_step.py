@@ -21,8 +21,8 @@ import collections
 import platform
 import time
 
-import numpy as np
 import torch
+from bench_probe import N_ACTIONS, batch  # bench/ is on sys.path when run as a script
 from torch.profiler import ProfilerActivity, profile
 
 from uges_cli.algos.cql import DiscreteCQLConfig, DiscreteCQLLearner
@@ -41,16 +41,6 @@ def kind(name: str) -> str:
     return "other operators"
 
 
-def random_batch(rng: np.random.Generator, shape: tuple[int, ...], batch: int, actions: int) -> dict[str, torch.Tensor]:
-    """A batch of random uint8 images, actions, rewards and termination flags (``ReplayData.batch``'s keys)."""
-    def images() -> torch.Tensor:
-        return torch.from_numpy(rng.integers(0, 256, (batch, *shape), dtype=np.uint8))
-
-    return {"obs": images(), "actions": torch.from_numpy(rng.integers(0, actions, batch)),
-            "rewards": torch.from_numpy(rng.random(batch, dtype=np.float32)), "next_obs": images(),
-            "terminated": torch.from_numpy((rng.random(batch) < 0.05).astype(np.float32))}
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--obs", default="1x48x48")
@@ -63,10 +53,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     shape = tuple(int(x) for x in args.obs.split("x"))
-    learner = DiscreteCQLLearner(shape, 4, DiscreteCQLConfig(n_critics=args.critics, n_quantiles=args.quantiles,
+    learner = DiscreteCQLLearner(shape, N_ACTIONS, DiscreteCQLConfig(n_critics=args.critics, n_quantiles=args.quantiles,
                                                               hidden_sizes=tuple(args.hidden), seed=0))
-    rng = np.random.default_rng(1)
-    batches = [random_batch(rng, shape, args.batch, 4) for _ in range(args.steps + 5)]
+    gen = torch.Generator().manual_seed(1)
+    batches = [batch(shape, args.batch, gen) for _ in range(args.steps + 5)]
     for b in batches[:5]:  # warm-up: allocator, oneDNN primitives
         learner.update(b)
     t0 = time.perf_counter()
