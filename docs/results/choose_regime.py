@@ -6,9 +6,13 @@
 The rule, as ``recipes/monolith-regime.toml``, ``recipes/halfcheetah-regime.toml`` and
 ``recipes/ant-regime.toml`` state it: the regime with the highest soa-only score; of those within
 the tolerance of it (0.05 of success, 5 points of normalised score), the largest alpha, then the
-smaller lr, then the longer target period, then the longer training (whichever of them the sweep
-varies); it must reach behaviour cloning of D_SOA (at its best length of training) and the score
+smaller lr, then the longer target period, then the longer training, then the shorter actor warm
+start (whichever of them the sweep varies); it must reach behaviour cloning of D_SOA (at its best
+length of training) and the score
 of the policy that made D_SOA.
+
+A checkpoint inside an actor warm start (``--actor-bc-steps``; its step at most the warm start's
+length) is shown but not a candidate: its actor has only cloned the data so far.
 
 The length of training is a dimension of the regime where a run's checkpoints were evaluated too
 (``uges eval RUN/train/NAME/checkpoints/NNNNNNN.pt``, which writes ``RUN/eval/NAME-STEP.json``): a
@@ -35,13 +39,16 @@ from uges_cli.report import stats
 
 #: The tolerance of "within" by metric: a share of success, or points of normalised score.
 TOLERANCE = {"success_rate": 0.05, "normalized_score": 5.0}
-#: The swept options in tie-break order, with the direction that wins: larger alpha, smaller lr, longer target.
-TIE_BREAK = (("alpha", -1), ("lr", 1), ("target-update", -1), ("steps", -1))
+#: The swept options in tie-break order, with the direction that wins: larger alpha, smaller lr, longer target,
+#: longer training, then the shorter actor warm start (more of the run is CQL's own policy step).
+TIE_BREAK = (("alpha", -1), ("lr", 1), ("target-update", -1), ("steps", -1), ("actor-bc-steps", 1))
 
 
 def sweep_values(label: str) -> dict[str, float]:
     """The swept options named in a run group's label, e.g. ``soa-only-alpha0.1-lr0.0003-target-update250``."""
-    return {k: float(v) for k, v in re.findall(r"-(alpha|lr|target-update|steps)([\d.e-]+?)(?=-|$)", label)}
+    # actor-bc-steps before steps: the warm start's name ends in "-steps"
+    return {k: float(v) for k, v in re.findall(r"-(actor-bc-steps|alpha|lr|target-update|steps)([\d.e-]+?)(?=-|$)",
+                                                label)}
 
 
 def behaviour_score(run: Path, metric: str) -> tuple[float, str]:
@@ -73,7 +80,11 @@ def main(run: Path) -> None:
         values = sweep_values(label)
         return tuple(sign * values[name] for name, sign in TIE_BREAK if name in values)
 
-    cql = {k: e for k, e in est.items() if k.startswith("soa-only")}
+    def in_warm_start(label: str) -> bool:  # a checkpoint whose actor has only cloned the data yet: not CQL's
+        values = sweep_values(label)
+        return values.get("steps", float("inf")) <= values.get("actor-bc-steps", 0)
+
+    cql = {k: e for k, e in est.items() if k.startswith("soa-only") and not in_warm_start(k)}
     best = max(e.point for e in cql.values())
     near = [k for k, e in cql.items() if e.point >= best - tolerance]
     chosen = sorted(near, key=key)[0]

@@ -40,7 +40,7 @@ def test_train_help_fits_an_80_column_terminal():
     # 216 lines before: one boolean pair made a column of its own that squeezed every description.
     out = help_at(80, "train")
     lines = out.splitlines()
-    assert len(lines) <= 130, out
+    assert len(lines) <= 140, out  # about 130 with every option on its own rows
     assert max(len(line) for line in lines) <= 80
     assert "--fixed-alpha" in out and "--auto-alpha" in out
 

@@ -107,9 +107,11 @@ def test_eval_acts_with_a_cql_sac_checkpoint(pendulum_run):
     assert res["episodes"] == 2 and res["length_mean"] == 200 and res["return_mean"] < 0
 
 
-def test_resume_gives_the_same_result(pendulum_run):
+@pytest.mark.parametrize("warm", [0, 15])  # 15: the actor's warm start ends between the resumed checkpoint and the end
+def test_resume_gives_the_same_result(pendulum_run, warm):
     rd = RunDir(pendulum_run)
-    full = train(tiny_config(name="full"), rd)
+    tiny = lambda **kw: tiny_config(actor_bc_steps=warm, **kw)  # noqa: E731
+    full = train(tiny(name=f"full{warm}"), rd)
 
     class Stop(Exception):
         pass
@@ -119,12 +121,17 @@ def test_resume_gives_the_same_result(pendulum_run):
             raise Stop  # after the checkpoint at 10... and 20's line, before its checkpoint
 
     with pytest.raises(Stop):
-        train(tiny_config(name="cut", checkpoint_every=10, log_every=5), rd, on_progress=interrupt)
-    resumed = train(tiny_config(name="cut", checkpoint_every=10, log_every=5, resume=True), rd)
-    ref = train(tiny_config(name="ref", checkpoint_every=10, log_every=5), rd)
+        train(tiny(name=f"cut{warm}", checkpoint_every=10, log_every=5), rd, on_progress=interrupt)
+    resumed = train(tiny(name=f"cut{warm}", checkpoint_every=10, log_every=5, resume=True), rd)
+    ref = train(tiny(name=f"ref{warm}", checkpoint_every=10, log_every=5), rd)
     _same(torch.load(ref.path / "last.pt", weights_only=True)["learner"],
           torch.load(resumed.path / "last.pt", weights_only=True)["learner"])
     assert full.steps == resumed.steps == 30
+    assert json.loads((resumed.path / "config.json").read_text())["actor_bc_steps"] == warm
+    if warm:  # the option reaches the learner: the warm-started actor is another actor
+        cold = train(tiny_config(name="cold"), rd)
+        actors = [torch.load(r.path / "last.pt", weights_only=True)["learner"]["actor"] for r in (full, cold)]
+        assert not all(torch.equal(a, b) for a, b in zip(actors[0].values(), actors[1].values()))
 
 
 def test_uncertainty_weighted_reads_the_actors_action_and_resumes_exactly(pendulum_run):

@@ -24,7 +24,11 @@ each member its own target (independent members) instead of the ensemble min.
 Actor (after the critic step, as d3rlpy does): ``mean_b [ T log pi(a|s) - R_m Q_m(s, a) ]``
 with ``a ~ pi(s)`` and ``R`` the ensemble minimum (Algorithm 1's policy step,
 ``actor_reduction = "min"``) or the mean; temperature ``T`` tuned to a target
-entropy of ``-A``.
+entropy of ``-A``. For its first ``bc_steps`` updates the actor instead clones the
+batch's actions, ``mean_b [ T log pi(a|s) - log pi(a_data|s) ]`` (the reference CQL's
+``policy_eval_start``, RLlib's ``bc_iters``, CORL's ``bc_steps``), while the critics
+train as always: the policy starts from the data's behaviour, not from a random actor
+that follows critics which have not learned yet.
 
 Structure: the conservative term's ``3 n B`` sampled-action rows go through the
 critics in one forward pass (d3rlpy: three), and ``Q(s, a_data)`` is computed
@@ -52,7 +56,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor
+from uges_cli.nets.continuous import ActionScaler, EnsembleContinuousCritic, TanhGaussianActor, data_log_prob
 from uges_cli.nets.kernels.chunked import chunked_ensemble_mlp, default_chunk_rows
 from uges_cli.nets.kernels.precision import PRECISIONS, cpu_has_fast_bf16, resolve_compute_dtype
 from uges_cli.nets.sigma import ensemble_sigma
@@ -126,6 +130,8 @@ class CQLSACConfig:
     member bootstraps from its own target critic."""
     actor_reduction: str = "min"
     """How the actor reads the ensemble: ``min`` (pessimistic) or ``mean``."""
+    bc_steps: int = 0
+    """Updates whose actor step clones the batch's actions instead of maximising Q (module docstring)."""
     precision: str = "auto"
     """``auto`` | ``fp32`` | ``bf16``: arithmetic of the sampled-action pass (module docstring)."""
     impl: str = "auto"
@@ -144,6 +150,8 @@ class CQLSACConfig:
         self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
         if self.n_critics < 1 or self.n_action_samples < 1:
             raise ValueError("n_critics and n_action_samples must be >= 1")
+        if self.bc_steps < 0:
+            raise ValueError("bc_steps must be >= 0")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.sampled_pass not in SAMPLED_PASSES:
@@ -305,8 +313,11 @@ class CQLSACLearner:
         mu, log_std = self.actor.distribution(obs)
         a_pi, logp = self.actor.sample_from(mu, log_std)
         temp = self.log_temp.exp()
-        q_pi = reduce_ensemble(self.critic(obs, a_pi), cfg.actor_reduction)  # [B]
-        actor_loss = (temp.detach() * logp - q_pi).mean()
+        if self.num_updates < cfg.bc_steps:  # the warm start: clone the data
+            objective = data_log_prob(actions, mu, log_std)  # [B]
+        else:
+            objective = reduce_ensemble(self.critic(obs, a_pi), cfg.actor_reduction)  # [B]
+        actor_loss = (temp.detach() * logp - objective).mean()
         actor_params = list(self.actor.parameters())
         grads = torch.autograd.grad(actor_loss, actor_params)  # no critic gradients computed
         for p, g in zip(actor_params, grads):

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from uges_cli.algos.cql_sac import CQLSACLearner
-from uges_cli.nets.continuous import LOG_STD_MAX, LOG_STD_MIN, squashed_log_prob
+from uges_cli.nets.continuous import LOG_STD_MAX, LOG_STD_MIN, data_log_prob, squashed_log_prob
 from uges_cli.nets.stacked import Params, stack_layers, stacked_mlp
 from uges_cli.sampling import Uncertainty
 
@@ -212,9 +212,8 @@ class CQLSACGroup:
         mu, log_std = self._actors(actor_params, obs)
         a_pi, logp = self._sample(cells, mu, log_std)  # [C, B, A], [C, B]
         temp = torch.stack([lr.log_temp for lr in learners]).exp()  # [C]
-        q_pi = self._critics(stack_layers([lr.critic.mlp for lr in learners]), obs, a_pi)  # [C, M, B]
-        q_pi = q_pi.min(dim=1).values if self.actor_min else q_pi.mean(dim=1)
-        actor_loss = (temp.detach().unsqueeze(1) * logp - q_pi).mean(dim=-1)  # [C]
+        actor_loss = (temp.detach().unsqueeze(1) * logp - self._actor_objective(learners, obs, actions, a_pi, mu,
+                                                                                log_std)).mean(dim=-1)  # [C]
         leaves = [list(lr.actor.parameters()) for lr in learners]
         grads = torch.autograd.grad(actor_loss.sum(), [p for ps in leaves for p in ps])  # no critic gradients
         flat = iter(grads)
@@ -242,6 +241,22 @@ class CQLSACGroup:
                                  qd.reshape(c, -1).mean(dim=-1), sigma, actor_loss.detach(), temp.detach(),
                                  alpha.detach()], dim=1)
         return [dict(zip(STATS, row)) for row in stats.tolist()]  # one host sync for the group
+
+    def _actor_objective(self, learners: list[CQLSACLearner], obs: Tensor, actions: Tensor, a_pi: Tensor,
+                         mu: Tensor, log_std: Tensor) -> Tensor:
+        """What each cell's actor maximises, ``[C, B]``: the critics' ``Q(s, a_pi)`` reduced over
+        members, or, for a cell still in its warm start (``bc_steps``), ``log pi(a_data|s)``."""
+        cloning = [lr.num_updates < lr.config.bc_steps for lr in learners]
+        if all(cloning):
+            return data_log_prob(actions, mu, log_std)
+        q_pi = self._critics(stack_layers([lr.critic.mlp for lr in learners]), obs, a_pi)  # [C, M, B]
+        q_pi = q_pi.min(dim=1).values if self.actor_min else q_pi.mean(dim=1)
+        if not any(cloning):
+            return q_pi
+        # torch.where hands each branch exactly its own gradient (zero to the other), so a cell's
+        # actor gets the gradient it gets alone
+        mask = torch.tensor(cloning, device=self.device).unsqueeze(1)
+        return torch.where(mask, data_log_prob(actions, mu, log_std), q_pi)
 
     def _targets(self, cells: tuple[int, ...], learners: list[CQLSACLearner], next_obs: Tensor, rewards: Tensor,
                  terminated: Tensor, discount: Tensor, mu_tp1: Tensor, log_std_tp1: Tensor) -> Tensor:

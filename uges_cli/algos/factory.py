@@ -53,4 +53,5 @@ def make_learner(cfg: Any, obs_shape: tuple[int, ...], action_space):
         n_critics=cfg.n_critics, hidden_sizes=tuple(cfg.hidden), actor_lr=cfg.actor_lr, critic_lr=cfg.lr,
         alpha_lr=1e-4 if cfg.auto_alpha else 0.0, alpha_threshold=cfg.alpha_threshold,
         conservative_weight=cfg.alpha, n_action_samples=cfg.n_action_samples, gamma=cfg.gamma,
-        actor_reduction=cfg.actor_reduction, precision=cfg.precision, seed=cfg.seed, device=cfg.device))
+        actor_reduction=cfg.actor_reduction, bc_steps=cfg.actor_bc_steps, precision=cfg.precision, seed=cfg.seed,
+        device=cfg.device))

@@ -99,7 +99,8 @@ def variant_part(key: str, value: Any) -> str:
     return f"{name}{text}"
 #: Options that only one learner reads (a non-default value for the other is an error).
 DISCRETE_ONLY = ("n_quantiles", "target_update_interval")
-CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction")
+CONTINUOUS_ONLY = ("actor_lr", "n_action_samples", "auto_alpha", "alpha_threshold", "actor_reduction",
+                   "actor_bc_steps")
 #: Options behaviour cloning does not read (it has no critics, targets or conservative term).
 BC_IGNORES = DISCRETE_ONLY + CONTINUOUS_ONLY + ("alpha", "n_critics", "gamma", "precision")
 #: Config fields that may differ between a run and its resume.
@@ -250,6 +251,9 @@ class TrainConfig:
     alpha_threshold: float = option(10.0, help="The conservative gap the Lagrangian aims for.")
     actor_reduction: str = option(
         "min", help="The actor maximises the critics' min (pessimistic) or mean.")
+    actor_bc_steps: int = option(
+        0, help="Warm start: first steps whose actor clones the data, not maximising Q.",
+        minimum=0, maximum=MAX_STEPS)
     precision: str = option(
         "auto", help="auto | fp32 | bf16 for cql-sac's sampled actions and image encoders (auto: bf16 with "
                      "AVX512-BF16).")

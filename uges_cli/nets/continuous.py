@@ -55,6 +55,20 @@ def squashed_log_prob(u: Tensor, mu: Tensor, log_std: Tensor) -> Tensor:
     return (gauss - jac).sum(dim=-1)
 
 
+#: How far inside ``(-1, 1)`` a dataset action is clamped before ``atanh``, so that an action on
+#: the bound (an agent's saturated output) keeps a finite pre-tanh value and log-likelihood.
+ACTION_EDGE = 1.0 - 1e-6
+
+
+def data_log_prob(actions: Tensor, mu: Tensor, log_std: Tensor) -> Tensor:
+    """log pi(a) of given squashed actions ``a`` in ``[-1, 1]^A`` (a dataset's, normalised) under
+    the tanh-squashed Gaussian ``(mu, log_std)``, summed over the last dim."""
+    a = actions.clamp(-ACTION_EDGE, ACTION_EDGE)
+    # atanh as two log1p: torch.atanh, like softplus below, rounds a tensor's SIMD tail differently
+    u = 0.5 * (torch.log1p(a) - torch.log1p(-a))
+    return squashed_log_prob(u, mu, log_std)
+
+
 def softplus(x: Tensor) -> Tensor:
     """``log(1 + e^x)`` as ``max(x, 0) + log1p(e^-|x|)``, element by element the same whatever the tensor's size.
 

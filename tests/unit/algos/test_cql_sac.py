@@ -11,6 +11,7 @@ from uges_cli.nets.continuous import (
     ActionScaler,
     EnsembleContinuousCritic,
     TanhGaussianActor,
+    data_log_prob,
     softplus,
     squashed_log_prob,
 )
@@ -84,6 +85,20 @@ def test_squashed_log_prob_matches_torch_distributions():
     assert torch.allclose(squashed_log_prob(u, mu, log_std), ref, atol=1e-4)
     # and it stays finite where tanh saturates
     assert torch.isfinite(squashed_log_prob(torch.tensor([[30.0]]), torch.tensor([[0.0]]), torch.tensor([[0.0]]))).all()
+
+
+def test_data_log_prob_is_the_squashed_density_of_given_actions_and_finite_on_the_bounds():
+    g = torch.Generator().manual_seed(2)
+    mu, log_std = torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g) * 0.5
+    u = mu + log_std.exp() * torch.randn(6, 3, generator=g)
+    assert torch.allclose(data_log_prob(torch.tanh(u), mu, log_std), squashed_log_prob(u, mu, log_std), atol=1e-3)
+    edge = data_log_prob(torch.tensor([[1.0, -1.0, 0.0]]), torch.zeros(1, 3), torch.zeros(1, 3))
+    assert torch.isfinite(edge).all()
+    # an element's value does not depend on how many share its tensor (fused cells stack them)
+    a = torch.rand(40, 1, generator=g) * 2 - 1
+    m, s = torch.randn(40, 1, generator=g), torch.randn(40, 1, generator=g)
+    for n in (1, 7, 16, 33):
+        assert torch.equal(data_log_prob(a[:n].clone(), m[:n].clone(), s[:n].clone()), data_log_prob(a, m, s)[:n]), n
 
 
 def test_actor_samples_in_bounds_with_batched_draws():
@@ -232,6 +247,45 @@ def test_state_dict_round_trip_continues_identically(sampled_pass):
         assert torch.equal(p, q)
 
 
+def test_the_actor_warm_start_clones_the_data_then_hands_over_to_the_critics():
+    # Learning, not plumbing: the data's actions are a fixed function of the state; during the warm start
+    # the deterministic action must approach it (no Q term), and after it the actor loss reads the critics.
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(11)
+    w = torch.randn(3, 2, generator=g)
+    obs = torch.randn(256, 3, generator=g)
+    batch = {"obs": obs, "actions": 1.6 * torch.tanh(obs @ w), "rewards": torch.zeros(256),
+             "next_obs": torch.randn(256, 3, generator=g), "terminated": torch.zeros(256)}
+    L = _learner(bc_steps=300, actor_lr=3e-3)
+    before = (L.act(obs) - batch["actions"]).pow(2).mean().item()
+    for _ in range(300):
+        m = L.update(batch)
+    after = (L.act(obs) - batch["actions"]).pow(2).mean().item()
+    assert after < 0.2 * before
+    # the last warm-start step's actor loss is T log pi(a) - log pi(a_data) on that batch
+    temp = L.log_temp.exp().item()
+    assert m["actor_loss"] < 0 and m["temperature"] == pytest.approx(temp, rel=1e-2)
+    plain = _learner(bc_steps=0, actor_lr=3e-3)
+    plain.load_state_dict(copy.deepcopy(L.state_dict()))
+    L.config.bc_steps = plain.config.bc_steps = 300  # both past the warm start now: the same Q-step
+    rng = torch.get_rng_state()
+    a = L.update(batch)
+    torch.set_rng_state(rng)
+    assert a == plain.update(batch)
+
+
+def test_the_warm_start_leaves_the_critic_step_as_it_is():
+    b = _batch(torch.Generator().manual_seed(8))
+    warm, cold = _learner(bc_steps=5), _learner()
+    torch.manual_seed(3)
+    warm.update(b)
+    torch.manual_seed(3)
+    cold.update(b)
+    for p, q in zip(warm.critic.parameters(), cold.critic.parameters()):
+        assert torch.equal(p, q)
+    assert not all(torch.equal(p, q) for p, q in zip(warm.actor.parameters(), cold.actor.parameters()))
+
+
 def test_act_returns_env_units_inside_bounds():
     L = CQLSACLearner(3, [-2.0, 0.0], [2.0, 10.0], CQLSACConfig(n_critics=2, hidden_sizes=(8,), precision="fp32"))
     a = L.act(torch.randn(50, 3) * 10)
@@ -241,6 +295,6 @@ def test_act_returns_env_units_inside_bounds():
 
 def test_config_rejects_bad_values():
     for bad in (dict(n_critics=0), dict(precision="fp8"), dict(actor_reduction="max"), dict(critic_lr=0.0),
-                dict(conservative_weight=-1.0), dict(target_reduction="mean")):
+                dict(conservative_weight=-1.0), dict(target_reduction="mean"), dict(bc_steps=-1)):
         with pytest.raises(ValueError):
             CQLSACConfig(**bad)

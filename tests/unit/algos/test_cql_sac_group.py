@@ -41,10 +41,11 @@ def _tensors(learner: CQLSACLearner) -> dict[str, torch.Tensor]:
 
 
 # Cells that differ in everything a cell may have of its own: seed, learning rates, CQL weight and threshold,
-# a fixed or tuned alpha and temperature, discount, Polyak rate.
+# a fixed or tuned alpha and temperature, discount, Polyak rate, an actor warm start that ends mid-run
+# (step 3 of 6) or lasts the whole run.
 CELLS = [dict(), dict(critic_lr=1e-3, actor_lr=3e-4), dict(conservative_weight=1.0, alpha_threshold=2.0),
          dict(alpha_lr=0.0, temp_lr=0.0, initial_alpha=0.5), dict(gamma=0.9, tau=0.05),
-         dict(initial_temperature=0.3, alpha_lr=1e-3)]
+         dict(initial_temperature=0.3, alpha_lr=1e-3), dict(bc_steps=3), dict(bc_steps=100, actor_lr=1e-3)]
 # Group-wide forms of the losses.
 FORMS = {"default": dict(), "soft-member-mean": dict(soft_q_backup=True, target_reduction="member",
                                                      actor_reduction="mean"),

@@ -191,6 +191,17 @@ def test_regime_recipes_train_no_sampler_and_draw_the_headlines_pools(task):
     assert {c.alpha for c in main.train_configs() if c.algo != "bc"} <= {c.alpha for c in swept}
 
 
+@pytest.mark.parametrize("name", ["ant-regime-warmstart", "ant-regime-long"])
+def test_ant_regime_extensions_vary_the_warm_start_on_the_headlines_pools(name):
+    ext, main = load_recipe(RECIPES / f"{name}.toml"), load_recipe(RECIPES / "ant-cpu.toml")
+    assert set(ext.matrix.samplers) <= {"soa-only", "bc-soa-only"} and "soa-only" in ext.matrix.samplers
+    assert ext.collect == main.collect and ext.mix_per_seed
+    assert ext.mix.soa_trajectories == main.mix.soa_trajectories
+    assert set(ext.mix.expert_trajectories) <= set(main.mix.expert_trajectories)
+    cql = [c for c in ext.train_configs() if c.algo == "cql-sac"]
+    assert len({c.actor_bc_steps for c in cql}) == 2 and all(c.actor_bc_steps < c.steps for c in cql)
+
+
 @pytest.mark.parametrize("name", ["halfcheetah", "ant"])
 def test_full_scale_mujoco_recipes_validate_and_ask_for_a_gpu(name):
     if not torch.cuda.is_available():
