@@ -41,6 +41,8 @@ nav:
       - The regime sweep: results/monolith-regime/README.md
       - HalfCheetah's regime sweep: results/halfcheetah-regime/README.md
       - Ant's regime sweep: results/ant-regime/README.md
+      - Ant, warm-start sweep, every run group: results/ant-regime-warmstart/regime.md
+      - Ant, 30,000 steps, every run group: results/ant-regime-long/regime.md
   - Recipes: recipes.md
   - Parallel runs and Ray clusters: cluster.md
   - Speed: speed.md
